@@ -1,0 +1,1 @@
+"""Gallery ingestion and the FAISS + SQLite store (filled by the index issue)."""

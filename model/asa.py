@@ -1,0 +1,161 @@
+"""Adaptive Semantic Aggregation (the paper's §3.3) and the two hard-partition baselines of its Table 2.
+
+All three strategies share the first step: a 1-D "semantic" value per patch, Q_i = mean_d P_i^d (eq. 4).
+Discrete choices (k-means assignments, anchors, chunk membership) are made on Q without gradients; the part
+features themselves are differentiable functions of the patch tokens. Everything is batched over images
+and patches; the only Python loop is over k-means rounds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+Strategy = Literal["soft", "kmeans-hard", "uniform"]
+STRATEGIES: tuple[str, ...] = ("soft", "kmeans-hard", "uniform")
+
+
+def semantic_values(tokens: Tensor) -> Tensor:
+    """Q = channel mean per patch (eq. 4): [B, N, D] -> [B, N]."""
+    return tokens.mean(dim=-1)
+
+
+def initial_centres(q: Tensor, num_parts: int) -> Tensor:
+    """Eq. 5: centre k (k = 1..K) is Q at 0-based position floor((2k-1)N / 2K) of Q sorted descending."""
+    n = q.shape[1]
+    positions = torch.tensor([(2 * k - 1) * n // (2 * num_parts) for k in range(1, num_parts + 1)],
+                             device=q.device)
+    return q.sort(dim=1, descending=True).values[:, positions]
+
+
+def nearest_centre(q: Tensor, centres: Tensor) -> Tensor:
+    """Index of the nearest centre per patch ([B, N]); argmin returns the first minimum, so ties go to the
+    lower k."""
+    return (q.unsqueeze(2) - centres.unsqueeze(1)).abs().argmin(dim=2)
+
+
+def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tensor]:
+    """Lloyd's k-means on the 1-D values q [B, N] from the eq. 5 initialisation.
+
+    Returns (centres [B, K], assignment [B, N]). A round updates every centre to the mean of its members (an
+    empty cluster keeps its centre) and reassigns; rounds stop when no image's assignment changes or after
+    `iters` rounds. An image that has converged is a fixed point, so iterating the batch together gives
+    each image exactly its own result.
+    """
+    centres = initial_centres(q, num_parts)
+    assign = nearest_centre(q, centres)
+    for _ in range(iters):
+        onehot = nn.functional.one_hot(assign, num_parts).to(q.dtype)  # [B, N, K]
+        counts = onehot.sum(dim=1)
+        sums = torch.einsum("bnk,bn->bk", onehot, q)
+        centres = torch.where(counts > 0, sums / counts.clamp(min=1), centres)
+        new_assign = nearest_centre(q, centres)
+        if torch.equal(new_assign, assign):
+            break
+        assign = new_assign
+    return centres, assign
+
+
+def order_by_centre(centres: Tensor, assign: Tensor) -> tuple[Tensor, Tensor]:
+    """Renumber clusters so that part 0 has the highest centre (parts then correspond across images)."""
+    order = centres.argsort(dim=1, descending=True, stable=True)  # new k -> old k
+    rank_of_old = order.argsort(dim=1)  # old k -> new k
+    return centres.gather(1, order), rank_of_old.gather(1, assign)
+
+
+def anchor_indices(q: Tensor, centres: Tensor) -> Tensor:
+    """Patch whose Q is closest to each centre ([B, K]); ties go to the lowest patch index."""
+    return (q.unsqueeze(1) - centres.unsqueeze(2)).abs().argmin(dim=2)
+
+
+def masked_mean(tokens: Tensor, membership: Tensor, num_parts: int) -> tuple[Tensor, Tensor]:
+    """Mean of the tokens in each part: returns (means [B, K, D], counts [B, K])."""
+    onehot = nn.functional.one_hot(membership, num_parts).to(tokens.dtype)  # [B, N, K]
+    counts = onehot.sum(dim=1)
+    sums = torch.einsum("bnk,bnd->bkd", onehot, tokens)
+    return sums / counts.clamp(min=1).unsqueeze(-1), counts
+
+
+def soft_attention(tokens: Tensor, anchors: Tensor, alpha: float, beta: float) -> Tensor:
+    """Eq. 6-7: A[b, k, i] = alpha * cos(normalised ||P_i - P_anchor_k|| * pi/2) + beta, shape [B, K, N].
+
+    Distances are min-max normalised per (image, part); where all distances are equal A = alpha + beta.
+    """
+    anchor_tokens = tokens.gather(1, anchors.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))  # [B, K, D]
+    diff = tokens.unsqueeze(1) - anchor_tokens.unsqueeze(2)  # [B, K, N, D]
+    # sqrt(x + 0) has an infinite gradient at 0 (the anchor itself); the clamp keeps gradients finite and
+    # moves no distance above 1e-12.
+    dist = diff.pow(2).sum(dim=-1).clamp(min=1e-24).sqrt()
+    d_min = dist.min(dim=2, keepdim=True).values
+    d_range = dist.max(dim=2, keepdim=True).values - d_min
+    flat = d_range <= 0
+    normalised = (dist - d_min) / torch.where(flat, torch.ones_like(d_range), d_range)
+    attention = alpha * torch.cos(normalised * (math.pi / 2)) + beta
+    return torch.where(flat, torch.full_like(attention, alpha + beta), attention)
+
+
+def uniform_chunks(q: Tensor, num_parts: int) -> Tensor:
+    """FSRA's partition: part of each patch when Q is sorted descending and cut into K chunks of floor(N/K),
+    the last chunk taking the remainder ([B, N])."""
+    n = q.shape[1]
+    chunk = n // num_parts
+    position = q.argsort(dim=1, descending=True, stable=True).argsort(dim=1)  # rank of each patch
+    return (position // chunk).clamp(max=num_parts - 1)
+
+
+def aggregate_parts(
+    tokens: Tensor,
+    num_parts: int,
+    strategy: Strategy = "soft",
+    alpha: float = 1.0,
+    beta: float = 0.0,
+    iters: int = 50,
+) -> Tensor:
+    """Aggregate patch tokens [B, N, D] (no CLS) into part features [B, K, D].
+
+    `soft` is ASA (eq. 4-8), `kmeans-hard` averages each k-means cluster (an empty cluster gives its anchor
+    patch), `uniform` is FSRA's sorted equal-size split. Parts are ordered so that part 0 holds the highest
+    semantic values, matching part k across views. Computed in float32 whatever the input dtype (fp16
+    distances overflow and min-max ratios lose precision), returned in the input dtype.
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
+    b, n, _ = tokens.shape
+    if not 1 <= num_parts <= n:
+        raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
+    with torch.autocast(device_type=tokens.device.type, enabled=False):
+        patches = tokens.float()
+        q = semantic_values(patches.detach())
+        if strategy == "uniform":
+            parts, _ = masked_mean(patches, uniform_chunks(q, num_parts), num_parts)
+            return parts.to(tokens.dtype)
+        centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters))
+        anchors = anchor_indices(q, centres)
+        if strategy == "kmeans-hard":
+            means, counts = masked_mean(patches, assign, num_parts)
+            anchor_tokens = patches.gather(1, anchors.unsqueeze(-1).expand(-1, -1, patches.shape[-1]))
+            parts = torch.where(counts.unsqueeze(-1) > 0, means, anchor_tokens)
+        else:
+            attention = soft_attention(patches, anchors, alpha, beta)  # [B, K, N]
+            parts = torch.einsum("bkn,bnd->bkd", attention, patches) / attention.sum(dim=2, keepdim=True)
+        return parts.to(tokens.dtype)
+
+
+class AdaptiveSemanticAggregation(nn.Module):
+    """`aggregate_parts` as a module holding its hyper-parameters (it has no weights)."""
+
+    def __init__(self, num_parts: int, strategy: Strategy = "soft", alpha: float = 1.0, beta: float = 0.0,
+                 iters: int = 50) -> None:
+        super().__init__()
+        if strategy not in STRATEGIES:
+            raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
+        self.num_parts, self.strategy, self.alpha, self.beta, self.iters = num_parts, strategy, alpha, beta, iters
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        return aggregate_parts(tokens, self.num_parts, self.strategy, self.alpha, self.beta, self.iters)
+
+    def extra_repr(self) -> str:
+        return f"num_parts={self.num_parts}, strategy={self.strategy}, alpha={self.alpha}, beta={self.beta}"

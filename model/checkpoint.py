@@ -1,0 +1,96 @@
+"""The asa-geoloc checkpoint: one `.safetensors` file holding the weights, with the model config (JSON) and a
+format tag in the safetensors header, so a checkpoint alone rebuilds its network."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from pydantic import ValidationError
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from model.config import ModelConfig
+from model.network import ASANet
+
+FORMAT = "asa-geoloc-checkpoint"
+FORMAT_VERSION = "1"
+
+
+class CheckpointError(ValueError):
+    """A file that is not a loadable asa-geoloc checkpoint; the message says why."""
+
+
+def save_checkpoint(path: str | Path, model: ASANet, extra: dict[str, Any] | None = None) -> Path:
+    """Write the model's weights and config (plus JSON-serialisable `extra`, e.g. epoch or metrics)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model_config": model.config.model_dump_json(),
+        "extra": json.dumps(extra or {}),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(state, str(tmp), metadata=metadata)
+    tmp.replace(path)  # never leave a half-written checkpoint under the real name
+    return path
+
+
+def read_metadata(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
+    """The config and `extra` of a checkpoint, without loading its weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: a safetensors file but not an asa-geoloc checkpoint (no '{FORMAT}' tag)")
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {metadata.get('format_version')!r}, this code reads {FORMAT_VERSION!r}"
+        )
+    try:
+        config = ModelConfig.model_validate_json(metadata["model_config"])
+    except (KeyError, ValidationError) as exc:
+        raise CheckpointError(f"{path}: invalid model config in checkpoint: {exc}") from exc
+    return config, json.loads(metadata.get("extra", "{}"))
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> ASANet:
+    """Rebuild the network from a checkpoint, in eval mode. Any missing, unexpected or mis-shaped tensor is
+    a CheckpointError naming it."""
+    from safetensors.torch import load_file
+
+    config, _ = read_metadata(path)
+    model = ASANet(config)
+    state = load_file(str(path))
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
+              if k in state and state[k].shape != v.shape]
+    if missing or unexpected or shapes:
+        raise CheckpointError(
+            f"{path}: weights do not match its config ({config.backbone}, K={config.num_parts}): "
+            f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}, "
+            f"shape mismatches {shapes[:5]}"
+        )
+    model.load_state_dict(state)
+    return model.to(device).eval()
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file (identifies the checkpoint an index was built with)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

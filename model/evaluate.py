@@ -1,0 +1,208 @@
+"""The University-1652 evaluation protocol (notes §2) and the `asa-eval` command.
+
+`retrieval_metrics` is vectorised: per chunk of queries it needs one score-matrix product and O(G log n)
+work per query (n = number of good gallery items), instead of the baseline's per-query full sort. It ranks
+exactly as the baseline does except on exact score ties, which it resolves against the good item (a
+collapsed model whose scores are all equal gets R@1 = 0, not 100).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+METRIC_KEYS = ("R@1", "R@5", "R@10", "R@top1", "AP")
+# Score-matrix elements per chunk: bounds memory (a few hundred MB of temporaries) whatever the sizes.
+CHUNK_ELEMENTS = 1 << 23
+
+
+def _as_tensor(x: np.ndarray | Tensor, dtype: torch.dtype) -> Tensor:
+    return torch.as_tensor(np.asarray(x) if not isinstance(x, Tensor) else x.detach().cpu(), dtype=dtype)
+
+
+def top1_percent_index(gallery_size: int) -> int:
+    """0-based CMC index of "Recall@top1%": Python's round(0.01 * N) (951 -> 10, 51,355 -> 514)."""
+    return round(0.01 * gallery_size)
+
+
+def _good_ranks(scores: Tensor, good: Tensor, junk: Tensor) -> tuple[Tensor, Tensor]:
+    """0-based ranks (junk removed) of each query's good items, best first.
+
+    Returns (ranks [Q, n_max] as float64 with +inf padding, counts [Q]). Rank of the i-th best good item =
+    i + the number of non-junk other items scoring >= it, counted with one searchsorted per row against the
+    good scores sorted ascending (the good items are few, the gallery is large).
+    """
+    counts = good.sum(dim=1)
+    n_max = max(int(counts.max()), 1)
+    good_scores = scores.masked_fill(~good, float("inf")).topk(n_max, dim=1, largest=False).values  # ascending
+    # For every other item: how many good items score <= it, i.e. how many good items it outranks or ties.
+    beaten = torch.searchsorted(good_scores, scores.contiguous(), right=True)
+    others = (~good & ~junk).to(torch.int64)
+    hist = torch.zeros(len(scores), n_max + 1, dtype=torch.int64).scatter_add_(1, beaten, others)
+    # above[j] = items ranked above the good item at ascending position j = sum of hist[c] for c > j.
+    above = hist.flip(1).cumsum(1).flip(1)[:, 1:]
+    desc = (counts.unsqueeze(1) - 1 - torch.arange(n_max)).clamp(min=0)  # i-th best -> ascending position
+    ranks = torch.arange(n_max).unsqueeze(0) + above.gather(1, desc)
+    ranks = ranks.double().masked_fill(torch.arange(n_max) >= counts.unsqueeze(1), float("inf"))
+    return ranks, counts
+
+
+def _trapezoid_ap(ranks: Tensor, counts: Tensor) -> Tensor:
+    """Baseline AP per query: sum_i (1/n) (P_old_i + P_i) / 2, P_i = (i+1)/(r_i+1), P_old_i = i/r_i or 1."""
+    i = torch.arange(ranks.shape[1], dtype=torch.float64).unsqueeze(0)
+    valid = torch.isfinite(ranks)
+    r = ranks.masked_fill(~valid, 1.0)
+    precision = (i + 1) / (r + 1)
+    precision_old = torch.where(r > 0, i / r.clamp(min=1), torch.ones_like(r))
+    terms = ((precision + precision_old) / 2).masked_fill(~valid, 0.0)
+    return terms.sum(dim=1) / counts.clamp(min=1)
+
+
+def retrieval_metrics(
+    query_features: np.ndarray | Tensor,
+    query_labels: np.ndarray | Tensor,
+    gallery_features: np.ndarray | Tensor,
+    gallery_labels: np.ndarray | Tensor,
+) -> dict[str, float]:
+    """Recall@1/5/10, Recall@top1% and mean AP in percent, by the University-1652 protocol.
+
+    Features are L2-normalised descriptors (score = dot product). A gallery label of -1 is junk and removed
+    from the ranking; distractors stay in it. A query without any good gallery item counts as a miss (AP 0)
+    in the means, as in the baseline.
+    """
+    qf, gf = _as_tensor(query_features, torch.float32), _as_tensor(gallery_features, torch.float32)
+    ql, gl = _as_tensor(query_labels, torch.int64), _as_tensor(gallery_labels, torch.int64)
+    if qf.ndim != 2 or gf.ndim != 2 or qf.shape[1] != gf.shape[1]:
+        raise ValueError(f"feature shapes {tuple(qf.shape)} and {tuple(gf.shape)} are not [Q, D] and [G, D]")
+    if len(ql) != len(qf) or len(gl) != len(gf):
+        raise ValueError("one label per feature row is required")
+    cutoffs = torch.tensor([0, 4, 9, top1_percent_index(len(gf))], dtype=torch.float64)
+    hits = torch.zeros(len(cutoffs), dtype=torch.float64)
+    ap_sum = 0.0
+    junk = (gl == -1).unsqueeze(0)
+    step = max(1, CHUNK_ELEMENTS // max(len(gf), 1))
+    for start in range(0, len(qf), step):
+        scores = qf[start:start + step] @ gf.T
+        good = ql[start:start + step].unsqueeze(1) == gl.unsqueeze(0)
+        good &= ~junk
+        ranks, counts = _good_ranks(scores, good, junk)
+        hits += (ranks[:, :1] <= cutoffs).sum(dim=0)  # first good rank within each cutoff; inf never is
+        ap_sum += float(_trapezoid_ap(ranks, counts).sum())
+    values = torch.cat([hits, torch.tensor([ap_sum], dtype=torch.float64)]) * (100.0 / max(len(qf), 1))
+    return dict(zip(METRIC_KEYS, values.tolist(), strict=True))
+
+
+def reference_retrieval_metrics(
+    query_features: np.ndarray, query_labels: np.ndarray, gallery_features: np.ndarray, gallery_labels: np.ndarray
+) -> dict[str, float]:
+    """The baseline's per-query formulation, kept as the executable specification that tests and benchmarks
+    compare `retrieval_metrics` against. Ties are broken against good items, as there."""
+    qf, gf = np.asarray(query_features, np.float32), np.asarray(gallery_features, np.float32)
+    ql, gl = np.asarray(query_labels), np.asarray(gallery_labels)
+    cmc = np.zeros(len(gf))
+    ap_total = 0.0
+    for q in range(len(qf)):
+        scores = gf @ qf[q]
+        good_flags = gl == ql[q]
+        order = np.lexsort((good_flags, -scores))  # by score descending, good items last among ties
+        order = order[gl[order] != -1]
+        good_ranks = np.flatnonzero(gl[order] == ql[q])
+        if len(good_ranks) == 0:
+            continue
+        cmc[good_ranks[0]:] += 1
+        n = len(good_ranks)
+        for i, r in enumerate(good_ranks):
+            precision_old = i / r if r > 0 else 1.0
+            ap_total += (precision_old + (i + 1) / (r + 1)) / 2 / n
+    top1 = top1_percent_index(len(gf))
+    values = [cmc[0], cmc[4], cmc[9], cmc[top1], ap_total]
+    return {k: 100.0 * v / len(qf) for k, v in zip(METRIC_KEYS, values, strict=True)}
+
+
+# --- descriptor extraction and the asa-eval command --------------------------------------------------------
+
+
+def extract_descriptors(model: torch.nn.Module, loader: torch.utils.data.DataLoader, device: torch.device,
+                        desc: str = "describe", flip: bool = True) -> tuple[Tensor, Tensor]:
+    """Descriptors and labels of every item of a (image, label) loader, with a progress bar."""
+    from tqdm import tqdm
+
+    model.eval()
+    features, labels = [], []
+    for images, batch_labels in tqdm(loader, desc=desc, unit="batch", leave=False, file=sys.stderr):
+        features.append(model.describe(images.to(device, non_blocking=True), flip=flip).cpu())
+        labels.append(torch.as_tensor(batch_labels))
+    return torch.cat(features), torch.cat(labels)
+
+
+DIRECTIONS = {
+    "drone->satellite": ("query_drone", "gallery_satellite"),
+    "satellite->drone": ("query_satellite", "gallery_drone"),
+}
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, batch_size: int = 64, workers: int = 2,
+                        device: str | None = None, flip: bool = True) -> dict[str, dict[str, float]]:
+    """Both retrieval directions of a checkpoint on a University-1652-layout test root."""
+    from model.checkpoint import load_checkpoint
+    from model.data import University1652Test
+
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    model = load_checkpoint(checkpoint, dev)
+    size = model.config.img_size
+    splits = {split: University1652Test(data_root, split, size=size) for pair in DIRECTIONS.values()
+              for split in pair}  # opened up front: a missing split fails before any inference
+    descriptors = {}
+    for split, dataset in splits.items():
+        loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=workers,
+                                             pin_memory=dev.type == "cuda")
+        descriptors[split] = extract_descriptors(model, loader, dev, desc=split, flip=flip)
+    return {
+        name: retrieval_metrics(*descriptors[query], *descriptors[gallery])
+        for name, (query, gallery) in DIRECTIONS.items()
+    }
+
+
+def format_table(results: dict[str, dict[str, float]]) -> str:
+    header = f"{'direction':<18}" + "".join(f"{k:>9}" for k in METRIC_KEYS)
+    rows = [f"{name:<18}" + "".join(f"{m[k]:>9.2f}" for k in METRIC_KEYS) for name, m in results.items()]
+    return "\n".join([header, *rows])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="asa-eval", description="Evaluate a checkpoint on a University-1652-layout test set (both directions)."
+    )
+    parser.add_argument("--checkpoint", required=True, type=Path, help="asa-geoloc .safetensors checkpoint")
+    parser.add_argument("--data", required=True, type=Path, help="dataset root (holding test/) or the test folder")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    parser.add_argument("--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation")
+    parser.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    args = parser.parse_args(argv)
+
+    from model.checkpoint import CheckpointError
+    from model.data import DatasetError
+
+    try:
+        results = evaluate_checkpoint(args.checkpoint, args.data, args.batch_size, args.workers, args.device,
+                                      flip=not args.no_flip)
+    except (CheckpointError, DatasetError) as exc:
+        print(f"asa-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(results))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

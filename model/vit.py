@@ -1,0 +1,248 @@
+"""Vision Transformer backbone in plain torch, with timm-compatible parameter names.
+
+The names (`patch_embed.proj`, `cls_token`, `pos_embed`, `blocks.N.norm1/attn.qkv/attn.proj/norm2/mlp.fc1/
+mlp.fc2`, `norm`) match timm's, so an ImageNet checkpoint from a local file loads directly with
+`load_pretrained`. Nothing is ever downloaded.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class ViTSpec:
+    """Shape of a ViT. `attn_scale=None` means the usual head_dim**-0.5."""
+
+    embed_dim: int
+    depth: int
+    num_heads: int
+    mlp_ratio: float
+    qkv_bias: bool
+    patch_size: int = 16
+    attn_scale: float | None = None
+    drop_path: float = 0.1
+    norm_eps: float = 1e-6
+
+
+PRESETS: dict[str, ViTSpec] = {
+    # FSRA's (and the paper's) "ViT-S": the legacy timm vit_small_patch16_224, ~48M parameters.
+    "vit_small_fsra": ViTSpec(768, 8, 8, 3.0, qkv_bias=False, attn_scale=768**-0.5),
+    # Modern timm vit_small_patch16_224 / DeiT-S shape.
+    "vit_small": ViTSpec(384, 12, 6, 4.0, qkv_bias=True),
+    "vit_tiny": ViTSpec(192, 12, 3, 4.0, qkv_bias=True),
+    # Small enough to train on a 2-core CPU (tests, demos); not an ImageNet shape.
+    "vit_micro": ViTSpec(128, 4, 4, 2.0, qkv_bias=True, drop_path=0.0),
+}
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, patch_size: int, embed_dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch_size, stride=patch_size)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)  # [B, N, D]
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, num_heads: int, qkv_bias: bool, scale: float | None) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.scale = scale
+        self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, n, d = x.shape
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], scale=self.scale)
+        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class DropPath(nn.Module):
+    """Stochastic depth: drops the whole residual branch per sample, in training only."""
+
+    def __init__(self, prob: float) -> None:
+        super().__init__()
+        self.prob = prob
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.prob == 0.0:
+            return x
+        keep = 1.0 - self.prob
+        mask = x.new_empty((x.shape[0],) + (1,) * (x.ndim - 1)).bernoulli_(keep)
+        return x * mask / keep
+
+
+class Block(nn.Module):
+    def __init__(self, spec: ViTSpec, drop_path: float) -> None:
+        super().__init__()
+        dim = spec.embed_dim
+        self.norm1 = nn.LayerNorm(dim, eps=spec.norm_eps)
+        self.attn = Attention(dim, spec.num_heads, spec.qkv_bias, spec.attn_scale)
+        self.norm2 = nn.LayerNorm(dim, eps=spec.norm_eps)
+        self.mlp = Mlp(dim, int(dim * spec.mlp_ratio))
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = x + self.drop_path(self.attn(self.norm1(x)))
+        return x + self.drop_path(self.mlp(self.norm2(x)))
+
+
+class VisionTransformer(nn.Module):
+    """ViT returning (CLS token [B, D], patch tokens [B, N, D]) after the final norm."""
+
+    def __init__(self, spec: ViTSpec, img_size: int) -> None:
+        super().__init__()
+        if img_size % spec.patch_size:
+            raise ValueError(f"image size {img_size} is not divisible by the patch size {spec.patch_size}")
+        self.spec = spec
+        self.img_size = img_size
+        self.grid = img_size // spec.patch_size
+        dim = spec.embed_dim
+        self.patch_embed = PatchEmbed(spec.patch_size, dim)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, self.grid * self.grid + 1, dim))
+        rates = torch.linspace(0, spec.drop_path, spec.depth).tolist()  # timm's linear decay rule
+        self.blocks = nn.ModuleList(Block(spec, rate) for rate in rates)
+        self.norm = nn.LayerNorm(dim, eps=spec.norm_eps)
+        self._init_weights()
+
+    @property
+    def embed_dim(self) -> int:
+        return self.spec.embed_dim
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
+
+    def _init_weights(self) -> None:
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.trunc_normal_(self.cls_token, std=0.02)
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.trunc_normal_(module.weight, std=0.02)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.LayerNorm):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        if images.shape[-2:] != (self.img_size, self.img_size):
+            raise ValueError(
+                f"expected {self.img_size}x{self.img_size} images, got {tuple(images.shape[-2:])}"
+            )
+        x = self.patch_embed(images)
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1) + self.pos_embed
+        for block in self.blocks:
+            x = block(x)
+        x = self.norm(x)
+        return x[:, 0], x[:, 1:]
+
+
+def build_vit(preset: str, img_size: int, drop_path: float | None = None) -> VisionTransformer:
+    """Build a preset backbone; `drop_path` overrides the preset's stochastic-depth rate."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown backbone preset {preset!r}; choose one of {sorted(PRESETS)}")
+    spec = PRESETS[preset] if drop_path is None else replace(PRESETS[preset], drop_path=drop_path)
+    return VisionTransformer(spec, img_size)
+
+
+# --- pretrained weights -------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadReport:
+    """What `load_pretrained` did: keys the checkpoint lacked, keys it had that the model ignores, and
+    tensors it resampled to fit."""
+
+    missing: list[str]
+    unexpected: list[str]
+    resampled: list[str]
+
+    def __str__(self) -> str:
+        parts = [f"missing {len(self.missing)}: {self.missing}", f"unexpected {len(self.unexpected)}: "
+                 f"{self.unexpected}"]
+        if self.resampled:
+            parts.append(f"resampled: {self.resampled}")
+        return "; ".join(parts)
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """Read a local `.safetensors`, `.pth`, `.pt` or `.bin` file; unwrap `model` / `state_dict` nesting and a
+    DistributedDataParallel `module.` prefix."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pretrained weights not found: {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state = load_file(str(path))
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("model", "state_dict"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
+        raise ValueError(f"{path}: not a state dict of tensors")
+    if all(k.startswith("module.") for k in state):
+        state = {k.removeprefix("module."): v for k, v in state.items()}
+    return state
+
+
+def resample_pos_embed(pos_embed: Tensor, grid: int) -> Tensor:
+    """Bilinearly resample a [1, 1 + g*g, D] position table to [1, 1 + grid*grid, D]; CLS position kept."""
+    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
+    old = math.isqrt(patch_pos.shape[1])
+    if old * old != patch_pos.shape[1]:
+        raise ValueError(f"position table with {patch_pos.shape[1]} patch positions is not a square grid")
+    if old == grid:
+        return pos_embed
+    d = patch_pos.shape[-1]
+    patch_pos = patch_pos.reshape(1, old, old, d).permute(0, 3, 1, 2).float()
+    patch_pos = F.interpolate(patch_pos, size=(grid, grid), mode="bilinear", align_corners=False)
+    patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, grid * grid, d).to(pos_embed.dtype)
+    return torch.cat([cls_pos, patch_pos], dim=1)
+
+
+def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
+    """Load ImageNet (timm-named) weights into `model`, resampling the position grid to the input grid.
+
+    Shape mismatches other than the position grid are errors; the classifier `head.*` of an ImageNet
+    checkpoint is reported as unexpected and ignored.
+    """
+    state = read_state_dict(path)
+    own = model.state_dict()
+    resampled = []
+    if "pos_embed" in state and state["pos_embed"].shape != own["pos_embed"].shape:
+        state["pos_embed"] = resample_pos_embed(state["pos_embed"], model.grid)
+        resampled.append("pos_embed")
+    bad = [
+        f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(own[k].shape)}"
+        for k, v in state.items()
+        if k in own and v.shape != own[k].shape
+    ]
+    if bad:
+        raise ValueError(f"{path}: tensor shapes do not match this backbone ({model.spec}): " + "; ".join(bad))
+    result = model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
+    unexpected = sorted(k for k in state if k not in own)
+    return LoadReport(missing=sorted(result.missing_keys), unexpected=unexpected, resampled=resampled)

@@ -1,0 +1,1 @@
+"""HTTP service (filled by the service issue)."""
