@@ -118,7 +118,7 @@ def aggregate_parts(
 
     `soft` is ASA (eq. 4-8), `kmeans-hard` averages each k-means cluster (an empty cluster gives its anchor
     patch), `uniform` is FSRA's sorted equal-size split. Parts are ordered so that part 0 holds the highest
-    semantic values, matching part k across views. Computed in float32 whatever the input dtype (fp16
+    semantic values, matching part k across views. Computed in at least float32 (fp16 squared
     distances overflow and min-max ratios lose precision), returned in the input dtype.
     """
     if strategy not in STRATEGIES:
@@ -127,7 +127,7 @@ def aggregate_parts(
     if not 1 <= num_parts <= n:
         raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
     with torch.autocast(device_type=tokens.device.type, enabled=False):
-        patches = tokens.float()
+        patches = tokens.to(torch.promote_types(tokens.dtype, torch.float32))
         q = semantic_values(patches.detach())
         if strategy == "uniform":
             parts, _ = masked_mean(patches, uniform_chunks(q, num_parts), num_parts)

@@ -105,7 +105,8 @@ def reference_retrieval_metrics(
     compare `retrieval_metrics` against. Ties are broken against good items, as there."""
     qf, gf = np.asarray(query_features, np.float32), np.asarray(gallery_features, np.float32)
     ql, gl = np.asarray(query_labels), np.asarray(gallery_labels)
-    cmc = np.zeros(len(gf))
+    top1 = top1_percent_index(len(gf))
+    cmc = np.zeros(max(len(gf), 10, top1 + 1))  # a gallery under 10 items still has an R@10
     ap_total = 0.0
     for q in range(len(qf)):
         scores = gf @ qf[q]
@@ -120,7 +121,6 @@ def reference_retrieval_metrics(
         for i, r in enumerate(good_ranks):
             precision_old = i / r if r > 0 else 1.0
             ap_total += (precision_old + (i + 1) / (r + 1)) / 2 / n
-    top1 = top1_percent_index(len(gf))
     values = [cmc[0], cmc[4], cmc[9], cmc[top1], ap_total]
     return {k: 100.0 * v / len(qf) for k, v in zip(METRIC_KEYS, values, strict=True)}
 
