@@ -26,15 +26,33 @@ def semantic_values(tokens: Tensor) -> Tensor:
 def initial_centres(q: Tensor, num_parts: int) -> Tensor:
     """Eq. 5: centre k (k = 1..K) is Q at 0-based position floor((2k-1)N / 2K) of Q sorted descending."""
     n = q.shape[1]
-    positions = torch.tensor([(2 * k - 1) * n // (2 * num_parts) for k in range(1, num_parts + 1)],
-                             device=q.device)
+    positions = torch.tensor(
+        [(2 * k - 1) * n // (2 * num_parts) for k in range(1, num_parts + 1)], device=q.device
+    )
     return q.sort(dim=1, descending=True).values[:, positions]
 
 
+# Distances within this fraction of an image's largest |Q| count as ties. Ties are structural, not rare: a
+# cluster of two patches has its centre at their midpoint, and rounding noise (batch size, device, kernel)
+# would otherwise pick the anchor. Treating them as ties makes "lowest index wins" reproducible.
+TIE_TOLERANCE = 1e-5
+
+
+def first_argmin(distances: Tensor, scale: Tensor, dim: int) -> Tensor:
+    """Index of the minimum along `dim`; values within TIE_TOLERANCE * scale of it tie, the first one wins."""
+    best = distances.min(dim=dim, keepdim=True).values
+    within = distances <= best + TIE_TOLERANCE * scale
+    return within.to(torch.uint8).argmax(dim=dim)  # argmax returns the first maximal index
+
+
+def tie_scale(q: Tensor) -> Tensor:
+    """Per-image magnitude of Q ([B, 1, 1]) that tie tolerances are relative to."""
+    return q.abs().amax(dim=1).view(-1, 1, 1)
+
+
 def nearest_centre(q: Tensor, centres: Tensor) -> Tensor:
-    """Index of the nearest centre per patch ([B, N]); argmin returns the first minimum, so ties go to the
-    lower k."""
-    return (q.unsqueeze(2) - centres.unsqueeze(1)).abs().argmin(dim=2)
+    """Index of the nearest centre per patch ([B, N]); a tie goes to the lower k."""
+    return first_argmin((q.unsqueeze(2) - centres.unsqueeze(1)).abs(), tie_scale(q), dim=2)
 
 
 def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tensor]:
@@ -68,7 +86,7 @@ def order_by_centre(centres: Tensor, assign: Tensor) -> tuple[Tensor, Tensor]:
 
 def anchor_indices(q: Tensor, centres: Tensor) -> Tensor:
     """Patch whose Q is closest to each centre ([B, K]); ties go to the lowest patch index."""
-    return (q.unsqueeze(1) - centres.unsqueeze(2)).abs().argmin(dim=2)
+    return first_argmin((q.unsqueeze(1) - centres.unsqueeze(2)).abs(), tie_scale(q), dim=2)
 
 
 def masked_mean(tokens: Tensor, membership: Tensor, num_parts: int) -> tuple[Tensor, Tensor]:
@@ -123,7 +141,7 @@ def aggregate_parts(
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
-    b, n, _ = tokens.shape
+    n = tokens.shape[1]
     if not 1 <= num_parts <= n:
         raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
     with torch.autocast(device_type=tokens.device.type, enabled=False):
@@ -147,12 +165,24 @@ def aggregate_parts(
 class AdaptiveSemanticAggregation(nn.Module):
     """`aggregate_parts` as a module holding its hyper-parameters (it has no weights)."""
 
-    def __init__(self, num_parts: int, strategy: Strategy = "soft", alpha: float = 1.0, beta: float = 0.0,
-                 iters: int = 50) -> None:
+    def __init__(
+        self,
+        num_parts: int,
+        strategy: Strategy = "soft",
+        alpha: float = 1.0,
+        beta: float = 0.0,
+        iters: int = 50,
+    ) -> None:
         super().__init__()
         if strategy not in STRATEGIES:
             raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
-        self.num_parts, self.strategy, self.alpha, self.beta, self.iters = num_parts, strategy, alpha, beta, iters
+        self.num_parts, self.strategy, self.alpha, self.beta, self.iters = (
+            num_parts,
+            strategy,
+            alpha,
+            beta,
+            iters,
+        )
 
     def forward(self, tokens: Tensor) -> Tensor:
         return aggregate_parts(tokens, self.num_parts, self.strategy, self.alpha, self.beta, self.iters)

@@ -52,10 +52,13 @@ def read_metadata(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{path}: not a safetensors file ({exc})") from exc
     if metadata.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: a safetensors file but not an asa-geoloc checkpoint (no '{FORMAT}' tag)")
+        raise CheckpointError(
+            f"{path}: a safetensors file but not an asa-geoloc checkpoint (no '{FORMAT}' tag)"
+        )
     if metadata.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
-            f"{path}: checkpoint format version {metadata.get('format_version')!r}, this code reads {FORMAT_VERSION!r}"
+            f"{path}: checkpoint format version {metadata.get('format_version')!r}, "
+            f"this code reads {FORMAT_VERSION!r}"
         )
     try:
         config = ModelConfig.model_validate_json(metadata["model_config"])
@@ -75,8 +78,11 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> ASA
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
-    shapes = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
-              if k in state and state[k].shape != v.shape]
+    shapes = [
+        f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and state[k].shape != v.shape
+    ]
     if missing or unexpected or shapes:
         raise CheckpointError(
             f"{path}: weights do not match its config ({config.backbone}, K={config.num_parts}): "

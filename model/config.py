@@ -32,10 +32,14 @@ class ModelConfig(BaseModel):
     def _check_geometry(self) -> ModelConfig:
         patch = PRESETS[self.backbone].patch_size
         if self.img_size % patch:
-            raise ValueError(f"img_size {self.img_size} must be divisible by the {self.backbone} patch size {patch}")
+            raise ValueError(
+                f"img_size {self.img_size} must be divisible by the {self.backbone} patch size {patch}"
+            )
         patches = (self.img_size // patch) ** 2
         if self.num_parts > patches:
-            raise ValueError(f"num_parts {self.num_parts} exceeds the {patches} patches of a {self.img_size} px image")
+            raise ValueError(
+                f"num_parts {self.num_parts} exceeds the {patches} patches of a {self.img_size} px image"
+            )
         return self
 
     @property

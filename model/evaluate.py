@@ -40,7 +40,9 @@ def _good_ranks(scores: Tensor, good: Tensor, junk: Tensor) -> tuple[Tensor, Ten
     """
     counts = good.sum(dim=1)
     n_max = max(int(counts.max()), 1)
-    good_scores = scores.masked_fill(~good, float("inf")).topk(n_max, dim=1, largest=False).values  # ascending
+    good_scores = (
+        scores.masked_fill(~good, float("inf")).topk(n_max, dim=1, largest=False).values
+    )  # ascending
     # For every other item: how many good items score <= it, i.e. how many good items it outranks or ties.
     beaten = torch.searchsorted(good_scores, scores.contiguous(), right=True)
     others = (~good & ~junk).to(torch.int64)
@@ -88,8 +90,8 @@ def retrieval_metrics(
     junk = (gl == -1).unsqueeze(0)
     step = max(1, CHUNK_ELEMENTS // max(len(gf), 1))
     for start in range(0, len(qf), step):
-        scores = qf[start:start + step] @ gf.T
-        good = ql[start:start + step].unsqueeze(1) == gl.unsqueeze(0)
+        scores = qf[start : start + step] @ gf.T
+        good = ql[start : start + step].unsqueeze(1) == gl.unsqueeze(0)
         good &= ~junk
         ranks, counts = _good_ranks(scores, good, junk)
         hits += (ranks[:, :1] <= cutoffs).sum(dim=0)  # first good rank within each cutoff; inf never is
@@ -99,7 +101,10 @@ def retrieval_metrics(
 
 
 def reference_retrieval_metrics(
-    query_features: np.ndarray, query_labels: np.ndarray, gallery_features: np.ndarray, gallery_labels: np.ndarray
+    query_features: np.ndarray,
+    query_labels: np.ndarray,
+    gallery_features: np.ndarray,
+    gallery_labels: np.ndarray,
 ) -> dict[str, float]:
     """The baseline's per-query formulation, kept as the executable specification that tests and benchmarks
     compare `retrieval_metrics` against. Ties are broken against good items, as there."""
@@ -116,7 +121,7 @@ def reference_retrieval_metrics(
         good_ranks = np.flatnonzero(gl[order] == ql[q])
         if len(good_ranks) == 0:
             continue
-        cmc[good_ranks[0]:] += 1
+        cmc[good_ranks[0] :] += 1
         n = len(good_ranks)
         for i, r in enumerate(good_ranks):
             precision_old = i / r if r > 0 else 1.0
@@ -128,8 +133,13 @@ def reference_retrieval_metrics(
 # --- descriptor extraction and the asa-eval command --------------------------------------------------------
 
 
-def extract_descriptors(model: torch.nn.Module, loader: torch.utils.data.DataLoader, device: torch.device,
-                        desc: str = "describe", flip: bool = True) -> tuple[Tensor, Tensor]:
+def extract_descriptors(
+    model: torch.nn.Module,
+    loader: torch.utils.data.DataLoader,
+    device: torch.device,
+    desc: str = "describe",
+    flip: bool = True,
+) -> tuple[Tensor, Tensor]:
     """Descriptors and labels of every item of a (image, label) loader, with a progress bar."""
     from tqdm import tqdm
 
@@ -147,8 +157,14 @@ DIRECTIONS = {
 }
 
 
-def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, batch_size: int = 64, workers: int = 2,
-                        device: str | None = None, flip: bool = True) -> dict[str, dict[str, float]]:
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    data_root: str | Path,
+    batch_size: int = 64,
+    workers: int = 2,
+    device: str | None = None,
+    flip: bool = True,
+) -> dict[str, dict[str, float]]:
     """Both retrieval directions of a checkpoint on a University-1652-layout test root."""
     from model.checkpoint import load_checkpoint
     from model.data import University1652Test
@@ -156,12 +172,16 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, batch_siz
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     model = load_checkpoint(checkpoint, dev)
     size = model.config.img_size
-    splits = {split: University1652Test(data_root, split, size=size) for pair in DIRECTIONS.values()
-              for split in pair}  # opened up front: a missing split fails before any inference
+    splits = {
+        split: University1652Test(data_root, split, size=size)
+        for pair in DIRECTIONS.values()
+        for split in pair
+    }  # opened up front: a missing split fails before any inference
     descriptors = {}
     for split, dataset in splits.items():
-        loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, num_workers=workers,
-                                             pin_memory=dev.type == "cuda")
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=batch_size, num_workers=workers, pin_memory=dev.type == "cuda"
+        )
         descriptors[split] = extract_descriptors(model, loader, dev, desc=split, flip=flip)
     return {
         name: retrieval_metrics(*descriptors[query], *descriptors[gallery])
@@ -177,14 +197,19 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="asa-eval", description="Evaluate a checkpoint on a University-1652-layout test set (both directions)."
+        prog="asa-eval",
+        description="Evaluate a checkpoint on a University-1652-layout test set (both directions).",
     )
     parser.add_argument("--checkpoint", required=True, type=Path, help="asa-geoloc .safetensors checkpoint")
-    parser.add_argument("--data", required=True, type=Path, help="dataset root (holding test/) or the test folder")
+    parser.add_argument(
+        "--data", required=True, type=Path, help="dataset root (holding test/) or the test folder"
+    )
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    parser.add_argument("--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation")
+    parser.add_argument(
+        "--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation"
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
     args = parser.parse_args(argv)
 
@@ -192,8 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     from model.data import DatasetError
 
     try:
-        results = evaluate_checkpoint(args.checkpoint, args.data, args.batch_size, args.workers, args.device,
-                                      flip=not args.no_flip)
+        results = evaluate_checkpoint(
+            args.checkpoint, args.data, args.batch_size, args.workers, args.device, flip=not args.no_flip
+        )
     except (CheckpointError, DatasetError) as exc:
         print(f"asa-eval: error: {exc}", file=sys.stderr)
         return 2

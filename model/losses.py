@@ -17,8 +17,9 @@ def head_cross_entropy(logits: Tensor, labels: Tensor) -> Tensor:
     return F.cross_entropy(logits.reshape(b * h, c).float(), labels.repeat_interleave(h))
 
 
-def batch_hard_triplet(anchors: Tensor, anchor_labels: Tensor, others: Tensor, other_labels: Tensor,
-                       margin: float) -> Tensor:
+def batch_hard_triplet(
+    anchors: Tensor, anchor_labels: Tensor, others: Tensor, other_labels: Tensor, margin: float
+) -> Tensor:
     """Batch-hard triplet terms for anchors of one view against samples of the other view, per head.
 
     anchors [B, H, F], others [M, H, F] (L2-normalised here); returns (loss per anchor and head [B, H],
@@ -56,8 +57,12 @@ class LossTerms:
         return self.ce_satellite + self.ce_drone + self.triplet
 
     def as_floats(self) -> dict[str, float]:
-        return {"ce_satellite": self.ce_satellite.item(), "ce_drone": self.ce_drone.item(),
-                "triplet": self.triplet.item(), "total": self.total.item()}
+        return {
+            "ce_satellite": self.ce_satellite.item(),
+            "ce_drone": self.ce_drone.item(),
+            "triplet": self.triplet.item(),
+            "total": self.total.item(),
+        }
 
 
 def asa_loss(outputs: dict[str, ViewOutput], labels: Tensor, margin: float = 0.3) -> LossTerms:

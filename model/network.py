@@ -21,7 +21,9 @@ class ClassBlock(nn.Module):
     classifier normal(std 0.001) with zero bias.
     """
 
-    def __init__(self, in_dim: int, num_classes: int, bottleneck_dim: int = 512, dropout: float = 0.5) -> None:
+    def __init__(
+        self, in_dim: int, num_classes: int, bottleneck_dim: int = 512, dropout: float = 0.5
+    ) -> None:
         super().__init__()
         self.add_block = nn.Sequential(
             nn.Linear(in_dim, bottleneck_dim), nn.BatchNorm1d(bottleneck_dim), nn.Dropout(dropout)
@@ -99,7 +101,7 @@ class ASANet(nn.Module):
             raise RuntimeError("describe() needs eval mode: call model.eval() first")
         if flip:
             both = self.head_features(torch.cat([images, images.flip(-1)]))
-            features = both[: len(images)] + both[len(images):]
+            features = both[: len(images)] + both[len(images) :]
         else:
             features = self.head_features(images)
         features = F.normalize(features.float(), dim=-1) / math.sqrt(features.shape[1])

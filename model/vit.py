@@ -180,8 +180,10 @@ class LoadReport:
     resampled: list[str]
 
     def __str__(self) -> str:
-        parts = [f"missing {len(self.missing)}: {self.missing}", f"unexpected {len(self.unexpected)}: "
-                 f"{self.unexpected}"]
+        parts = [
+            f"missing {len(self.missing)}: {self.missing}",
+            f"unexpected {len(self.unexpected)}: {self.unexpected}",
+        ]
         if self.resampled:
             parts.append(f"resampled: {self.resampled}")
         return "; ".join(parts)
@@ -242,7 +244,9 @@ def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
         if k in own and v.shape != own[k].shape
     ]
     if bad:
-        raise ValueError(f"{path}: tensor shapes do not match this backbone ({model.spec}): " + "; ".join(bad))
+        raise ValueError(
+            f"{path}: tensor shapes do not match this backbone ({model.spec}): " + "; ".join(bad)
+        )
     result = model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
     unexpected = sorted(k for k in state if k not in own)
     return LoadReport(missing=sorted(result.missing_keys), unexpected=unexpected, resampled=resampled)

@@ -1,11 +1,11 @@
-"""ASA and the two hard-partition baselines on a hand-worked example, plus batching, gradient and dtype checks."""
+"""ASA and the two hard-partition baselines on a worked example, plus batching, gradient and dtype checks."""
 
 import math
 
 import pytest
 import torch
 
-from model.asa import aggregate_parts, kmeans_1d, order_by_centre
+from model.asa import aggregate_parts, anchor_indices, kmeans_1d, order_by_centre
 
 # Six patches, D = 2, with dyadic values so every mean below is exact in float32.
 # Q (channel means) = [0.75, 6, 0, 0.625, 1, 0.25].
@@ -63,14 +63,16 @@ def test_soft_worked_example():
         dist = [math.dist(p, PATCHES[a]) for p in PATCHES]
         lo, hi = min(dist), max(dist)
         att = [math.cos((d - lo) / (hi - lo) * math.pi / 2) for d in dist]  # alpha 1, beta 0
-        expected.append([sum(w * p[d] for w, p in zip(att, PATCHES)) / sum(att) for d in range(2)])
+        expected.append(
+            [sum(w * p[d] for w, p in zip(att, PATCHES, strict=True)) / sum(att) for d in range(2)]
+        )
     parts = aggregate_parts(example(), 2, "soft")
     close(parts[0], expected)
     # alpha and beta enter as alpha*cos(.)+beta.
     a = anchors[0]
     dist = [math.dist(p, PATCHES[a]) for p in PATCHES]
     att = [2.0 * math.cos(d / max(dist) * math.pi / 2) + 0.5 for d in dist]
-    part0 = [sum(w * p[d] for w, p in zip(att, PATCHES)) / sum(att) for d in range(2)]
+    part0 = [sum(w * p[d] for w, p in zip(att, PATCHES, strict=True)) / sum(att) for d in range(2)]
     close(aggregate_parts(example(), 2, "soft", alpha=2.0, beta=0.5)[0, 0], part0)
 
 
@@ -163,3 +165,14 @@ def test_rejects_bad_arguments():
         aggregate_parts(torch.randn(1, 4, 2), 2, "median")
     with pytest.raises(ValueError, match="num_parts"):
         aggregate_parts(torch.randn(1, 4, 2), 5)
+
+
+def test_two_member_cluster_anchor_tie_is_resolved_by_index_despite_rounding():
+    # The centre of a two-patch cluster is their midpoint, so both patches tie for the anchor; in float32
+    # the computed distances differ by rounding. The lower patch index must win every time.
+    torch.manual_seed(5)
+    q = torch.rand(1000, 2)
+    centre = q.mean(dim=1, keepdim=True)
+    assert (anchor_indices(q, centre) == 0).all()
+    raw = (q - centre).abs().argmin(dim=1)
+    assert (raw == 1).any()  # plain argmin would be decided by rounding

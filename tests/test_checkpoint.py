@@ -48,10 +48,14 @@ def test_rejects_files_that_are_not_checkpoints(tmp_path):
 def test_rejects_weights_that_do_not_match_the_config(tmp_path):
     model = trained_like_model()
     state = {k: v.contiguous() for k, v in model.state_dict().items()}
-    metadata = {"format": "asa-geoloc-checkpoint", "format_version": "1",
-                "model_config": CONFIG.model_copy(update={"num_classes": 9}).model_dump_json(), "extra": "{}"}
+    metadata = {
+        "format": "asa-geoloc-checkpoint",
+        "format_version": "1",
+        "model_config": CONFIG.model_copy(update={"num_classes": 9}).model_dump_json(),
+        "extra": "{}",
+    }
     save_file(state, str(tmp_path / "mismatch.safetensors"), metadata=metadata)
-    with pytest.raises(CheckpointError, match="classifier.weight"):
+    with pytest.raises(CheckpointError, match=r"classifier\.weight"):
         load_checkpoint(tmp_path / "mismatch.safetensors")
     metadata["model_config"] = json.dumps({"backbone": "vit_micro", "img_size": 30})
     save_file(state, str(tmp_path / "badconfig.safetensors"), metadata=metadata)

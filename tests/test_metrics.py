@@ -20,7 +20,15 @@ def ranked_gallery(good_ranks: list[int], size: int = 12):
 
 @pytest.mark.parametrize(
     ("good_ranks", "expected_ap"),
-    [([0], 1.0), ([1], 0.25), ([2], 1 / 6), ([4], 0.1), ([9], 0.05), ([0, 2], 0.791667), ([1, 3, 4], 0.405556)],
+    [
+        ([0], 1.0),
+        ([1], 0.25),
+        ([2], 1 / 6),
+        ([4], 0.1),
+        ([9], 0.05),
+        ([0, 2], 0.791667),
+        ([1, 3, 4], 0.405556),
+    ],
 )
 def test_reference_ap_values(good_ranks, expected_ap):
     result = retrieval_metrics(*ranked_gallery(good_ranks))
@@ -57,9 +65,11 @@ def random_problem(rng, queries, gallery, dim, classes, junk_share=0.0, per_clas
 
 @pytest.mark.parametrize(
     ("queries", "gallery", "classes", "junk"),
-    [(300, 40, 40, 0.0),  # one positive per query (drone -> satellite shape)
-     (30, 900, 30, 0.0),  # many positives per query (satellite -> drone shape)
-     (120, 500, 25, 0.2)],  # junk labels
+    [
+        (300, 40, 40, 0.0),  # one positive per query (drone -> satellite shape)
+        (30, 900, 30, 0.0),  # many positives per query (satellite -> drone shape)
+        (120, 500, 25, 0.2),
+    ],  # junk labels
 )
 def test_matches_per_query_reference(queries, gallery, classes, junk):
     rng = np.random.default_rng(queries + gallery)
@@ -105,11 +115,13 @@ def test_ties_count_against_the_good_item():
     features = np.ones((4, 8), dtype=np.float32) / np.sqrt(8)  # a collapsed model: every score is equal
     result = retrieval_metrics(features, [0, 1, 2, 3], features, [0, 1, 2, 3])
     assert result["R@1"] == 0.0
-    assert result == pytest.approx(reference_retrieval_metrics(features, [0, 1, 2, 3], features, [0, 1, 2, 3]))
+    assert result == pytest.approx(
+        reference_retrieval_metrics(features, [0, 1, 2, 3], features, [0, 1, 2, 3])
+    )
 
 
 def test_query_without_good_item_counts_as_miss():
-    qf, ql, gf, gl = ranked_gallery([0], size=5)
+    qf, _, gf, gl = ranked_gallery([0], size=5)
     two_queries = (np.concatenate([qf, qf]), np.array([1, 99]), gf, gl)
     result = retrieval_metrics(*two_queries)
     assert result["R@1"] == 50.0 and result["AP"] == pytest.approx(50.0)

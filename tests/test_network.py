@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import give_trained_like_final_norm
 
 from model.config import ModelConfig
 from model.losses import asa_loss, batch_hard_triplet, cross_view_triplet, head_cross_entropy
@@ -16,7 +17,7 @@ TINY = ModelConfig(backbone="vit_micro", img_size=64, num_parts=2, num_classes=6
 @pytest.fixture(scope="module")
 def net() -> ASANet:
     torch.manual_seed(0)
-    return ASANet(TINY)
+    return give_trained_like_final_norm(ASANet(TINY))
 
 
 def test_config_validation():
@@ -54,7 +55,9 @@ def test_training_forward_shapes_and_shared_weights(net):
     for view in ("satellite", "drone"):
         assert out[view].logits.shape == (4, 3, 6) and out[view].features.shape == (4, 3, 512)
     # One backbone and one set of heads serve both views.
-    assert len(net.heads) == 3 and sum(1 for _ in net.backbone.modules() if isinstance(_, torch.nn.Conv2d)) == 1
+    assert (
+        len(net.heads) == 3 and sum(1 for _ in net.backbone.modules() if isinstance(_, torch.nn.Conv2d)) == 1
+    )
 
 
 def test_describe_is_unit_norm_and_flip_sums_both_images(net):
@@ -72,7 +75,9 @@ def test_describe_is_unit_norm_and_flip_sums_both_images(net):
     no_flip = net.describe(images, flip=False)
     assert not torch.allclose(no_flip, d)
     # Batch size does not change a descriptor.
-    torch.testing.assert_close(net.describe(images[:1]), d[:1], rtol=1e-4, atol=1e-5)
+    more = torch.cat([images, torch.randn(5, 3, 64, 64)])
+    for batch in (more[:1], more[:2], more):
+        torch.testing.assert_close(net.describe(batch)[:1], d[:1], rtol=1e-4, atol=1e-5)
 
 
 def test_describe_refuses_training_mode(net):
@@ -133,7 +138,9 @@ def test_total_loss_backpropagates(net):
     out = net(torch.randn(4, 3, 64, 64), torch.randn(4, 3, 64, 64))
     terms = asa_loss(out, torch.tensor([0, 1, 2, 3]))
     total = terms.total
-    assert total.item() == pytest.approx(sum(v for k, v in terms.as_floats().items() if k != "total"), rel=1e-6)
+    assert total.item() == pytest.approx(
+        sum(v for k, v in terms.as_floats().items() if k != "total"), rel=1e-6
+    )
     assert terms.ce_satellite.item() == pytest.approx(math.log(6), rel=0.05)  # near-uniform logits at init
     net.zero_grad()
     total.backward()

@@ -18,15 +18,29 @@ def timm_state_dict(preset: str, grid: int = 14, with_head: bool = True) -> dict
     def rand(*shape):
         return torch.randn(*shape, generator=g)
 
-    state = {"cls_token": rand(1, 1, d), "pos_embed": rand(1, grid * grid + 1, d),
-             "patch_embed.proj.weight": rand(d, 3, p, p), "patch_embed.proj.bias": rand(d),
-             "norm.weight": rand(d), "norm.bias": rand(d)}
+    state = {
+        "cls_token": rand(1, 1, d),
+        "pos_embed": rand(1, grid * grid + 1, d),
+        "patch_embed.proj.weight": rand(d, 3, p, p),
+        "patch_embed.proj.bias": rand(d),
+        "norm.weight": rand(d),
+        "norm.bias": rand(d),
+    }
     for i in range(s.depth):
         b = f"blocks.{i}."
-        state |= {b + "norm1.weight": rand(d), b + "norm1.bias": rand(d), b + "attn.qkv.weight": rand(3 * d, d),
-                  b + "attn.proj.weight": rand(d, d), b + "attn.proj.bias": rand(d), b + "norm2.weight": rand(d),
-                  b + "norm2.bias": rand(d), b + "mlp.fc1.weight": rand(hidden, d), b + "mlp.fc1.bias": rand(hidden),
-                  b + "mlp.fc2.weight": rand(d, hidden), b + "mlp.fc2.bias": rand(d)}
+        state |= {
+            b + "norm1.weight": rand(d),
+            b + "norm1.bias": rand(d),
+            b + "attn.qkv.weight": rand(3 * d, d),
+            b + "attn.proj.weight": rand(d, d),
+            b + "attn.proj.bias": rand(d),
+            b + "norm2.weight": rand(d),
+            b + "norm2.bias": rand(d),
+            b + "mlp.fc1.weight": rand(hidden, d),
+            b + "mlp.fc1.bias": rand(hidden),
+            b + "mlp.fc2.weight": rand(d, hidden),
+            b + "mlp.fc2.bias": rand(d),
+        }
         if s.qkv_bias:
             state[b + "attn.qkv.bias"] = rand(3 * d)
     if with_head:
@@ -43,8 +57,9 @@ def test_paper_backbone_shape():
     assert vit.blocks[-1].drop_path.prob == pytest.approx(0.1) and vit.blocks[0].drop_path.prob == 0.0
 
 
-@pytest.mark.parametrize(("preset", "size", "dim"), [("vit_small", 224, 384), ("vit_tiny", 96, 192),
-                                                     ("vit_micro", 64, 128)])
+@pytest.mark.parametrize(
+    ("preset", "size", "dim"), [("vit_small", 224, 384), ("vit_tiny", 96, 192), ("vit_micro", 64, 128)]
+)
 def test_outputs_cls_and_patch_tokens(preset, size, dim):
     vit = build_vit(preset, size).eval()
     cls, patches = vit(torch.randn(2, 3, size, size))
@@ -85,8 +100,9 @@ def test_drop_path_only_in_training():
     assert not torch.equal(first, vit(x)[0])
 
 
-@pytest.mark.parametrize(("preset", "size"), [("vit_small_fsra", 256), ("vit_small", 256), ("vit_tiny", 256),
-                                              ("vit_micro", 128)])
+@pytest.mark.parametrize(
+    ("preset", "size"), [("vit_small_fsra", 256), ("vit_small", 256), ("vit_tiny", 256), ("vit_micro", 128)]
+)
 def test_loads_timm_checkpoint_with_grid_resampling(tmp_path, preset, size):
     state = timm_state_dict(preset, grid=14)
     path = tmp_path / "imagenet.pth"
@@ -128,7 +144,7 @@ def test_reports_missing_keys_and_rejects_wrong_shapes(tmp_path):
     assert "missing 1" in str(report)
     wrong = timm_state_dict("vit_tiny", grid=4)
     torch.save(wrong, tmp_path / "tiny.pth")
-    with pytest.raises(ValueError, match="patch_embed.proj.weight"):
+    with pytest.raises(ValueError, match=r"patch_embed\.proj\.weight"):
         load_pretrained(build_vit("vit_micro", 64), tmp_path / "tiny.pth")
     with pytest.raises(FileNotFoundError):
         load_pretrained(build_vit("vit_micro", 64), tmp_path / "absent.pth")
