@@ -1,6 +1,5 @@
 """Shared test helpers."""
 
-import pytest
 import torch
 
 from model.network import ASANet
@@ -16,8 +15,3 @@ def give_trained_like_final_norm(model: ASANet, seed: int = 0) -> ASANet:
         norm.weight.copy_(1 + 0.5 * torch.randn(norm.weight.shape, generator=g))
         norm.bias.copy_(0.5 * torch.randn(norm.bias.shape, generator=g))
     return model
-
-
-@pytest.fixture
-def trained_like():
-    return give_trained_like_final_norm
