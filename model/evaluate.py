@@ -31,28 +31,62 @@ def top1_percent_index(gallery_size: int) -> int:
     return round(0.01 * gallery_size)
 
 
-def _good_ranks(scores: Tensor, good: Tensor, junk: Tensor) -> tuple[Tensor, Tensor]:
-    """0-based ranks (junk removed) of each query's good items, best first.
+class _GoodItems:
+    """Where each query's good gallery items are, found from labels alone (no pass over the score matrix).
 
-    Returns (ranks [Q, n_max] as float64 with +inf padding, counts [Q]). Rank of the i-th best good item =
-    i + the number of non-junk other items scoring >= it, counted with one searchsorted per row against the
-    good scores sorted ascending (the good items are few, the gallery is large).
+    The gallery is grouped by label once; a query's good items are the group of its label (junk, label -1,
+    never is one). `indices(queries)` gives them padded to the chunk's largest group.
     """
-    counts = good.sum(dim=1)
-    n_max = max(int(counts.max()), 1)
-    good_scores = (
-        scores.masked_fill(~good, float("inf")).topk(n_max, dim=1, largest=False).values
-    )  # ascending
-    # For every other item: how many good items score <= it, i.e. how many good items it outranks or ties.
-    beaten = torch.searchsorted(good_scores, scores.contiguous(), right=True)
-    others = (~good & ~junk).to(torch.int64)
-    hist = torch.zeros(len(scores), n_max + 1, dtype=torch.int64).scatter_add_(1, beaten, others)
+
+    def __init__(self, gallery_labels: Tensor) -> None:
+        self.order = gallery_labels.argsort(stable=True)
+        labels, counts = gallery_labels[self.order].unique_consecutive(return_counts=True)
+        starts = counts.cumsum(0) - counts
+        keep = labels != -1
+        # A sentinel group of size 0 keeps lookups valid when the gallery has no labelled item.
+        sentinel = torch.tensor([torch.iinfo(torch.int64).max])
+        self.labels = torch.cat([labels[keep], sentinel])
+        self.counts = torch.cat([counts[keep], torch.zeros(1, dtype=torch.int64)])
+        self.starts = torch.cat([starts[keep], torch.zeros(1, dtype=torch.int64)])
+
+    def indices(self, query_labels: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(gallery indices [Q, n_max], valid mask [Q, n_max], counts [Q]) of each query's good items."""
+        pos = torch.searchsorted(self.labels, query_labels).clamp(max=len(self.labels) - 1)
+        counts = torch.where(self.labels[pos] == query_labels, self.counts[pos], 0)
+        n_max = max(int(counts.max()) if len(counts) else 0, 1)
+        offsets = torch.arange(n_max)
+        valid = offsets < counts.unsqueeze(1)
+        flat = (self.starts[pos].unsqueeze(1) + offsets).masked_fill(~valid, 0)
+        return self.order[flat], valid, counts
+
+
+def _good_ranks(scores: Tensor, good_index: Tensor, valid: Tensor, counts: Tensor, junk: Tensor) -> Tensor:
+    """0-based ranks (junk removed) of each query's good items, best first: [Q, n_max] float64, +inf padded.
+
+    Rank of the i-th best good item = i + the number of other non-junk items scoring >= it. One
+    searchsorted per row against the few good scores sorted ascending tells every gallery item how many good
+    items it outranks or ties; a histogram of that count, with the good and junk items' own entries taken
+    out, gives the items above each good item.
+    """
+    q, n_max = valid.shape
+    good_scores = scores.gather(1, good_index).masked_fill(~valid, float("inf")).sort(dim=1).values
+    bins = n_max + 1
+    row_offsets = (torch.arange(q, dtype=torch.int32) * bins).unsqueeze(1)
+
+    def histogram(values: Tensor, weights: Tensor | None = None) -> Tensor:
+        beaten = torch.searchsorted(good_scores, values.contiguous(), right=True, out_int32=True)
+        flat = (beaten + row_offsets).flatten()
+        w = None if weights is None else weights.flatten().to(torch.float64)
+        return torch.bincount(flat, weights=w, minlength=q * bins).view(q, bins).to(torch.int64)
+
+    hist = histogram(scores) - histogram(good_scores, valid)
+    if junk.any():
+        hist -= histogram(scores[:, junk])
     # above[j] = items ranked above the good item at ascending position j = sum of hist[c] for c > j.
     above = hist.flip(1).cumsum(1).flip(1)[:, 1:]
     desc = (counts.unsqueeze(1) - 1 - torch.arange(n_max)).clamp(min=0)  # i-th best -> ascending position
     ranks = torch.arange(n_max).unsqueeze(0) + above.gather(1, desc)
-    ranks = ranks.double().masked_fill(torch.arange(n_max) >= counts.unsqueeze(1), float("inf"))
-    return ranks, counts
+    return ranks.double().masked_fill(~valid, float("inf"))
 
 
 def _trapezoid_ap(ranks: Tensor, counts: Tensor) -> Tensor:
@@ -84,16 +118,18 @@ def retrieval_metrics(
         raise ValueError(f"feature shapes {tuple(qf.shape)} and {tuple(gf.shape)} are not [Q, D] and [G, D]")
     if len(ql) != len(qf) or len(gl) != len(gf):
         raise ValueError("one label per feature row is required")
+    if len(qf) == 0 or len(gf) == 0:
+        raise ValueError("need at least one query and one gallery item")
     cutoffs = torch.tensor([0, 4, 9, top1_percent_index(len(gf))], dtype=torch.float64)
     hits = torch.zeros(len(cutoffs), dtype=torch.float64)
     ap_sum = 0.0
-    junk = (gl == -1).unsqueeze(0)
+    junk = gl == -1
+    good_items = _GoodItems(gl)
     step = max(1, CHUNK_ELEMENTS // max(len(gf), 1))
     for start in range(0, len(qf), step):
         scores = qf[start : start + step] @ gf.T
-        good = ql[start : start + step].unsqueeze(1) == gl.unsqueeze(0)
-        good &= ~junk
-        ranks, counts = _good_ranks(scores, good, junk)
+        good_index, valid, counts = good_items.indices(ql[start : start + step])
+        ranks = _good_ranks(scores, good_index, valid, counts, junk)
         hits += (ranks[:, :1] <= cutoffs).sum(dim=0)  # first good rank within each cutoff; inf never is
         ap_sum += float(_trapezoid_ap(ranks, counts).sum())
     values = torch.cat([hits, torch.tensor([ap_sum], dtype=torch.float64)]) * (100.0 / max(len(qf), 1))
