@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import best_of, machine
 
 from model.evaluate import CHUNK_ELEMENTS, reference_retrieval_metrics, retrieval_metrics
 
@@ -51,15 +50,6 @@ def university1652_like(rng: np.random.Generator) -> dict[str, tuple[np.ndarray,
         "query_satellite": (sat[:TRAIN_BUILDINGS], sat_labels[:TRAIN_BUILDINGS]),
         "gallery_drone": (drone, drone_labels),
     }
-
-
-def best_of(repeats: int, fn) -> tuple[float, object]:
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - start)
-    return min(times), result
 
 
 def products_only(qf: torch.Tensor, gf: torch.Tensor) -> float:
@@ -93,18 +83,6 @@ def bench_direction(name, query, gallery, subset, repeats):
         "speedup_vs_loop": loop_full / total,
         "subset_max_metric_difference": max_difference,
     }
-
-
-def machine() -> dict[str, str | int]:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": torch.get_num_threads(), "torch": torch.__version__, "numpy": np.__version__}
 
 
 def main() -> None:
