@@ -12,13 +12,12 @@ Usage: python bench/bench_descriptor.py [--presets vit_small_fsra vit_small] [--
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 
 import torch
-from common import machine
+from common import machine, report
 
 from model.config import ModelConfig
 from model.network import ASANet
@@ -91,10 +90,7 @@ def main() -> None:
             f"backbone {run['backbone_images_per_s']:.2f} img/s, ratio {run['ratio']:.3f}",
             flush=True,
         )
-    print(json.dumps(results["machine"]))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    report(results, args.json)
 
 
 if __name__ == "__main__":

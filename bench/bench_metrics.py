@@ -15,12 +15,11 @@ nor random). Usage: python bench/bench_metrics.py [--json OUT] [--repeats 3]
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import best_of, machine
+from common import best_of, machine, report
 
 from model.evaluate import CHUNK_ELEMENTS, reference_retrieval_metrics, retrieval_metrics
 
@@ -111,10 +110,7 @@ def main() -> None:
             f"max |diff| on subset {run['subset_max_metric_difference']:.1e} points  "
             f"R@1 {run['metrics']['R@1']:.2f} AP {run['metrics']['AP']:.2f}"
         )
-    print(json.dumps(results["machine"]))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    report(results, args.json)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import platform
 import time
 from collections.abc import Callable
@@ -28,6 +29,14 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "numpy": np.__version__,
     }
+
+
+def report(results: dict[str, Any], json_path: Path | None) -> None:
+    """Print the machine line and, when asked, write all results as JSON."""
+    print(json.dumps(results["machine"]))
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(results, indent=2) + "\n")
 
 
 def best_of(repeats: int, fn: Callable[[], Any]) -> tuple[float, Any]:

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.vit import PRESETS
-
-BackboneName = Literal["vit_small_fsra", "vit_small", "vit_tiny", "vit_micro"]
 
 
 class ModelConfig(BaseModel):
@@ -16,7 +14,7 @@ class ModelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    backbone: BackboneName = "vit_small_fsra"
+    backbone: str = Field("vit_small_fsra", description="a preset of model.vit.PRESETS")
     img_size: int = Field(256, gt=0)
     num_parts: int = Field(2, ge=1, le=8)
     strategy: Literal["soft", "kmeans-hard", "uniform"] = "soft"
@@ -27,6 +25,13 @@ class ModelConfig(BaseModel):
     bottleneck_dim: int = Field(512, ge=1)
     dropout: float = Field(0.5, ge=0, lt=1)
     drop_path: float | None = Field(None, ge=0, lt=1, description="None: the preset's rate")
+
+    @field_validator("backbone")
+    @classmethod
+    def _known_backbone(cls, name: str) -> str:
+        if name not in PRESETS:
+            raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(PRESETS)}")
+        return name
 
     @model_validator(mode="after")
     def _check_geometry(self) -> ModelConfig:

@@ -28,6 +28,8 @@ def test_config_validation():
         ModelConfig(num_part=3)
     with pytest.raises(ValueError):
         ModelConfig(strategy="median")
+    with pytest.raises(ValueError, match="unknown backbone"):
+        ModelConfig(backbone="resnet50")
     with pytest.raises(ValueError, match="exceeds"):
         ModelConfig(backbone="vit_micro", img_size=32, num_parts=8)
 
