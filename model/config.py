@@ -55,3 +55,64 @@ class ModelConfig(BaseModel):
     @property
     def descriptor_dim(self) -> int:
         return self.num_heads * self.bottleneck_dim
+
+
+# --- training -----------------------------------------------------------------------------------------------
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataConfig(Strict):
+    root: str | None = Field(None, description="University-1652-layout root with train/ (or give --data)")
+    test_root: str | None = Field(None, description="root with test/ for evaluation during training")
+    test_geotags: str | None = Field(None, description="geotags.csv of test_root: adds metre-level errors")
+    satellite_repeats: int = Field(3, ge=1, description="k x satellite sampling")
+    pad: int = Field(0, ge=0, description="edge pad before the random crop, pixels")
+    color_jitter: float = Field(0.0, ge=0)
+    workers: int = Field(2, ge=0, description="DataLoader worker processes")
+
+
+class OptimConfig(Strict):
+    batch_size: int = Field(8, ge=2, description="per process")
+    epochs: int = Field(120, ge=1)
+    lr_heads: float = Field(0.01, gt=0, description="ClassBlocks and ASA")
+    lr_backbone: float = Field(0.003, gt=0)
+    momentum: float = Field(0.9, ge=0, lt=1)
+    nesterov: bool = True
+    weight_decay: float = Field(5e-4, ge=0)
+    milestones: list[int] = Field(default_factory=lambda: [70, 110], description="epochs where lr *= gamma")
+    gamma: float = Field(0.1, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _check_milestones(self) -> OptimConfig:
+        if self.milestones != sorted(set(self.milestones)) or any(m < 1 for m in self.milestones):
+            raise ValueError(f"milestones must be increasing positive epochs, got {self.milestones}")
+        if self.nesterov and self.momentum == 0:
+            raise ValueError("nesterov needs momentum > 0")
+        return self
+
+
+class LossConfig(Strict):
+    triplet_margin: float = Field(0.3, ge=0)
+    triplet_weight: float = Field(1.0, ge=0)
+
+
+class RunConfig(Strict):
+    seed: int = 0
+    amp: bool = Field(True, description="mixed precision (float16) when training on CUDA; ignored on CPU")
+    device: str = Field("auto", description="auto (cuda if available), cpu, cuda, cuda:N")
+    checkpoint_every: int = Field(10, ge=1, description="epochs between numbered checkpoints")
+    eval_every: int = Field(0, ge=0, description="epochs between evaluations on data.test_root (0: never)")
+    pretrained: str | None = Field(None, description="ImageNet ViT weights (local file) for the backbone")
+
+
+class TrainConfig(Strict):
+    """Everything `asa-train` needs. `model.num_classes` is set from the training data."""
+
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    data: DataConfig = Field(default_factory=DataConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    loss: LossConfig = Field(default_factory=LossConfig)
+    run: RunConfig = Field(default_factory=RunConfig)

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from model.geotags import Geotag, positions, read_geotags
+
 METRIC_KEYS = ("R@1", "R@5", "R@10", "R@top1", "AP")
 # Score-matrix elements per chunk: bounds memory (a few hundred MB of temporaries) whatever the sizes.
 CHUNK_ELEMENTS = 1 << 23
@@ -193,20 +195,52 @@ DIRECTIONS = {
 }
 
 
-def evaluate_checkpoint(
-    checkpoint: str | Path,
+METRE_THRESHOLDS = (5, 25, 100)
+
+
+def top1_indices(query_features: Tensor, gallery_features: Tensor) -> Tensor:
+    """Index of the best-scoring gallery item per query (chunked like `retrieval_metrics`)."""
+    step = max(1, CHUNK_ELEMENTS // max(len(gallery_features), 1))
+    return torch.cat(
+        [
+            (query_features[start : start + step] @ gallery_features.T).argmax(dim=1)
+            for start in range(0, len(query_features), step)
+        ]
+    )
+
+
+def localization_errors(
+    query_features: Tensor,
+    query_labels: Tensor,
+    gallery_features: Tensor,
+    gallery_labels: Tensor,
+    geotags: dict[int, Geotag],
+) -> dict[str, float]:
+    """Metres between each query's true location and its top-1 gallery location (WGS-84 geodesic):
+    mean and median, and MA@K = percentage of queries whose top-1 lies within K metres."""
+    from pyproj import Geod
+
+    top1 = gallery_labels[top1_indices(query_features.float(), gallery_features.float())]
+    truth, found = positions(geotags, query_labels.numpy()), positions(geotags, top1.numpy())
+    _, _, metres = Geod(ellps="WGS84").inv(truth[:, 1], truth[:, 0], found[:, 1], found[:, 0])
+    metres = np.asarray(metres)
+    errors = {"mean_m": float(metres.mean()), "median_m": float(np.median(metres))}
+    return errors | {f"MA@{k}m": float(100.0 * (metres <= k).mean()) for k in METRE_THRESHOLDS}
+
+
+def evaluate_model(
+    model: torch.nn.Module,
     data_root: str | Path,
     batch_size: int = 64,
     workers: int = 2,
-    device: str | None = None,
     flip: bool = True,
+    geotags: dict[int, Geotag] | None = None,
 ) -> dict[str, dict[str, float]]:
-    """Both retrieval directions of a checkpoint on a University-1652-layout test root."""
-    from model.checkpoint import load_checkpoint
+    """Both retrieval directions of a model on a University-1652-layout test root; with geotags, the
+    drone->satellite direction also gets metre-level errors."""
     from model.data import University1652Test
 
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    model = load_checkpoint(checkpoint, dev)
+    device = next(model.parameters()).device
     size = model.config.img_size
     splits = {
         split: University1652Test(data_root, split, size=size)
@@ -216,19 +250,47 @@ def evaluate_checkpoint(
     descriptors = {}
     for split, dataset in splits.items():
         loader = torch.utils.data.DataLoader(
-            dataset, batch_size=batch_size, num_workers=workers, pin_memory=dev.type == "cuda"
+            dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
         )
-        descriptors[split] = extract_descriptors(model, loader, dev, desc=split, flip=flip)
-    return {
+        descriptors[split] = extract_descriptors(model, loader, device, desc=split, flip=flip)
+    results = {
         name: retrieval_metrics(*descriptors[query], *descriptors[gallery])
         for name, (query, gallery) in DIRECTIONS.items()
     }
+    if geotags is not None:
+        errors = localization_errors(*descriptors["query_drone"], *descriptors["gallery_satellite"], geotags)
+        results["drone->satellite"] |= errors
+    return results
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    data_root: str | Path,
+    batch_size: int = 64,
+    workers: int = 2,
+    device: str | None = None,
+    flip: bool = True,
+    geotags: str | Path | None = None,
+) -> dict[str, dict[str, float]]:
+    """`evaluate_model` for a checkpoint file (and a geotag table path)."""
+    from model.checkpoint import load_checkpoint
+
+    tags = read_geotags(geotags) if geotags else None  # read first: a bad table fails before inference
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    return evaluate_model(load_checkpoint(checkpoint, dev), data_root, batch_size, workers, flip, tags)
 
 
 def format_table(results: dict[str, dict[str, float]]) -> str:
     header = f"{'direction':<18}" + "".join(f"{k:>9}" for k in METRIC_KEYS)
     rows = [f"{name:<18}" + "".join(f"{m[k]:>9.2f}" for k in METRIC_KEYS) for name, m in results.items()]
-    return "\n".join([header, *rows])
+    lines = [header, *rows]
+    for name, m in results.items():
+        if "mean_m" in m:
+            shares = "  ".join(f"MA@{k}m {m[f'MA@{k}m']:.2f}%" for k in METRE_THRESHOLDS)
+            lines.append(
+                f"{name} top-1 error: mean {m['mean_m']:.1f} m, median {m['median_m']:.1f} m; {shares}"
+            )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -247,16 +309,26 @@ def main(argv: list[str] | None = None) -> int:
         "--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation"
     )
     parser.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    parser.add_argument(
+        "--geotags", type=Path, default=None, help="geotags.csv: adds metre-level drone->satellite errors"
+    )
     args = parser.parse_args(argv)
 
     from model.checkpoint import CheckpointError
     from model.data import DatasetError
+    from model.geotags import GeotagError
 
     try:
         results = evaluate_checkpoint(
-            args.checkpoint, args.data, args.batch_size, args.workers, args.device, flip=not args.no_flip
+            args.checkpoint,
+            args.data,
+            args.batch_size,
+            args.workers,
+            args.device,
+            flip=not args.no_flip,
+            geotags=args.geotags,
         )
-    except (CheckpointError, DatasetError) as exc:
+    except (CheckpointError, DatasetError, GeotagError) as exc:
         print(f"asa-eval: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(results))

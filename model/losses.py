@@ -51,10 +51,11 @@ class LossTerms:
     ce_satellite: Tensor
     ce_drone: Tensor
     triplet: Tensor
+    triplet_weight: float = 1.0
 
     @property
     def total(self) -> Tensor:
-        return self.ce_satellite + self.ce_drone + self.triplet
+        return self.ce_satellite + self.ce_drone + self.triplet_weight * self.triplet
 
     def as_floats(self) -> dict[str, float]:
         return {
@@ -65,7 +66,9 @@ class LossTerms:
         }
 
 
-def asa_loss(outputs: dict[str, ViewOutput], labels: Tensor, margin: float = 0.3) -> LossTerms:
+def asa_loss(
+    outputs: dict[str, ViewOutput], labels: Tensor, margin: float = 0.3, triplet_weight: float = 1.0
+) -> LossTerms:
     """CE averaged over heads per view, summed over the two views, plus the cross-view triplet loss on the
     training features (after dropout)."""
     sat, drone = outputs["satellite"], outputs["drone"]
@@ -73,4 +76,5 @@ def asa_loss(outputs: dict[str, ViewOutput], labels: Tensor, margin: float = 0.3
         ce_satellite=head_cross_entropy(sat.logits, labels),
         ce_drone=head_cross_entropy(drone.logits, labels),
         triplet=cross_view_triplet(sat.features, drone.features, labels, margin),
+        triplet_weight=triplet_weight,
     )

@@ -1,0 +1,414 @@
+"""Training: the paper's recipe (FSRA's conventions) behind the `asa-train` command.
+
+One process, or several under `torchrun` (DistributedDataParallel: nccl on GPUs, gloo on CPU). Only rank 0
+writes logs and checkpoints. A run folder holds:
+
+    config.yaml                 the resolved configuration
+    log.jsonl                   one line per epoch: loss terms, lr per group, images/s, epoch time, eval
+    last.safetensors            the latest weights (the core checkpoint format) ...
+    last.state.pt               ... and the optimiser / scheduler / scaler / sampler / RNG state to resume
+    checkpoints/epoch_NNNN.safetensors   every `run.checkpoint_every` epochs and at the end
+
+`--resume` continues from `last.*` and gives the same weights as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import yaml
+from pydantic import ValidationError
+from safetensors.torch import load_file
+from torch.nn.parallel import DistributedDataParallel
+
+from model.checkpoint import CheckpointError, read_metadata, save_checkpoint
+from model.config import TrainConfig
+from model.data import DatasetError, SatelliteRepeatSampler, University1652Train
+from model.losses import asa_loss
+from model.network import ASANet
+from model.vit import load_pretrained
+
+STATE_FILE = "last.state.pt"
+LAST_CHECKPOINT = "last.safetensors"
+# Settings that may differ when resuming a run (extending it); anything else must match the saved config.
+RESUMABLE_CHANGES = {("optim", "epochs"), ("run", "eval_every"), ("run", "checkpoint_every")}
+
+
+class ConfigError(ValueError):
+    """A training configuration that cannot be used; the message says which key and why."""
+
+
+# --- configuration ------------------------------------------------------------------------------------------
+
+
+def apply_override(tree: dict[str, Any], assignment: str) -> None:
+    """Apply `a.b.c=value` to a nested dict; the value is parsed as YAML (numbers, lists, null, ...)."""
+    key, sep, raw = assignment.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"--set expects key=value, got {assignment!r}")
+    *parents, leaf = key.strip().split(".")
+    node = tree
+    for part in parents:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"--set {key}: {part!r} is not a section")
+    node[leaf] = yaml.safe_load(raw)
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> TrainConfig:
+    """Read a YAML config (or the defaults when `path` is None), apply `--set` overrides, validate."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            tree = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        if not isinstance(tree, dict):
+            raise ConfigError(f"{path}: expected a mapping of sections (model, data, optim, loss, run)")
+    for assignment in overrides:
+        apply_override(tree, assignment)
+    try:
+        return TrainConfig.model_validate(tree)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"invalid config{f' {path}' if path else ''}: {problems}") from exc
+
+
+def config_differences(saved: TrainConfig, current: TrainConfig) -> list[str]:
+    """Dotted keys whose values differ, ignoring those a resumed run may change."""
+    a, b = saved.model_dump(), current.model_dump()
+    return [
+        f"{section}.{key}"
+        for section in a
+        for key in a[section]
+        if a[section][key] != b[section][key] and (section, key) not in RESUMABLE_CHANGES
+    ]
+
+
+# --- processes and devices ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Processes:
+    rank: int
+    world_size: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def start_processes(device_setting: str) -> Processes:
+    """Join the torchrun process group when WORLD_SIZE > 1 (nccl on CUDA, gloo on CPU); pick the device."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device_setting == "auto":
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(device_setting)
+    if device.type == "cuda":
+        device = torch.device("cuda", local_rank if world_size > 1 else (device.index or 0))
+        torch.cuda.set_device(device)
+    if world_size > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Processes(rank, world_size, device)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --- optimisation -------------------------------------------------------------------------------------------
+
+
+def build_optimizer(model: ASANet, config: TrainConfig) -> torch.optim.SGD:
+    """SGD with two groups: the backbone at lr_backbone, everything else (heads, ASA) at lr_heads."""
+    o = config.optim
+    backbone = list(model.backbone.parameters())
+    backbone_ids = {id(p) for p in backbone}
+    heads = [p for p in model.parameters() if id(p) not in backbone_ids]
+    groups = [
+        {"params": backbone, "lr": o.lr_backbone, "name": "backbone"},
+        {"params": heads, "lr": o.lr_heads, "name": "heads"},
+    ]
+    return torch.optim.SGD(
+        groups, lr=o.lr_heads, momentum=o.momentum, nesterov=o.nesterov, weight_decay=o.weight_decay
+    )
+
+
+@dataclass
+class Trainer:
+    """The objects one training run evolves, with their save / restore."""
+
+    config: TrainConfig
+    model: ASANet
+    wrapped: torch.nn.Module  # DDP around `model`, or `model` itself
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.MultiStepLR
+    scaler: torch.amp.GradScaler
+    sampler: SatelliteRepeatSampler
+    loader: torch.utils.data.DataLoader
+    processes: Processes
+    out_dir: Path
+    epoch: int = 0  # epochs completed
+
+    @property
+    def amp(self) -> bool:
+        return self.config.run.amp and self.processes.device.type == "cuda"
+
+    def save(self, numbered: bool) -> None:
+        """Write `last.*` (and a numbered checkpoint); weights first, then the state that points at them."""
+        extra = {"epoch": self.epoch}
+        if numbered:
+            save_checkpoint(
+                self.out_dir / "checkpoints" / f"epoch_{self.epoch:04d}.safetensors", self.model, extra
+            )
+        save_checkpoint(self.out_dir / LAST_CHECKPOINT, self.model, extra)
+        state = {
+            "epoch": self.epoch,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "sampler": self.sampler.state_dict(),
+            "rng": rng_state(),
+        }
+        tmp = self.out_dir / (STATE_FILE + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.out_dir / STATE_FILE)
+
+    def restore(self) -> None:
+        """Continue from `last.*` of the run folder."""
+        state_path, weights = self.out_dir / STATE_FILE, self.out_dir / LAST_CHECKPOINT
+        if not state_path.is_file() or not weights.is_file():
+            raise ConfigError(
+                f"--resume: {self.out_dir} has no {LAST_CHECKPOINT} + {STATE_FILE} to resume from"
+            )
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        _, extra = read_metadata(weights)
+        if extra.get("epoch") != state["epoch"]:
+            raise CheckpointError(f"{weights} (epoch {extra.get('epoch')}) and {state_path} disagree")
+        self.model.load_state_dict(load_file(str(weights), device=str(self.processes.device)))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.sampler.load_state_dict(state["sampler"])
+        set_rng_state(state["rng"])
+        self.epoch = state["epoch"]
+
+    def learning_rates(self) -> dict[str, float]:
+        return {g["name"]: g["lr"] for g in self.optimizer.param_groups}
+
+    def train_epoch(self) -> dict[str, Any]:
+        """One pass over the sampler's epoch; returns mean loss terms and throughput."""
+        from tqdm import tqdm
+
+        self.wrapped.train()
+        self.sampler.set_epoch(self.epoch)
+        device, loss_cfg = self.processes.device, self.config.loss
+        autocast = torch.autocast("cuda", dtype=torch.float16) if self.amp else nullcontext()
+        sums: dict[str, float] = {}
+        steps, images, start = 0, 0, time.perf_counter()
+        progress = tqdm(
+            self.loader, desc=f"epoch {self.epoch + 1}/{self.config.optim.epochs}", unit="batch",
+            leave=False, file=sys.stderr, disable=not self.processes.is_main,
+        )  # fmt: skip
+        for satellite, drone, labels in progress:
+            satellite, drone = satellite.to(device, non_blocking=True), drone.to(device, non_blocking=True)
+            labels = labels.to(device, non_blocking=True)
+            with autocast:
+                terms = asa_loss(self.wrapped(satellite, drone), labels, loss_cfg.triplet_margin,
+                                 loss_cfg.triplet_weight)  # fmt: skip
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(terms.total).backward()
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            for key, value in terms.as_floats().items():
+                sums[key] = sums.get(key, 0.0) + value
+            steps += 1
+            images += 2 * len(labels) * self.processes.world_size
+            progress.set_postfix(loss=f"{sums['total'] / steps:.3f}")
+        seconds = time.perf_counter() - start
+        return {
+            "loss": {k: v / max(steps, 1) for k, v in sums.items()},
+            "steps": steps,
+            "images_per_s": images / seconds if seconds > 0 else 0.0,
+            "epoch_seconds": seconds,
+        }
+
+
+def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> Trainer:
+    data = config.data
+    if data.root is None:
+        raise ConfigError("no training data: set data.root in the config or pass --data ROOT")
+    dataset = University1652Train(
+        data.root, size=config.model.img_size, pad=data.pad, color_jitter=data.color_jitter
+    )
+    config = config.model_copy(
+        update={"model": config.model.model_copy(update={"num_classes": dataset.num_classes})}
+    )
+    seed_everything(config.run.seed)
+    model = ASANet(config.model).to(processes.device)
+    if config.run.pretrained:
+        report = load_pretrained(model.backbone, config.run.pretrained)
+        if processes.is_main:
+            print(f"asa-train: loaded {config.run.pretrained}: {report}", file=sys.stderr)
+    wrapped = DistributedDataParallel(model) if processes.distributed else model
+    sampler = SatelliteRepeatSampler(
+        dataset.num_classes, data.satellite_repeats, seed=config.run.seed,
+        num_replicas=processes.world_size, rank=processes.rank,
+    )  # fmt: skip
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=config.optim.batch_size, sampler=sampler, num_workers=data.workers,
+        drop_last=True, pin_memory=processes.device.type == "cuda", persistent_workers=data.workers > 0,
+        # Its own generator: worker seeds must not draw from the global RNG, or a resumed run (which
+        # creates its iterator at another epoch) would get other dropout masks than an uninterrupted one.
+        generator=torch.Generator().manual_seed(config.run.seed),
+    )  # fmt: skip
+    if len(loader) == 0:
+        raise ConfigError(
+            f"an epoch of {len(sampler)} items per process is less than one batch "
+            f"of {config.optim.batch_size}"
+        )
+    optimizer = build_optimizer(model, config)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, config.optim.milestones, config.optim.gamma)
+    scaler = torch.amp.GradScaler(
+        processes.device.type, enabled=config.run.amp and processes.device.type == "cuda"
+    )
+    return Trainer(config, model, wrapped, optimizer, scheduler, scaler, sampler, loader, processes, out_dir)
+
+
+def prepare_run_folder(config: TrainConfig, out_dir: Path, resume: bool) -> None:
+    """Check a resumed run's saved config; refuse to overwrite a finished or started run by accident."""
+    saved_path = out_dir / "config.yaml"
+    if resume:
+        if saved_path.is_file():
+            saved = load_config(saved_path)
+            changed = [k for k in config_differences(saved, config) if k != "model.num_classes"]
+            if changed:
+                raise ConfigError(f"--resume: the config differs from the run's saved config in {changed}")
+    elif (out_dir / STATE_FILE).exists():
+        raise ConfigError(
+            f"{out_dir} already holds a run: pass --resume to continue it or choose another --out"
+        )
+
+
+def train(config: TrainConfig, out_dir: str | Path, resume: bool = False) -> ASANet:
+    """Train (or continue) a run into `out_dir`; returns the trained model (unwrapped)."""
+    out_dir = Path(out_dir)
+    processes = start_processes(config.run.device)
+    prepare_run_folder(config, out_dir, resume)
+    trainer = build_trainer(config, out_dir, processes)
+    config = trainer.config
+    if resume:
+        trainer.restore()
+    if processes.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.yaml").write_text(yaml.safe_dump(config.model_dump(), sort_keys=False))
+    while trainer.epoch < config.optim.epochs:
+        record = {"epoch": trainer.epoch + 1, "lr": trainer.learning_rates()} | trainer.train_epoch()
+        trainer.epoch += 1
+        trainer.scheduler.step()
+        if config.run.eval_every and trainer.epoch % config.run.eval_every == 0 and config.data.test_root:
+            record["eval"] = evaluate_during_training(trainer)
+        if processes.is_main:
+            finished = trainer.epoch == config.optim.epochs
+            trainer.save(numbered=finished or trainer.epoch % config.run.checkpoint_every == 0)
+            with (out_dir / "log.jsonl").open("a") as log:
+                log.write(json.dumps(record) + "\n")
+            summary = ", ".join(f"{k} {v:.4f}" for k, v in record["loss"].items())
+            print(f"epoch {trainer.epoch}: {summary}; {record['images_per_s']:.1f} img/s", file=sys.stderr)
+    if processes.distributed:
+        dist.barrier()
+    return trainer.model
+
+
+def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
+    """Both directions on data.test_root, on rank 0 (the other ranks wait)."""
+    from model.evaluate import evaluate_model
+    from model.geotags import read_geotags
+
+    result = None
+    if trainer.processes.is_main:
+        data = trainer.config.data
+        geotags = read_geotags(data.test_geotags) if data.test_geotags else None
+        result = evaluate_model(trainer.model, data.test_root, workers=data.workers, geotags=geotags)
+        trainer.wrapped.train()
+    if trainer.processes.distributed:
+        dist.barrier()
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="asa-train", description="Train the two-branch ASA network.")
+    parser.add_argument(
+        "--config", type=Path, help="YAML config (see configs/); default: the run's saved one"
+    )
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set optim.epochs=10 (repeatable)")  # fmt: skip
+    parser.add_argument("--data", help="training data root (overrides data.root)")
+    parser.add_argument("--out", type=Path, help="run folder (default: runs/<config name>)")
+    parser.add_argument(
+        "--pretrained", help="ImageNet ViT weights for the backbone (overrides run.pretrained)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
+    args = parser.parse_args(argv)
+    overrides = list(args.set)
+    if args.data:
+        overrides.append(f"data.root={args.data}")
+    if args.pretrained:
+        overrides.append(f"run.pretrained={args.pretrained}")
+    out = args.out or Path("runs") / (args.config.stem if args.config else "default")
+    try:
+        if args.config is None and not (args.resume and (out / "config.yaml").is_file()):
+            raise ConfigError("--config is required (unless --resume finds the run's saved config.yaml)")
+        config = load_config(args.config or out / "config.yaml", overrides)
+        train(config, out, resume=args.resume)
+    except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
+        print(f"asa-train: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
