@@ -103,3 +103,18 @@ def test_asa_eval_reports_user_errors_without_traceback(test_tree, checkpoint, t
     (tmp_path / "bad.safetensors").write_bytes(b"nope")
     bad = run("--checkpoint", str(tmp_path / "bad.safetensors"), "--data", str(test_tree))
     assert bad.returncode == 2 and "not a safetensors file" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_asa_eval_with_geotags_reports_metres(test_tree, checkpoint, tmp_path, capsys):
+    table = tmp_path / "geotags.csv"
+    rows = [f"{b},test,{47.0 + 0.01 * n:.4f},8.0," for n, b in enumerate(BUILDINGS + DISTRACTORS)]
+    table.write_text("id,split,lat,lon,footprint\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "m.json"
+    args = ["--checkpoint", str(checkpoint), "--data", str(test_tree), "--workers", "0", "--json", str(out)]
+    assert main([*args, "--geotags", str(table)]) == 0
+    assert "top-1 error" in capsys.readouterr().out
+    d2s = json.loads(out.read_text())["drone->satellite"]
+    assert {"mean_m", "median_m", "MA@5m", "MA@25m", "MA@100m"} <= set(d2s)
+    # A wrong top-1 is at least 0.01 degrees of latitude (~1.1 km) away, a right one 0 m.
+    assert d2s["MA@100m"] == pytest.approx(d2s["R@1"])
+    assert main([*args, "--geotags", str(tmp_path / "absent.csv")]) == 2
