@@ -65,10 +65,10 @@ def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tenso
     """
     centres = initial_centres(q, num_parts)
     assign = nearest_centre(q, centres)
+    ones = torch.ones_like(q)
     for _ in range(iters):
-        onehot = nn.functional.one_hot(assign, num_parts).to(q.dtype)  # [B, N, K]
-        counts = onehot.sum(dim=1)
-        sums = torch.einsum("bnk,bn->bk", onehot, q)
+        counts = torch.zeros_like(centres).scatter_add_(1, assign, ones)
+        sums = torch.zeros_like(centres).scatter_add_(1, assign, q)
         centres = torch.where(counts > 0, sums / counts.clamp(min=1), centres)
         new_assign = nearest_centre(q, centres)
         if torch.equal(new_assign, assign):
