@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor
 
@@ -17,33 +16,27 @@ def head_cross_entropy(logits: Tensor, labels: Tensor) -> Tensor:
     return F.cross_entropy(logits.reshape(b * h, c).float(), labels.repeat_interleave(h))
 
 
-def batch_hard_triplet(
-    anchors: Tensor, anchor_labels: Tensor, others: Tensor, other_labels: Tensor, margin: float
-) -> Tensor:
-    """Batch-hard triplet terms for anchors of one view against samples of the other view, per head.
-
-    anchors [B, H, F], others [M, H, F] (L2-normalised here); returns (loss per anchor and head [B, H],
-    valid mask [B, 1]). An anchor without a positive or without a negative in the other view is invalid.
-    """
-    a = F.normalize(anchors.float(), dim=-1).transpose(0, 1)  # [H, B, F]
-    o = F.normalize(others.float(), dim=-1).transpose(0, 1)  # [H, M, F]
-    dist = torch.cdist(a, o)  # [H, B, M]
-    same = (anchor_labels.unsqueeze(1) == other_labels.unsqueeze(0)).unsqueeze(0)  # [1, B, M]
-    hardest_pos = dist.masked_fill(~same, float("-inf")).max(dim=2).values
-    hardest_neg = dist.masked_fill(same, float("inf")).min(dim=2).values
-    valid = same.any(dim=2) & (~same).any(dim=2)  # [1, B]
-    losses = F.relu(hardest_pos - hardest_neg + margin).masked_fill(~valid, 0.0)
-    return losses.transpose(0, 1), valid.transpose(0, 1)
-
-
 def cross_view_triplet(satellite: Tensor, drone: Tensor, labels: Tensor, margin: float = 0.3) -> Tensor:
-    """Drone anchors against satellite samples and the reverse (positives and negatives always come from the
-    other view); mean over valid anchors of both directions, averaged over heads. 0 when nothing is valid."""
-    loss_d, valid_d = batch_hard_triplet(drone, labels, satellite, labels, margin)
-    loss_s, valid_s = batch_hard_triplet(satellite, labels, drone, labels, margin)
-    total = loss_d.sum(dim=0) + loss_s.sum(dim=0)  # [H]
-    count = (valid_d.sum() + valid_s.sum()).clamp(min=1)
-    return (total / count).mean()
+    """Batch-hard triplet loss across views, per head: features [B, H, F] of both views, shared labels [B].
+
+    Drone anchors are compared with satellite samples and satellite anchors with drone samples (positives and
+    negatives always come from the other view), on L2-normalised features: hardest positive, hardest
+    negative, hinge at `margin`. Mean over the anchors of both directions that have a negative, then over
+    heads; 0 when no anchor has one.
+    """
+    s = F.normalize(satellite.float(), dim=-1).transpose(0, 1)  # [H, B, F]
+    d = F.normalize(drone.float(), dim=-1).transpose(0, 1)
+    # Unit vectors: ||d - s||^2 = 2 - 2 d.s (one batched product; cdist's backward is several times slower).
+    dist = (2 - 2 * d @ s.transpose(1, 2)).clamp(min=1e-12).sqrt()  # [H, drone, satellite]
+    same = labels.unsqueeze(1) == labels.unsqueeze(0)  # symmetric: both views carry the same labels
+    positives = dist.masked_fill(~same, float("-inf"))
+    negatives = dist.masked_fill(same, float("inf"))
+    has_negative = (~same).any(dim=1)  # every anchor has a positive: its own pair
+    total = dist.new_zeros(dist.shape[0])
+    for other_view in (2, 1):  # drone anchors over satellite samples, then satellite anchors over drones
+        hinge = F.relu(positives.amax(other_view) - negatives.amin(other_view) + margin)
+        total = total + hinge.masked_fill(~has_negative, 0.0).sum(dim=1)
+    return (total / (2 * has_negative.sum()).clamp(min=1)).mean()
 
 
 @dataclass

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from conftest import give_trained_like_final_norm
 
 from model.config import ModelConfig
-from model.losses import asa_loss, batch_hard_triplet, cross_view_triplet, head_cross_entropy
+from model.losses import asa_loss, cross_view_triplet, head_cross_entropy
 from model.network import ASANet, ClassBlock
 
 TINY = ModelConfig(backbone="vit_micro", img_size=64, num_parts=2, num_classes=6)
@@ -117,12 +117,14 @@ def test_triplet_is_cross_view_batch_hard():
         terms += manual_triplet(sat[:, h], labels, drone[:, h], labels, 0.3)
         per_head.append(torch.stack(terms).mean())
     torch.testing.assert_close(cross_view_triplet(sat, drone, labels, 0.3), torch.stack(per_head).mean())
-    # Same-view samples never serve as positives or negatives: a drone anchor's term ignores other drones.
-    loss_d, _ = batch_hard_triplet(drone, labels, sat, labels, 0.3)
-    moved = drone.clone()
-    moved[1:] = torch.randn(5, 2, 16)
-    moved_d, _ = batch_hard_triplet(moved, labels, sat, labels, 0.3)
-    assert loss_d.shape == (6, 2) and torch.equal(loss_d[0], moved_d[0])
+    # Same-view samples never serve as negatives: two near-identical drones of different buildings change
+    # nothing when satellites are far from both.
+    far = torch.zeros(2, 2, 16)
+    far[..., 0] = 1.0
+    near = torch.zeros(2, 2, 16)
+    near[..., 1] = 1.0
+    near[1, :, 2] = 0.01
+    assert cross_view_triplet(far, near, torch.tensor([0, 1]), 0.3).item() == pytest.approx(0.3, abs=1e-3)
 
 
 def test_triplet_without_negatives_does_not_crash():
