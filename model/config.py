@@ -75,6 +75,7 @@ class DataConfig(Strict):
 
 
 class OptimConfig(Strict):
+    optimizer: Literal["sgd", "adamw"] = Field("sgd", description="sgd: the paper's; adamw: for from-scratch")
     batch_size: int = Field(8, ge=2, description="per process")
     epochs: int = Field(120, ge=1)
     lr_heads: float = Field(0.01, gt=0, description="ClassBlocks and ASA")
@@ -84,6 +85,7 @@ class OptimConfig(Strict):
     weight_decay: float = Field(5e-4, ge=0)
     milestones: list[int] = Field(default_factory=lambda: [70, 110], description="epochs where lr *= gamma")
     gamma: float = Field(0.1, gt=0, le=1)
+    warmup_epochs: int = Field(0, ge=0, description="linear lr warm-up (0: none, as in the paper)")
 
     @model_validator(mode="after")
     def _check_milestones(self) -> OptimConfig:

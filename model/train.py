@@ -15,6 +15,7 @@ writes logs and checkpoints. A run folder holds:
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import random
@@ -159,8 +160,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
 # --- optimisation -------------------------------------------------------------------------------------------
 
 
-def build_optimizer(model: ASANet, config: TrainConfig) -> torch.optim.SGD:
-    """SGD with two groups: the backbone at lr_backbone, everything else (heads, ASA) at lr_heads."""
+def build_optimizer(model: ASANet, config: TrainConfig) -> torch.optim.Optimizer:
+    """Two groups: the backbone at lr_backbone, everything else (heads, ASA) at lr_heads. SGD (momentum,
+    Nesterov) is the paper's; AdamW trains small backbones from scratch far more reliably."""
     o = config.optim
     backbone = list(model.backbone.parameters())
     backbone_ids = {id(p) for p in backbone}
@@ -169,9 +171,24 @@ def build_optimizer(model: ASANet, config: TrainConfig) -> torch.optim.SGD:
         {"params": backbone, "lr": o.lr_backbone, "name": "backbone"},
         {"params": heads, "lr": o.lr_heads, "name": "heads"},
     ]
+    if o.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=o.lr_heads, weight_decay=o.weight_decay)
     return torch.optim.SGD(
         groups, lr=o.lr_heads, momentum=o.momentum, nesterov=o.nesterov, weight_decay=o.weight_decay
     )
+
+
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, config: TrainConfig
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """Per epoch: x gamma at each milestone (MultiStep), after an optional linear warm-up."""
+    o = config.optim
+
+    def factor(epoch: int) -> float:
+        warmup = min(1.0, (epoch + 1) / o.warmup_epochs) if o.warmup_epochs else 1.0
+        return warmup * o.gamma ** bisect.bisect_right(o.milestones, epoch)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 @dataclass
@@ -182,7 +199,7 @@ class Trainer:
     model: ASANet
     wrapped: torch.nn.Module  # DDP around `model`, or `model` itself
     optimizer: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.MultiStepLR
+    scheduler: torch.optim.lr_scheduler.LambdaLR
     scaler: torch.amp.GradScaler
     sampler: SatelliteRepeatSampler
     loader: torch.utils.data.DataLoader
@@ -308,7 +325,7 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
             f"of {config.optim.batch_size}"
         )
     optimizer = build_optimizer(model, config)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, config.optim.milestones, config.optim.gamma)
+    scheduler = build_scheduler(optimizer, config)
     scaler = torch.amp.GradScaler(
         processes.device.type, enabled=config.run.amp and processes.device.type == "cuda"
     )

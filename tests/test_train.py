@@ -191,3 +191,20 @@ def test_cli_reports_bad_configs_without_traceback(tmp_path, train_root):
         "--config", str(REPO / "configs" / "asa-u1652-vits-256.yaml"), "--data", str(tmp_path / "nope")
     )
     assert result.returncode == 2 and "nope" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_schedule_warmup_and_milestones_and_adamw():
+    from model.train import build_optimizer, build_scheduler
+
+    config = load_config(None, ["model.backbone=vit_micro", "model.img_size=32", "optim.milestones=[3,5]",
+                                "optim.warmup_epochs=2", "optim.optimizer=adamw"])  # fmt: skip
+    optimizer = build_optimizer(ASANet(config.model), config)
+    assert isinstance(optimizer, torch.optim.AdamW)
+    assert [g["name"] for g in optimizer.param_groups] == ["backbone", "heads"]
+    scheduler = build_scheduler(optimizer, config)
+    rates = []
+    for _ in range(6):
+        rates.append(optimizer.param_groups[1]["lr"])
+        optimizer.step()
+        scheduler.step()
+    assert rates == pytest.approx([0.005, 0.01, 0.01, 0.001, 0.001, 0.0001])
