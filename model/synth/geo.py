@@ -34,7 +34,7 @@ class LocalFrame:
     def proj4(self) -> str:
         return (
             f"+proj=tmerc +lat_0={self.lat0!r} +lon_0={self.lon0!r} +k=1 +x_0=0 +y_0=0 "
-            "+ellps=WGS84 +units=m +no_defs"
+            "+datum=WGS84 +units=m +no_defs"
         )
 
     def to_lonlat(self, east: np.ndarray, north: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

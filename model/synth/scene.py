@@ -54,6 +54,16 @@ class Prisms:
             self.hidden,
         )
 
+    def part_of(self) -> np.ndarray:
+        """Part index of every vertex."""
+        return np.repeat(np.arange(len(self)), np.diff(self.start))
+
+    def following(self) -> np.ndarray:
+        """Index of the next vertex of the same part (the other end of the wall starting at each vertex)."""
+        part_of = self.part_of()
+        index = np.arange(len(self.verts))
+        return np.where(index + 1 == self.start[1:][part_of], self.start[:-1][part_of], index + 1)
+
     def centroids(self) -> np.ndarray:
         """Vertex mean of every part, (P, 2)."""
         counts = np.diff(self.start)
@@ -90,9 +100,11 @@ class Flat:
 
     areas: list[tuple[int, np.ndarray]] = field(default_factory=list)
     strokes: list[tuple[int, np.ndarray, float]] = field(default_factory=list)
-    lines: list[tuple[tuple[int, int, int], np.ndarray, float]] = field(default_factory=list)
+    lines: list[tuple[tuple[int, int, int], np.ndarray, float]] = field(default_factory=list)  # (k, m, 2)
     shapes: list[tuple[tuple[int, int, int], np.ndarray]] = field(default_factory=list)
-    cars: list[np.ndarray] = field(default_factory=list)  # car body outlines, for their shadows
+    car_shapes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # bodies, glass, roofs
+    car_colours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    car_bodies: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # for their shadows
 
 
 class PrismBuilder:
@@ -118,10 +130,10 @@ class PrismBuilder:
             self.meta.append((0.0, height, group, roof, wall, ridge))
         return group
 
-    def add_unit(self, poly: np.ndarray, group: int, z0: float, z1: float, colour: tuple) -> None:
-        """A rooftop box standing on a roof at ``z0`` (drawn after its building)."""
+    def add_part(self, poly: np.ndarray, group: int, z0: float, z1: float, roof: tuple, wall: tuple) -> None:
+        """A box standing on a roof at ``z0`` (rooftop unit, tower on a podium): drawn after its building."""
         self.parts.append(np.asarray(poly, dtype=np.float64))
-        self.meta.append((z0, z1, group, colour, colour, False))
+        self.meta.append((z0, z1, group, roof, wall, False))
 
     def build(self) -> Prisms:
         if not self.parts:
@@ -175,3 +187,47 @@ def _internal_walls(prisms: Prisms) -> np.ndarray:
                     inside |= point_in_polygon(probe, prisms.footprint(q))
             hidden[prisms.start[p] : prisms.start[p + 1]] = inside
     return hidden
+
+
+# Sizes every world shares (metres).
+TILE_FOOTPRINT_M = 140.0  # side of a satellite tile on the ground, like University-1652's ~120-180 m
+TEXTURE_RES_M = 0.5  # ground raster resolution
+VIEW_RADIUS_M = 450.0  # drone views see (and geotiff patches cover) this far around the target
+STOREY_M = 3.2
+
+
+class SynthError(ValueError):
+    """A request the generator cannot satisfy (bad argument, unusable world raster); one-line message."""
+
+
+@dataclass(frozen=True)
+class Location:
+    """One place of the benchmark: the target's ground position and its roof height (metres)."""
+
+    id: str
+    split: str  # train, test or distractor
+    east: float
+    north: float
+    target_top: float
+
+
+@dataclass
+class GroundPatch:
+    """A north-up ground raster and its pyramid: ``levels[k]`` has ``res * 2**k`` metres per pixel."""
+
+    levels: tuple
+    west: float
+    north: float
+    res: float
+    fill: tuple[int, int, int]
+
+    @classmethod
+    def from_image(
+        cls, image, west: float, north: float, res: float, fill=None, depth: int = 5
+    ) -> GroundPatch:
+        levels = [image]
+        while len(levels) < depth and min(levels[-1].size) >= 8:
+            levels.append(levels[-1].reduce(2))  # box filter aligned on pixel 0: level k pixel = 2**k texels
+        if fill is None:
+            fill = tuple(int(v) for v in np.asarray(levels[-1]).reshape(-1, 3).mean(axis=0))
+        return cls(tuple(levels), west, north, res, fill)

@@ -1,0 +1,37 @@
+"""Synthetic cross-view benchmark generator (``asa-synth``).
+
+A world (a procedural city, or a real GeoTIFF as flat ground) is rendered at each location as one
+north-up satellite tile and several oblique drone views, and written in the University-1652 layout with
+exact WGS-84 geotags. Modules: ``world`` / ``city`` / ``blocks`` / ``paint`` build procedural worlds,
+``raster`` wraps GeoTIFFs, ``camera`` / ``render`` / ``extrude`` draw views, ``writer`` / ``cli`` write sets.
+"""
+
+from model.synth.camera import Camera, Look, View, drone_views, look_at, satellite_camera, satellite_view
+from model.synth.geo import LocalFrame, footprint_geojson
+from model.synth.render import render_view
+from model.synth.scene import TILE_FOOTPRINT_M, GroundPatch, Location, SynthError
+from model.synth.world import World, build_world
+from model.synth.writer import SynthConfig, generate, load_world, location_files
+
+__all__ = [
+    "TILE_FOOTPRINT_M",
+    "Camera",
+    "GroundPatch",
+    "LocalFrame",
+    "Location",
+    "Look",
+    "SynthConfig",
+    "SynthError",
+    "View",
+    "World",
+    "build_world",
+    "drone_views",
+    "footprint_geojson",
+    "generate",
+    "load_world",
+    "location_files",
+    "look_at",
+    "render_view",
+    "satellite_camera",
+    "satellite_view",
+]

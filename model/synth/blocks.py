@@ -1,0 +1,599 @@
+"""Street-block contents: building footprints, parks, parking lots, sports grounds, campuses.
+
+Generators work in block-local metres (x along the block's long side after ``Block.turned``) and write
+world-coordinate geometry into a :class:`Ctx`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.synth import scene as S
+from model.synth.scene import Flat, PrismBuilder
+
+WHITE, YELLOW = (235, 235, 230), (230, 190, 60)
+FLAT_ROOFS = (
+    (165, 165, 160), (200, 198, 190), (120, 120, 118), (90, 92, 96), (175, 160, 135),
+    (222, 222, 215), (110, 122, 136), (98, 120, 80), (150, 110, 90), (185, 185, 195),
+)  # fmt: skip
+PITCHED_ROOFS = ((170, 86, 60), (122, 82, 62), (78, 78, 84), (150, 62, 52), (104, 60, 50), (60, 64, 72))
+WALLS = (
+    (212, 196, 170), (226, 223, 216), (172, 170, 168), (160, 92, 72), (104, 122, 142), (200, 176, 136),
+)  # fmt: skip
+CARS = (
+    (230, 230, 228), (190, 192, 196), (120, 122, 126), (30, 30, 34), (40, 60, 110), (160, 30, 30),
+    (200, 200, 205), (70, 90, 70), (215, 215, 210),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Block:
+    """A street block: ``centre`` and unit axes in world metres, inner half sizes ``a`` x ``b``."""
+
+    centre: np.ndarray
+    ex: np.ndarray
+    ey: np.ndarray
+    a: float
+    b: float
+    quad: np.ndarray
+
+    def world(self, local: np.ndarray) -> np.ndarray:
+        local = np.asarray(local, dtype=np.float64)
+        return self.centre + local[..., :1] * self.ex + local[..., 1:2] * self.ey
+
+    def turned(self) -> Block:
+        """The same block with its axes turned 90° (so generators can assume x is the long side)."""
+        return Block(self.centre, self.ey, -self.ex, self.b, self.a, self.quad)
+
+
+# --------------------------------------------------------------------------- shapes (local metres)
+
+
+def rect(cx: float, cy: float, w: float, h: float, angle: float = 0.0) -> np.ndarray:
+    """Counter-clockwise w x h rectangle centred on (cx, cy), turned by ``angle`` radians."""
+    pts = np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / 2
+    return rotate(pts, angle) + np.array([cx, cy])
+
+
+def rotate(pts: np.ndarray, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return pts @ np.array([[c, s], [-s, c]])
+
+
+def ellipse(
+    cx: float, cy: float, rx: float, ry: float, n: int = 20, wobble: np.ndarray | None = None
+) -> np.ndarray:
+    t = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    r = 1.0 if wobble is None else wobble
+    return np.stack([cx + rx * r * np.cos(t), cy + ry * r * np.sin(t)], axis=1)
+
+
+def _l_shape(w: float, h: float, cw: float, ch: float, flip_x: bool, flip_y: bool) -> np.ndarray:
+    x, y = w / 2, h / 2
+    pts = np.array([[-x, -y], [x, -y], [x, y - ch], [x - cw, y - ch], [x - cw, y], [-x, y]])
+    pts = pts * (-1.0 if flip_x else 1.0, -1.0 if flip_y else 1.0)
+    return pts[::-1] if flip_x != flip_y else pts  # one mirror reverses the winding
+
+
+def _courtyard(w: float, h: float, t: float, open_north: bool) -> list[np.ndarray]:
+    """Wings around a court; T-junction vertices split shared edges so internal walls can be found."""
+    x, y = w / 2, h / 2
+    south = [[-x, -y], [x, -y], [x, -y + t], [x - t, -y + t], [-x + t, -y + t], [-x, -y + t]]
+    top = y if open_north else y - t
+    west = [[-x, -y + t], [-x + t, -y + t], [-x + t, top], [-x, top]]
+    east = [[x - t, -y + t], [x, -y + t], [x, top], [x - t, top]]
+    wings = [south, west, east]
+    if not open_north:
+        wings.append([[-x, y - t], [-x + t, y - t], [x - t, y - t], [x, y - t], [x, y], [-x, y]])
+    return [np.array(p, dtype=np.float64) for p in wings]
+
+
+def footprint(rng: np.random.Generator, w: float, h: float, style: str) -> list[np.ndarray]:
+    """Parts of a building of outer size w x h centred on 0 (unrotated)."""
+    if style == "L":
+        cw, ch = w * rng.uniform(0.35, 0.6), h * rng.uniform(0.35, 0.6)
+        return [_l_shape(w, h, cw, ch, bool(rng.integers(2)), bool(rng.integers(2)))]
+    if style in ("court", "U") and min(w, h) > 24:
+        t = span(rng, 8.0, min(14.0, min(w, h) / 3))
+        wings = _courtyard(w, h, t, style == "U")
+        return [rotate(p, math.pi) for p in wings] if rng.integers(2) else wings  # U opening north or south
+    return [rect(0, 0, w, h)]
+
+
+def fit_turned(w: float, h: float, angle: float, box_w: float, box_h: float) -> float:
+    """Scale (<= 1) that makes a w x h rectangle turned by ``angle`` fit a box_w x box_h box."""
+    c, s = abs(math.cos(angle)), abs(math.sin(angle))
+    return min(1.0, box_w / (w * c + h * s), box_h / (w * s + h * c))
+
+
+# --------------------------------------------------------------------------- block context
+
+
+class Ctx:
+    """What block generators write into, with the block-local to world conversion done here."""
+
+    def __init__(self, vegetation: np.ndarray) -> None:
+        self.prisms = PrismBuilder()
+        self.flat = Flat()
+        self.trees: list[tuple[float, float, float, float, tuple]] = []
+        self.cars: list[tuple] = []
+        self.vegetation = vegetation
+
+    def area(self, blk: Block, material: int, local: np.ndarray) -> None:
+        self.flat.areas.append((material, blk.world(local)))
+
+    def stroke(self, blk: Block, material: int, local: np.ndarray, width: float) -> None:
+        self.flat.strokes.append((material, blk.world(local), width))
+
+    def line(self, blk: Block, rgb: tuple, local: np.ndarray, width: float) -> None:
+        """One polyline (m, 2) or a batch of k polylines (k, m, 2) of the same colour and width."""
+        local = np.asarray(local, dtype=np.float64)
+        self.flat.lines.append((rgb, blk.world(local if local.ndim == 3 else local[None]), width))
+
+    def shape(self, blk: Block, rgb: tuple, local: np.ndarray) -> None:
+        self.flat.shapes.append((rgb, blk.world(local)))
+
+    def car(self, rng: np.random.Generator, xy: np.ndarray, heading: float, truck: bool = False) -> None:
+        """A car (or truck) seen from above, in world coordinates; built in one batch by ``pack_cars``."""
+        length = rng.uniform(9, 13) if truck else rng.uniform(4.1, 4.8)
+        self.cars.append((float(xy[0]), float(xy[1]), heading, length, truck, int(rng.integers(len(CARS)))))
+
+    def pack_cars(self) -> None:
+        """Car outlines as arrays, each car's pieces in drawing order: body, glass, roof (truck: cab)."""
+        if not self.cars:
+            return
+        x, y, heading, length, truck, colour = (np.array(c) for c in zip(*self.cars, strict=True))
+        width = np.where(truck, 2.5, 1.85)
+        one = np.ones_like(length)
+        body = np.array(CARS, np.uint8)[colour]
+        # (centre offset along the car, length, width, colour) of each piece
+        pieces = [
+            (0 * one, length, width, body),
+            (
+                np.where(truck, 0.4 * length, 0.1),
+                np.where(truck, 0.18 * length, 2.4),
+                np.where(truck, 0.95 * width, 1.55),
+                np.where(truck[:, None], 200, np.array([45, 50, 58])).astype(np.uint8),
+            ),
+            (-0.05 * one, 1.3 * one, 1.45 * one, body),
+        ]
+        c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+        unit = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) / 2
+        polys = []
+        for along, size_l, size_w, _ in pieces:
+            lx, ly = along[:, None] + unit[:, 0] * size_l[:, None], unit[:, 1] * size_w[:, None]
+            polys.append(np.stack([x[:, None] + lx * c - ly * s, y[:, None] + lx * s + ly * c], axis=-1))
+        keep = np.concatenate([one > 0, one > 0, ~truck])  # trucks have no glass-and-roof piece
+        position = np.concatenate([np.arange(len(x)) * 3 + k for k in range(3)])[keep]
+        order = np.argsort(position, kind="stable")
+        self.flat.car_shapes = np.concatenate(polys)[keep][order]
+        self.flat.car_colours = np.concatenate([p[3] for p in pieces])[keep][order]
+        self.flat.car_bodies = polys[0]
+
+    def tree(self, xy: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> None:
+        radius = rng.uniform(1.8, 4.5) * scale
+        top = radius * 2 + rng.uniform(2.0, 7.0) * scale
+        base = np.array([62, 98, 48]) * self.vegetation * rng.uniform(0.8, 1.15, 3)
+        self.trees.append((float(xy[0]), float(xy[1]), radius, top, tuple(np.clip(base, 0, 255).astype(int))))
+
+    def building(
+        self,
+        rng: np.random.Generator,
+        blk: Block,
+        parts: list[np.ndarray],
+        storeys: int,
+        pitched: bool = False,
+        units: bool = True,
+    ) -> tuple[int, float]:
+        """Add a building from block-local parts; returns (group, roof height)."""
+        palette = PITCHED_ROOFS if pitched else FLAT_ROOFS
+        roof = _jitter(rng, palette[int(rng.integers(len(palette)))])
+        wall = _jitter(rng, WALLS[int(rng.integers(len(WALLS)))])
+        height = storeys * S.STOREY_M + (0.0 if pitched else 0.6)
+        world_parts = [blk.world(p) for p in parts]
+        for p in world_parts:
+            self.flat.areas.append((S.FOOTPRINT, p))
+        group = self.prisms.add_building(world_parts, height, roof, wall, ridge=pitched and len(parts) == 1)
+        if units and not pitched:
+            self._roof_units(rng, world_parts[0], group, height)
+        return group, height
+
+    def _roof_units(self, rng: np.random.Generator, poly: np.ndarray, group: int, height: float) -> None:
+        lo, hi = poly.min(axis=0), poly.max(axis=0)
+        size = hi - lo
+        if size.min() < 14:
+            return
+        for _ in range(int(rng.integers(0, 4))):
+            c = lo + rng.uniform(0.25, 0.75, 2) * size
+            box = rect(c[0], c[1], rng.uniform(2.0, 5.0), rng.uniform(2.0, 4.0))
+            if S.point_in_polygon(box, poly).all():
+                grey = int(rng.integers(150, 215))
+                colour = (grey, grey, grey - 5)
+                self.prisms.add_part(box, group, height, height + rng.uniform(1.0, 2.8), colour, colour)
+
+
+def span(rng: np.random.Generator, low: float, high: float) -> float:
+    """Uniform in [low, high], or ``low`` when a small block leaves no room (high < low)."""
+    return float(rng.uniform(low, max(low, high)))
+
+
+def _jitter(rng: np.random.Generator, rgb: tuple) -> tuple[int, int, int]:
+    return tuple(int(v) for v in np.clip(np.asarray(rgb) + rng.integers(-10, 11, 3), 0, 255))
+
+
+class Occupancy:
+    """Axis-aligned boxes taken in block-local coordinates (rejection sampling of placements)."""
+
+    def __init__(self) -> None:
+        self.boxes: list[tuple[float, float, float, float]] = []
+
+    def free(self, box: tuple[float, float, float, float], pad: float = 2.0) -> bool:
+        x0, y0, x1, y1 = box
+        return all(
+            x0 >= b[2] + pad or x1 <= b[0] - pad or y0 >= b[3] + pad or y1 <= b[1] - pad for b in self.boxes
+        )
+
+    def take(self, box: tuple[float, float, float, float]) -> None:
+        self.boxes.append(box)
+
+    def free_points(self, pts: np.ndarray, pad: float) -> np.ndarray:
+        ok = np.ones(len(pts), bool)
+        for x0, y0, x1, y1 in self.boxes:
+            ok &= ~(
+                (pts[:, 0] > x0 - pad)
+                & (pts[:, 0] < x1 + pad)
+                & (pts[:, 1] > y0 - pad)
+                & (pts[:, 1] < y1 + pad)
+            )
+        return ok
+
+
+def scatter_trees(
+    rng: np.random.Generator,
+    blk: Block,
+    ctx: Ctx,
+    occ: Occupancy,
+    count: int,
+    region: tuple[float, float, float, float] | None = None,
+    scale: float = 1.0,
+) -> None:
+    """Up to ``count`` trees at free random points of ``region`` (x0, y0, x1, y1; default the block)."""
+    x0, y0, x1, y1 = region or (-blk.a + 2, -blk.b + 2, blk.a - 2, blk.b - 2)
+    if count <= 0 or x1 <= x0 or y1 <= y0:
+        return
+    pts = np.stack([rng.uniform(x0, x1, count), rng.uniform(y0, y1, count)], axis=1)
+    for p in pts[occ.free_points(pts, 3.0)]:
+        ctx.tree(blk.world(p), rng, scale)
+
+
+def axis_angle(blk: Block) -> float:
+    return math.atan2(blk.ex[1], blk.ex[0])
+
+
+def bbox(poly: np.ndarray) -> tuple[float, float, float, float]:
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def place_building(
+    rng: np.random.Generator,
+    blk: Block,
+    ctx: Ctx,
+    occ: Occupancy,
+    centre: tuple[float, float],
+    size: tuple[float, float],
+    storeys: int,
+    style: str = "rect",
+    angle: float = 0.0,
+    pitched: bool = False,
+) -> bool:
+    """Add a building at a block-local spot if that spot is free; ``False`` when it is not."""
+    parts = [rotate(p, angle) + centre for p in footprint(rng, size[0], size[1], style)]
+    box = bbox(np.concatenate(parts))
+    inside = box[0] > -blk.a and box[1] > -blk.b and box[2] < blk.a and box[3] < blk.b
+    if not (inside and occ.free(box)):
+        return False
+    occ.take(box)
+    ctx.building(rng, blk, parts, storeys, pitched=pitched)
+    return True
+
+
+def parking_lot(rng: np.random.Generator, blk: Block, ctx: Ctx, box: tuple, fill: float) -> None:
+    """Asphalt with rows of 2.6 x 5 m stalls along x, stripes, and cars in a ``fill`` share of them."""
+    x0, y0, x1, y1 = box
+    ctx.area(blk, S.PARKING, rect((x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0))
+    turn = axis_angle(blk)
+    y = y0 + 0.5
+    facing = 1.0
+    while y + 5.0 <= y1 - 0.5:
+        xs = np.arange(x0 + 1.0, x1 - 1.0, 2.6)
+        stripes = np.stack(
+            [np.stack([xs, np.full_like(xs, y)], 1), np.stack([xs, np.full_like(xs, y + 5)], 1)], 1
+        )
+        ctx.line(blk, WHITE, stripes, 0.15)
+        for x in xs[:-1]:
+            if rng.random() < fill:
+                centre = blk.world(np.array([x + 1.3, y + 2.5 + rng.uniform(-0.2, 0.2)]))
+                ctx.car(rng, centre, turn + math.pi / 2 + rng.uniform(-0.05, 0.05))
+        y += 5.0 + (6.5 if facing > 0 else 0.3)
+        facing = -facing
+
+
+def houses(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """Two rows of detached houses facing the long streets, with drives, pools and garden trees."""
+    blk = blk.turned() if blk.b > blk.a else blk
+    ctx.area(blk, S.LAWN, rect(0, 0, 2 * blk.a, 2 * blk.b))
+    occ = Occupancy()
+    for side in (-1.0, 1.0):
+        x = -blk.a
+        while x < blk.a - 10:
+            width = min(rng.uniform(14, 22), blk.a - x)
+            if width >= 10:
+                _house(rng, blk, ctx, occ, x, x + width, side)
+            x += width
+    scatter_trees(rng, blk, ctx, occ, int(rng.integers(6, 24)))
+    return occ
+
+
+def _house(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy, x0: float, x1: float, side: float):
+    w = span(rng, 8, min(14, x1 - x0 - 3))
+    d = span(rng, 8, min(13, blk.b - 12))
+    setback = rng.uniform(3, 7)
+    cx = (x0 + x1) / 2 + rng.uniform(-1, 1)
+    cy = side * (blk.b - setback - d / 2)
+    style = "L" if rng.random() < 0.25 else "rect"
+    storeys = int(rng.choice([1, 2, 3], p=[0.5, 0.35, 0.15]))
+    place_building(rng, blk, ctx, occ, (cx, cy), (w, d), storeys, style, pitched=style == "rect")
+    drive_x = cx + (w / 2 + 2.0) * (1 if rng.random() < 0.5 else -1)
+    if x0 + 1.5 < drive_x < x1 - 1.5:
+        ctx.area(blk, S.PAVING, rect(drive_x, side * (blk.b - setback / 2 - 1), 3.0, setback + 2))
+    if rng.random() < 0.15:
+        py = side * (blk.b - setback - d - 5)
+        if abs(py) > 4:
+            ctx.shape(blk, (70, 160, 200), rect(cx, py, 6.0, 3.5))
+            occ.take((cx - 3, py - 2, cx + 3, py + 2))
+
+
+def perimeter(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """A closed perimeter block: rows of 3-9 storey buildings around a courtyard."""
+    a, b = blk.a, blk.b
+    t = rng.uniform(10, 16)
+    ctx.area(blk, S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    ctx.area(blk, S.LAWN if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * (a - t), 2 * (b - t)))
+    base = int(rng.integers(3, 9))
+    occ = Occupancy()
+    for side in (-1.0, 1.0):
+        _row(rng, blk, ctx, occ, base, along_x=True, fixed=side * (b - t / 2), span=(-a, a), depth=t)
+        _row(rng, blk, ctx, occ, base, along_x=False, fixed=side * (a - t / 2), span=(-b + t, b - t), depth=t)
+    scatter_trees(
+        rng, blk, ctx, occ, int(rng.integers(2, 10)), (-a + t + 3, -b + t + 3, a - t - 3, b - t - 3)
+    )
+    return occ
+
+
+def _row(rng, blk: Block, ctx: Ctx, occ: Occupancy, base: int, along_x: bool, fixed, span, depth) -> None:
+    pos, end = span
+    while end - pos > 8:
+        length = rng.uniform(15, 40)
+        length = end - pos if end - pos - length < 15 else length
+        if rng.random() > 0.12:
+            mid = pos + length / 2
+            centre, size = ((mid, fixed), (length, depth)) if along_x else ((fixed, mid), (depth, length))
+            storeys = int(np.clip(base + rng.integers(-1, 2), 1, 15))
+            occ.take(bbox(rect(centre[0], centre[1], size[0], size[1])))
+            ctx.building(rng, blk, [rect(centre[0], centre[1], size[0] - 0.4, size[1])], storeys)
+        pos += length
+
+
+def towers(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """1-4 towers of 8-15 storeys, some on podiums, on a paved plaza with lawns."""
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    spots = [(sx * a / 2, sy * b / 2) for sx in (-1, 1) for sy in (-1, 1)]
+    for k in rng.permutation(4)[: int(rng.integers(1, 5))]:
+        cx, cy = spots[k]
+        w, h = span(rng, 16, min(34, a - 6)), span(rng, 16, min(34, b - 6))
+        storeys = int(rng.integers(8, 16))
+        if rng.random() < 0.35 and a > 40 and b > 40:
+            _tower_on_podium(rng, blk, ctx, occ, (cx, cy), (w, h), storeys)
+        else:
+            place_building(rng, blk, ctx, occ, (cx, cy), (w, h), storeys, str(rng.choice(["rect", "L"])))
+    for _ in range(int(rng.integers(1, 4))):
+        c = rng.uniform(-0.7, 0.7, 2) * (a, b)
+        ctx.area(blk, S.LAWN, rect(c[0], c[1], rng.uniform(8, 25), rng.uniform(8, 25)))
+    scatter_trees(rng, blk, ctx, occ, int(rng.integers(4, 16)))
+    return occ
+
+
+def _tower_on_podium(rng, blk: Block, ctx: Ctx, occ: Occupancy, centre, size, storeys: int) -> None:
+    pw, ph = min(size[0] + 12, 2 * blk.a - 4), min(size[1] + 12, 2 * blk.b - 4)
+    podium = rect(centre[0], centre[1], pw, ph)
+    box = bbox(podium)
+    if not occ.free(box):
+        return
+    occ.take(box)
+    group, z = ctx.building(rng, blk, [podium], int(rng.integers(1, 3)), units=False)
+    wall = _jitter(rng, WALLS[int(rng.integers(len(WALLS)))])
+    roof = _jitter(rng, FLAT_ROOFS[int(rng.integers(len(FLAT_ROOFS)))])
+    tower = blk.world(rect(centre[0], centre[1], size[0], size[1]))
+    ctx.prisms.add_part(tower, group, z, z + storeys * S.STOREY_M, roof, wall)
+
+
+def industrial(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """Large low halls with rooftop units, a yard and trucks."""
+    blk = blk.turned() if blk.b > blk.a else blk
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.GRAVEL if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    for _ in range(int(rng.integers(1, 4))):
+        w, h = span(rng, 30, max(31, min(90, 2 * a - 12))), span(rng, 20, max(21, min(60, 2 * b - 12)))
+        c = (span(rng, -a + w / 2 + 2, a - w / 2 - 2), span(rng, -b + h / 2 + 2, b - h / 2 - 2))
+        place_building(rng, blk, ctx, occ, c, (w, h), int(rng.integers(1, 4)))
+    for _ in range(int(rng.integers(1, 6))):
+        p = rng.uniform(-0.85, 0.85, 2) * (a, b)
+        if occ.free_points(p[None], 8.0)[0]:
+            ctx.car(rng, blk.world(p), axis_angle(blk) + rng.choice([0, math.pi / 2]), truck=True)
+    scatter_trees(rng, blk, ctx, occ, int(rng.integers(0, 8)))
+    return occ
+
+
+def park(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """Grass, a pond, winding paths and clusters of trees."""
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.GRASS, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    if rng.random() < 0.55:
+        c = rng.uniform(-0.35, 0.35, 2) * (a, b)
+        rx, ry = span(rng, 12, max(13, min(40, a / 2))), span(rng, 10, max(11, min(35, b / 2)))
+        wobble = 1 + 0.12 * np.sin(np.linspace(0, 2 * math.pi, 24, endpoint=False) * 3 + rng.uniform(0, 6))
+        ctx.area(blk, S.WATER, ellipse(c[0], c[1], rx, ry, 24, wobble))
+        occ.take((c[0] - rx, c[1] - ry, c[0] + rx, c[1] + ry))
+    for _ in range(int(rng.integers(1, 4))):
+        ctx.stroke(blk, S.GRAVEL, _path(rng, a, b), 2.5)
+    centres = rng.uniform(-0.8, 0.8, (int(rng.integers(3, 7)), 2)) * (a, b)
+    pts = (centres[rng.integers(len(centres), size=60)] + rng.normal(0, 12, (60, 2))).clip((-a, -b), (a, b))
+    for p in pts[occ.free_points(pts, 3.0)]:
+        ctx.tree(blk.world(p), rng)
+    if rng.random() < 0.3:
+        place_building(rng, blk, ctx, occ, tuple(rng.uniform(-0.5, 0.5, 2) * (a, b)), (8, 8), 1)
+    return occ
+
+
+def _path(rng: np.random.Generator, a: float, b: float) -> np.ndarray:
+    """A curved path between two random block edges (quadratic Bézier through a random mid point)."""
+    t = np.linspace(0, 1, 16)[:, None]
+    p0 = rng.choice([-1, 1]) * np.array([a, rng.uniform(-b, b)])
+    p2 = rng.choice([-1, 1]) * np.array([rng.uniform(-a, a), b])
+    p1 = rng.uniform(-0.5, 0.5, 2) * (a, b)
+    return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
+
+
+def parking(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """A big parking lot, often with a big-box store at one end."""
+    blk = blk.turned() if blk.b > blk.a else blk
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.PARKING, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    x_lot = -a
+    if rng.random() < 0.5:
+        w = span(rng, 35, min(60, a))
+        place_building(rng, blk, ctx, occ, (a - w / 2 - 3, 0.0), (w, span(rng, 30, 2 * b - 10)), 1)
+        lot_end = a - w - 8
+    else:
+        lot_end = a - 2
+    parking_lot(rng, blk, ctx, (x_lot + 2, -b + 2, lot_end, b - 2), rng.uniform(0.3, 0.9))
+    return occ
+
+
+def sports(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+    """A football pitch with its lines, often inside a running track, and a stand."""
+    blk = blk.turned() if blk.b > blk.a else blk
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.LAWN, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    track = rng.random() < 0.6
+    h = min(64.0, 2 * b - 34)
+    w = min(100.0, 2 * a - 34 - (h + 19 if track else 0))
+    if track:
+        ends = ellipse(0, 0, h / 2 + 6, h / 2 + 6, 24)
+        oval = np.concatenate([ends[ends[:, 0] >= 0] + (w / 2, 0), ends[ends[:, 0] < 0] - (w / 2, 0)])
+        ang = np.arctan2(oval[:, 1], oval[:, 0])
+        oval = oval[np.argsort(ang)]
+        ctx.stroke(blk, S.TRACK, np.concatenate([oval, oval[:1]]), 7.0)
+    ctx.area(blk, S.PITCH, rect(0, 0, w, h))
+    for line in _pitch_lines(w, h):
+        ctx.line(blk, WHITE, line, 0.15)
+    reach = (w / 2 + h / 2 + 10, h / 2 + 10) if track else (w / 2 + 4, h / 2 + 4)
+    occ.take((-reach[0], -reach[1], reach[0], reach[1]))
+    place_building(rng, blk, ctx, occ, (0.0, b - 5), (min(50.0, w), 6.0), 1)
+    scatter_trees(rng, blk, ctx, occ, int(rng.integers(4, 20)))
+    return occ
+
+
+def _pitch_lines(w: float, h: float) -> list[np.ndarray]:
+    outline = rect(0, 0, w, h)
+    circle = ellipse(0, 0, 9.15, 9.15, 24)
+    box = [rect(s * (w / 2 - 8.25), 0, 16.5, 40.3) for s in (-1, 1)]
+    closed = [np.concatenate([p, p[:1]]) for p in (outline, circle, *box)]
+    return [*closed, np.array([[0.0, -h / 2], [0.0, h / 2]])]
+
+
+def campus(rng: np.random.Generator, blk: Block, ctx: Ctx) -> tuple[Occupancy, float]:
+    """A location block: a distinctive target building at the centre with mixed surroundings.
+
+    Returns the occupancy and the target's roof height (the drone cameras aim at it).
+    """
+    a, b = blk.a, blk.b
+    ctx.area(blk, S.LAWN if rng.random() < 0.6 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    occ = Occupancy()
+    height = _target(rng, blk, ctx, occ)
+    if rng.random() < 0.6:
+        ctx.area(blk, S.PAVING, rect(0, rng.choice([-1, 1]) * (b - 6), rng.uniform(12, 30), 12))
+    for _ in range(int(rng.integers(1, 3))):
+        ctx.stroke(blk, S.PAVING, _path(rng, a, b), 3.0)
+    for _ in range(int(rng.integers(0, 6))):
+        c = (rng.uniform(-a + 12, a - 12), rng.uniform(-b + 12, b - 12))
+        size = (rng.uniform(10, 28), rng.uniform(10, 24))
+        place_building(rng, blk, ctx, occ, c, size, int(rng.integers(1, 7)), str(rng.choice(["rect", "L"])))
+    if rng.random() < 0.5:
+        _corner_lot(rng, blk, ctx, occ)
+    scatter_trees(rng, blk, ctx, occ, int(rng.integers(10, 45)))
+    return occ, height
+
+
+def _target(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> float:
+    style = str(rng.choice(["rect", "L", "court", "U", "tower"], p=[0.25, 0.25, 0.2, 0.15, 0.15]))
+    w, h = span(rng, 32, max(33, min(72, 1.2 * blk.a))), span(rng, 26, max(27, min(58, 1.2 * blk.b)))
+    angle = 0.0 if rng.random() < 0.55 else rng.uniform(-0.6, 0.6)
+    s = fit_turned(w, h, angle, 2 * blk.a - 36, 2 * blk.b - 36)
+    storeys = int(rng.choice(np.arange(2, 14), p=np.linspace(2, 1, 12) / np.linspace(2, 1, 12).sum()))
+    if style == "tower":
+        podium = rotate(rect(0, 0, w * s, h * s), angle)
+        occ.take(bbox(podium))
+        group, z = ctx.building(rng, blk, [podium], 2, units=False)
+        top = z + min(storeys + 2, 13) * S.STOREY_M
+        roof = _jitter(rng, FLAT_ROOFS[int(rng.integers(len(FLAT_ROOFS)))])
+        tower = blk.world(rotate(rect(0, 0, w * s * 0.5, h * s * 0.55), angle))
+        ctx.prisms.add_part(tower, group, z, top, roof, _jitter(rng, WALLS[int(rng.integers(len(WALLS)))]))
+        return top
+    parts = [rotate(p, angle) for p in footprint(rng, w * s, h * s, style)]
+    occ.take(bbox(np.concatenate(parts)))
+    return ctx.building(rng, blk, parts, storeys)[1]
+
+
+def _corner_lot(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> None:
+    w, h = rng.uniform(26, 42), rng.uniform(18, 28)
+    sx, sy = rng.choice([-1, 1], 2)
+    x0, y0 = (blk.a - 2 - w if sx > 0 else -blk.a + 2), (blk.b - 2 - h if sy > 0 else -blk.b + 2)
+    box = (x0, y0, x0 + w, y0 + h)
+    if occ.free(box):
+        occ.take(box)
+        parking_lot(rng, blk, ctx, box, rng.uniform(0.3, 0.9))
+
+
+def street_trees(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> None:
+    """A row of trees just inside the block edge, skipping spots taken by buildings."""
+    step = rng.uniform(9, 14)
+    a, b = blk.a - 1.5, blk.b - 1.5
+    xs, ys = np.arange(-a, a, step), np.arange(-b, b, step)
+    edge = np.concatenate(
+        [np.stack([xs, np.full_like(xs, s * b)], 1) for s in (-1, 1)]
+        + [np.stack([np.full_like(ys, s * a), ys], 1) for s in (-1, 1)]
+    )
+    for p in edge[occ.free_points(edge, 2.5)]:
+        ctx.tree(blk.world(p), rng, 0.9)
+
+
+KINDS = (  # (weight, generator) of ordinary blocks
+    (0.25, houses),
+    (0.2, perimeter),
+    (0.1, towers),
+    (0.1, industrial),
+    (0.13, park),
+    (0.08, parking),
+    (0.05, sports),
+)

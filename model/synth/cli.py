@@ -1,0 +1,70 @@
+"""``asa-synth``: generate a synthetic University-1652-style cross-view benchmark.
+
+Example: ``asa-synth --out /tmp/s --seed 0`` writes the demo-sized set (160 train, 60 test, 20 distractor
+locations, 12 drone views each, 256 px). Bad arguments end with one ``asa-synth: error: ...`` line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from model.synth.scene import SynthError
+from model.synth.writer import SynthConfig, default_workers, generate
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage block: scripts grep for it
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = SynthConfig(out=Path("."), seed=0)
+    p = _Parser(
+        prog="asa-synth",
+        description="Generate a synthetic University-1652-style cross-view benchmark (drone vs satellite).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="ROOT", help="dataset root to create")
+    p.add_argument("--seed", required=True, type=int, metavar="S", help="world and rendering seed")
+    p.add_argument("--train-locations", type=int, default=d.train_locations, metavar="N", help="train places")
+    p.add_argument("--test-locations", type=int, default=d.test_locations, metavar="M", help="query places")
+    p.add_argument("--distractors", type=int, default=d.distractors, metavar="D", help="gallery-only places")
+    p.add_argument("--views", type=int, default=d.views, metavar="V", help="drone views per location")
+    p.add_argument("--size", type=int, default=d.size, metavar="PX", help="image side in pixels")
+    p.add_argument("--world", metavar="GEOTIFF", help="RGB(A) GeoTIFF as flat ground instead of a city")
+    p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="render processes")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing asa-synth set in ROOT")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = SynthConfig(
+        out=args.out,
+        seed=args.seed,
+        train_locations=args.train_locations,
+        test_locations=args.test_locations,
+        distractors=args.distractors,
+        views=args.views,
+        size=args.size,
+        world=args.world,
+        workers=args.workers,
+        overwrite=args.overwrite,
+    )
+    try:
+        generate(config, progress=not args.quiet)
+    except SynthError as error:
+        print(f"{parser.prog}: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"{parser.prog}: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""Painter's-algorithm drawing of extruded buildings and tree crowns over an already rendered ground.
+
+Far things are drawn first: buildings by the distance of their centroid (parts of one building together,
+lower parts before the boxes standing on them), trees by their crown's distance. Orthographic (satellite)
+views draw no walls and order by height instead. Walls facing away from the camera are culled, the rest
+are shaded by their orientation to the sun; storeys get window bands when they are big enough to see.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from model.synth import scene as S
+from model.synth.camera import HAZE_M, Camera, Look
+
+if TYPE_CHECKING:
+    from model.synth.world import World
+
+NEAR_M = 1.0
+FAR_M = 800.0  # beyond the farthest ground a drone view sees
+GLASS = np.array([38, 48, 64], np.float32)
+
+
+@dataclass
+class Geometry:
+    """Per-world arrays derived once from the prisms (cached on the world object)."""
+
+    part_of: np.ndarray  # vertex -> part
+    following: np.ndarray  # vertex -> next vertex of its part
+    normals: np.ndarray  # outward unit normal of the wall starting at each vertex
+    centre: np.ndarray  # (P, 3) part centres
+    group_centre: np.ndarray  # (G, 3)
+    group_top: np.ndarray  # (G,)
+
+
+def geometry(world: World) -> Geometry:
+    cached = getattr(world, "_geometry", None)
+    if cached is None:
+        cached = _geometry(world.prisms)
+        world._geometry = cached
+    return cached
+
+
+def _geometry(prisms: S.Prisms) -> Geometry:
+    part_of, following = prisms.part_of(), prisms.following()
+    edge = prisms.verts[following] - prisms.verts
+    normals = np.stack([edge[:, 1], -edge[:, 0]], axis=1)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
+    centre = np.column_stack([prisms.centroids(), (prisms.z0 + prisms.z1) / 2])
+    groups = int(prisms.group.max()) + 1 if len(prisms) else 0
+    weight = np.bincount(prisms.group, minlength=groups).astype(np.float64)
+    group_centre = (
+        np.stack([np.bincount(prisms.group, centre[:, k], minlength=groups) for k in range(3)], axis=1)
+        / np.maximum(weight, 1)[:, None]
+    )
+    group_top = np.zeros(groups)
+    np.maximum.at(group_top, prisms.group, prisms.z1)
+    return Geometry(part_of, following, normals, centre, group_centre, group_top)
+
+
+def sun_vector(sun: tuple[float, float]) -> np.ndarray:
+    azimuth, elevation = (math.radians(v) for v in sun)
+    return np.array(
+        [
+            math.sin(azimuth) * math.cos(elevation),
+            math.cos(azimuth) * math.cos(elevation),
+            math.sin(elevation),
+        ]
+    )
+
+
+class _Painter:
+    """Where one view's polygons go: the image, and the building cover mask when one is asked for."""
+
+    def __init__(self, image: Image.Image, cover: Image.Image | None) -> None:
+        self.draw = ImageDraw.Draw(image)
+        self.cover = ImageDraw.Draw(cover) if cover is not None else None
+
+    def polygon(self, xy: list[float], fill: tuple[int, int, int], solid: bool = True) -> None:
+        self.draw.polygon(xy, fill=fill)
+        if self.cover is not None and solid:
+            self.cover.polygon(xy, fill=255)
+
+    def disc(self, box: list[float], fill: tuple[int, int, int]) -> None:
+        self.draw.ellipse(box, fill=fill)
+        if self.cover is not None:
+            self.cover.ellipse(box, fill=0)  # crowns hide the buildings behind them
+
+
+class _Shading:
+    """Sun shading (Lambert plus ambient, normalised so a flat roof keeps its colour) and haze, vectorised."""
+
+    def __init__(self, world: World, camera: Camera, look: Look) -> None:
+        self.sun = sun_vector(world.sun)
+        self.flat = 0.6 + 0.5 * max(float(self.sun[2]), 0.0)
+        self.haze = np.array(look.haze_rgb, np.float64)
+        self.strength = 0.0 if camera.ortho else look.haze
+        self.position = camera.position
+
+    def fog(self, points: np.ndarray) -> np.ndarray:
+        if self.strength <= 0:
+            return np.zeros(len(points))
+        return self.strength * (1 - np.exp(-np.linalg.norm(points - self.position, axis=1) / HAZE_M))
+
+    def shade(self, normals: np.ndarray) -> np.ndarray:
+        dot = normals @ self.sun[: normals.shape[1]]
+        return (0.6 + 0.5 * np.maximum(dot, 0.0)) / self.flat
+
+    def colours(self, rgb: np.ndarray, shade: np.ndarray, fog: np.ndarray) -> list[tuple[int, int, int]]:
+        c = rgb * (shade * (1 - fog))[:, None] + self.haze * fog[:, None]
+        return [tuple(v) for v in np.clip(c, 0, 255).astype(int).tolist()]
+
+
+def draw_objects(
+    world: World, camera: Camera, look: Look, image: Image.Image, cover: Image.Image | None
+) -> None:
+    """Draw the world's prisms and trees seen by ``camera`` into ``image`` (and the building ``cover``).
+
+    Everything a view needs is computed for all visible parts, walls, windows and trees at once; the
+    painter's loop then only issues the draw calls.
+    """
+    prisms, trees = world.prisms, world.trees
+    if not len(prisms) and not len(trees):
+        return
+    painter, shading, geo = _Painter(image, cover), _Shading(world, camera, look), geometry(world)
+    base, base_depth = camera.project(np.column_stack([prisms.verts, prisms.z0[geo.part_of]]))
+    top, top_depth = camera.project(np.column_stack([prisms.verts, prisms.z1[geo.part_of]]))
+    parts = _visible_parts(prisms, camera, base, top, np.minimum(base_depth, top_depth))
+    fog = np.zeros(len(prisms))
+    fog[parts] = shading.fog(geo.centre[parts])
+    walls = {} if camera.ortho else _wall_calls(prisms, geo, camera, shading, parts, base, top, fog)
+    roofs = _roof_calls(prisms, camera, shading, parts, top, fog)
+    crowns, crown_uv, crown_r = _visible_trees(trees, camera)
+    discs = _tree_calls(trees, camera, shading, crowns, crown_uv, crown_r)
+    for kind, index in _order(prisms, trees, geo, camera, parts, crowns):
+        if kind == 0:
+            for quad, colour, windows, glass in walls.get(index, ()):
+                painter.polygon(quad, colour)
+                for xy in windows:
+                    painter.polygon(xy, glass, solid=False)
+            for xy, colour in roofs.get(index, ()):
+                painter.polygon(xy, colour)
+        else:
+            for box, colour in discs[index]:
+                painter.disc(box, colour)
+
+
+def _visible_parts(prisms: S.Prisms, camera: Camera, base, top, depth) -> np.ndarray:
+    if not len(prisms):
+        return np.zeros(0, np.int64)
+    starts = prisms.start[:-1]
+    both = np.concatenate([base, top], axis=1)  # u0 v0 u1 v1
+    u = np.minimum(both[:, 0], both[:, 2]), np.maximum(both[:, 0], both[:, 2])
+    v = np.minimum(both[:, 1], both[:, 3]), np.maximum(both[:, 1], both[:, 3])
+    n = camera.size
+    ok = np.minimum.reduceat(u[0], starts) < n
+    ok &= np.maximum.reduceat(u[1], starts) > 0
+    ok &= np.minimum.reduceat(v[0], starts) < n
+    ok &= np.maximum.reduceat(v[1], starts) > 0
+    if not camera.ortho:
+        ok &= np.minimum.reduceat(depth, starts) > NEAR_M
+        ok &= np.minimum.reduceat(depth, starts) < FAR_M
+    return np.flatnonzero(ok)
+
+
+def _visible_trees(trees: S.Trees, camera: Camera):
+    if not len(trees):
+        return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
+    centre = np.column_stack([trees.xy, trees.top - trees.radius])
+    uv, depth = camera.project(centre)
+    radius = camera.focal * trees.radius / np.maximum(depth, NEAR_M)
+    n = camera.size
+    ok = (uv[:, 0] + radius > 0) & (uv[:, 0] - radius < n) & (uv[:, 1] + radius > 0) & (uv[:, 1] - radius < n)
+    ok &= radius > 0.35
+    if not camera.ortho:
+        ok &= (depth > NEAR_M) & (depth < FAR_M)
+    index = np.flatnonzero(ok)
+    return index, uv[index], radius[index]
+
+
+def _order(prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, parts, crowns):
+    """(kind, index) pairs far to near: kind 0 = building part, 1 = tree."""
+    group = prisms.group[parts]
+    tree_centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
+    if camera.ortho:
+        first = np.concatenate([geo.group_top[group], trees.top[crowns]])
+        last = np.concatenate([prisms.z1[parts], np.zeros(len(crowns))])
+    else:
+        C = camera.position
+        first = -np.concatenate(
+            [np.linalg.norm(geo.group_centre[group] - C, axis=1), np.linalg.norm(tree_centre - C, axis=1)]
+        )
+        last = -np.concatenate([np.linalg.norm(geo.centre[parts] - C, axis=1), np.zeros(len(crowns))])
+    uid = np.concatenate([group, len(geo.group_top) + crowns])
+    z0 = np.concatenate([prisms.z0[parts], np.zeros(len(crowns))])
+    order = np.lexsort((last, z0, uid, first))
+    kinds = np.concatenate([np.zeros(len(parts), np.int64), np.ones(len(crowns), np.int64)])
+    return zip(kinds[order], np.concatenate([parts, crowns])[order], strict=True)
+
+
+def _wall_calls(prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shading, parts, base, top, fog):
+    """part -> [(wall quad, colour, window quads, glass colour)], camera-facing walls far to near."""
+    C = camera.position
+    visible = np.zeros(len(prisms), bool)
+    visible[parts] = True
+    v = np.flatnonzero(visible[geo.part_of])
+    v = v[(((C[:2] - prisms.verts[v]) * geo.normals[v]).sum(axis=1) > 0) & ~prisms.hidden[v]]
+    if not len(v):
+        return {}
+    w, p = geo.following[v], geo.part_of[v]
+    order = np.lexsort((-np.linalg.norm((prisms.verts[v] + prisms.verts[w]) / 2 - C[:2], axis=1), p))
+    v, w, p = v[order], w[order], p[order]
+    shade = shading.shade(geo.normals[v])
+    colours = shading.colours(prisms.wall[p], shade, fog[p])
+    glass = shading.colours(GLASS + 0.25 * prisms.wall[p], shade, fog[p])
+    quads = (np.stack([base[v], base[w], top[w], top[v]], axis=1) - 0.5).reshape(len(v), 8).tolist()
+    windows = _window_quads(prisms, camera, v, w, p, base, top)
+    calls: dict[int, list] = {}
+    for k, part in enumerate(p.tolist()):
+        calls.setdefault(part, []).append((quads[k], colours[k], windows[k], glass[k]))
+    return calls
+
+
+def _window_quads(prisms: S.Prisms, camera: Camera, v, w, p, base, top) -> list[list[list[float]]]:
+    """Per wall, one glass band per storey, when a storey is at least 5 (supersampled) pixels tall."""
+    storeys = ((prisms.z1[p] - prisms.z0[p] + 0.3) // S.STOREY_M).astype(int)
+    tall = np.linalg.norm(top[v] - base[v], axis=1)
+    counts = np.where((storeys >= 1) & ~prisms.ridge[p] & (tall >= 5 * storeys), storeys, 0)
+    total = int(counts.sum())
+    if not total:
+        return [[] for _ in range(len(v))]
+    wall = np.repeat(np.arange(len(v)), counts)
+    storey = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    lo = prisms.z0[p][wall] + storey * S.STOREY_M + 1.0
+    hi = np.minimum(lo + 1.3, prisms.z1[p][wall] - 0.3)
+    p0 = prisms.verts[v][wall]
+    along = prisms.verts[w][wall] - p0
+    corners = np.empty((total, 4, 3))
+    for c, (t, z) in enumerate(((0.07, lo), (0.93, lo), (0.93, hi), (0.07, hi))):
+        corners[:, c, :2] = p0 + t * along
+        corners[:, c, 2] = z
+    uv, _ = camera.project(corners.reshape(-1, 3))
+    flat = (uv - 0.5).reshape(total, 8).tolist()
+    ends = np.cumsum(counts).tolist()
+    return [flat[e - n : e] for e, n in zip(ends, counts.tolist(), strict=True)]
+
+
+def _roof_calls(prisms: S.Prisms, camera: Camera, shading: _Shading, parts, top, fog) -> dict[int, list]:
+    """part -> [(roof polygon, colour)]: flat roofs whole, pitched-looking ones as two lit halves."""
+    if not camera.ortho:
+        parts = parts[camera.position[2] > prisms.z1[parts]]  # a roof above the camera is not seen
+    colours = shading.colours(prisms.roof[parts].astype(np.float64), np.ones(len(parts)), fog[parts])
+    xy = top - 0.5
+    calls = {}
+    for part, colour in zip(parts.tolist(), colours, strict=True):
+        s, e = prisms.start[part], prisms.start[part + 1]
+        if prisms.ridge[part] and e - s == 4:
+            calls[part] = _ridge_roof(prisms, camera, shading, part, fog[part])
+        else:
+            calls[part] = [(xy[s:e].ravel().tolist(), colour)]
+    return calls
+
+
+def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog: float) -> list:
+    """Two halves either side of the long axis, each lit as a 30° slope facing its side."""
+    v = prisms.verts[prisms.start[p] : prisms.start[p] + 4]
+    if np.linalg.norm(v[1] - v[0]) < np.linalg.norm(v[2] - v[1]):
+        v = np.roll(v, -1, axis=0)  # v0 -> v1 is now a long side
+    m12, m30 = (v[1] + v[2]) / 2, (v[3] + v[0]) / 2
+    halves = np.stack([np.stack([v[0], v[1], m12, m30]), np.stack([m30, m12, v[2], v[3]])])
+    out = halves.mean(axis=1) - (m12 + m30) / 2
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    normals = np.column_stack([0.5 * out, np.full(2, 0.866)])
+    colours = shading.colours(
+        np.tile(prisms.roof[p].astype(np.float64), (2, 1)), shading.shade(normals), np.full(2, fog)
+    )
+    corners = np.concatenate([halves.reshape(8, 2), np.full((8, 1), prisms.z1[p])], axis=1)
+    uv, _ = camera.project(corners)
+    return list(zip((uv - 0.5).reshape(2, 8).tolist(), colours, strict=True))
+
+
+def _tree_calls(trees: S.Trees, camera: Camera, shading: _Shading, crowns, uv, radius) -> dict[int, list]:
+    """tree -> [(ellipse box, colour)]: the crown, and a lit cap towards the sun on crowns big enough."""
+    centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
+    lit_uv, _ = camera.project(centre + 0.35 * trees.radius[crowns, None] * shading.sun)
+    fog = shading.fog(centre)
+    rgb = trees.colour[crowns].astype(np.float64)
+    dark = shading.colours(rgb, np.full(len(crowns), 0.82), fog)
+    lit = shading.colours(rgb, np.full(len(crowns), 1.12), fog)
+    r = radius[:, None]
+    boxes = np.concatenate([uv - 0.5 - r, uv - 0.5 + r], axis=1).tolist()
+    caps = np.concatenate([lit_uv - 0.5 - 0.6 * r, lit_uv - 0.5 + 0.6 * r], axis=1).tolist()
+    calls = {}
+    for k, t in enumerate(crowns.tolist()):
+        calls[t] = [(boxes[k], dark[k]), (caps[k], lit[k])] if radius[k] >= 2.0 else [(boxes[k], dark[k])]
+    return calls
