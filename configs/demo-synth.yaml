@@ -1,12 +1,14 @@
 # The demo model: trained from scratch on the synthetic benchmark (asa-synth) on a 2-core CPU.
 # Exact commands, timing and measured metrics: docs/models/demo-synth.md.
+# Differences from the paper's recipe, because this backbone has no ImageNet weights and trains from scratch:
+# AdamW with a 5-epoch warm-up instead of SGD, one learning rate for all groups, dropout 0.2 instead of 0.5.
 model:
   backbone: vit_micro        # 128-d, depth 4, 4 heads, patch 16: 0.65M parameters
   img_size: 128
   num_parts: 2
   strategy: soft
   bottleneck_dim: 512
-  dropout: 0.5
+  dropout: 0.2
 data:
   root: null                 # pass --data
   satellite_repeats: 3
@@ -14,19 +16,19 @@ data:
   color_jitter: 0.2
   workers: 2
 optim:
+  optimizer: adamw
   batch_size: 32
-  epochs: 60
-  lr_heads: 0.03
-  lr_backbone: 0.03          # from scratch: no ImageNet weights for this shape
-  momentum: 0.9
-  nesterov: true
-  weight_decay: 0.0005
-  milestones: [40, 55]
+  epochs: 150
+  lr_heads: 0.003
+  lr_backbone: 0.003
+  weight_decay: 0.05
+  warmup_epochs: 5
+  milestones: [120, 140]
   gamma: 0.1
 loss:
   triplet_margin: 0.3
   triplet_weight: 1.0
 run:
   seed: 0
-  checkpoint_every: 20
-  eval_every: 0
+  checkpoint_every: 25
+  eval_every: 25
