@@ -18,6 +18,8 @@ from model.network import ASANet
 
 FORMAT = "asa-geoloc-checkpoint"
 FORMAT_VERSION = "1"
+# The committed demo model (docs/models/demo-synth.md): the default checkpoint of the command-line tools.
+DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "demo-synth.safetensors"
 
 
 class CheckpointError(ValueError):

@@ -294,11 +294,18 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from model.checkpoint import DEMO_CHECKPOINT
+
     parser = argparse.ArgumentParser(
         prog="asa-eval",
         description="Evaluate a checkpoint on a University-1652-layout test set (both directions).",
     )
-    parser.add_argument("--checkpoint", required=True, type=Path, help="asa-geoloc .safetensors checkpoint")
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=DEMO_CHECKPOINT,
+        help="asa-geoloc .safetensors checkpoint (default: the demo model)",
+    )
     parser.add_argument(
         "--data", required=True, type=Path, help="dataset root (holding test/) or the test folder"
     )

@@ -20,6 +20,7 @@ from pathlib import Path
 from PIL import Image
 from tqdm import tqdm
 
+from model.geotags import COLUMNS as GEOTAG_COLUMNS
 from model.synth import scene as S
 from model.synth.camera import RINGS, drone_views, satellite_view
 from model.synth.geo import footprint_geojson
@@ -206,7 +207,7 @@ def _write_geotags(world: World, path: Path) -> None:
     half = S.TILE_FOOTPRINT_M / 2
     with path.open("w", newline="") as f:
         writer = csv.writer(f, lineterminator="\n")
-        writer.writerow(["id", "split", "lat", "lon", "footprint"])
+        writer.writerow(GEOTAG_COLUMNS)
         for loc in sorted(world.locations, key=lambda loc: loc.id):
             lon, lat = world.frame.to_lonlat(loc.east, loc.north)
             fp = footprint_geojson(world.frame, loc.east, loc.north, half)
