@@ -43,8 +43,14 @@ from model.vit import load_pretrained
 
 STATE_FILE = "last.state.pt"
 LAST_CHECKPOINT = "last.safetensors"
-# Settings that may differ when resuming a run (extending it); anything else must match the saved config.
-RESUMABLE_CHANGES = {("optim", "epochs"), ("run", "eval_every"), ("run", "checkpoint_every")}
+# Settings that may differ when resuming a run (extending or shortening it, moving its lr steps); anything
+# else must match the saved config.
+RESUMABLE_CHANGES = {
+    ("optim", "epochs"),
+    ("optim", "milestones"),
+    ("run", "eval_every"),
+    ("run", "checkpoint_every"),
+}
 
 
 class ConfigError(ValueError):
