@@ -31,4 +31,4 @@ loss:
 run:
   seed: 0
   checkpoint_every: 25
-  eval_every: 25
+  eval_every: 0              # the documented run passes --set run.eval_every=25 with a test root

@@ -9,13 +9,18 @@ and patches; the only Python loop is over k-means rounds.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor, nn
 
 Strategy = Literal["soft", "kmeans-hard", "uniform"]
-STRATEGIES: tuple[str, ...] = ("soft", "kmeans-hard", "uniform")
+STRATEGIES: tuple[str, ...] = get_args(Strategy)
+
+
+def check_strategy(strategy: str) -> None:
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
 
 
 def semantic_values(tokens: Tensor) -> Tensor:
@@ -139,8 +144,7 @@ def aggregate_parts(
     semantic values, matching part k across views. Computed in at least float32 (fp16 squared
     distances overflow and min-max ratios lose precision), returned in the input dtype.
     """
-    if strategy not in STRATEGIES:
-        raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
+    check_strategy(strategy)
     n = tokens.shape[1]
     if not 1 <= num_parts <= n:
         raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
@@ -174,8 +178,7 @@ class AdaptiveSemanticAggregation(nn.Module):
         iters: int = 50,
     ) -> None:
         super().__init__()
-        if strategy not in STRATEGIES:
-            raise ValueError(f"unknown ASA strategy {strategy!r}; choose one of {STRATEGIES}")
+        check_strategy(strategy)  # at construction, not at the first forward
         self.num_parts, self.strategy, self.alpha, self.beta, self.iters = (
             num_parts,
             strategy,

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from model.asa import Strategy
 from model.vit import PRESETS
 
 
@@ -17,7 +18,7 @@ class ModelConfig(BaseModel):
     backbone: str = Field("vit_small_fsra", description="a preset of model.vit.PRESETS")
     img_size: int = Field(256, gt=0)
     num_parts: int = Field(2, ge=1, le=8)
-    strategy: Literal["soft", "kmeans-hard", "uniform"] = "soft"
+    strategy: Strategy = "soft"
     alpha: float = Field(1.0, gt=0)
     beta: float = Field(0.0, ge=0)
     kmeans_iters: int = Field(50, ge=0)
@@ -118,3 +119,12 @@ class TrainConfig(Strict):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     loss: LossConfig = Field(default_factory=LossConfig)
     run: RunConfig = Field(default_factory=RunConfig)
+
+    @model_validator(mode="after")
+    def _check_evaluation(self) -> TrainConfig:
+        # Caught before training starts rather than silently never evaluating.
+        if self.run.eval_every and not self.data.test_root:
+            raise ValueError("run.eval_every needs data.test_root (a root holding test/)")
+        if self.data.test_geotags and not self.data.test_root:
+            raise ValueError("data.test_geotags needs data.test_root")
+        return self

@@ -369,7 +369,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False) -> ASA
         record = {"epoch": trainer.epoch + 1, "lr": trainer.learning_rates()} | trainer.train_epoch()
         trainer.epoch += 1
         trainer.scheduler.step()
-        if config.run.eval_every and trainer.epoch % config.run.eval_every == 0 and config.data.test_root:
+        if config.run.eval_every and trainer.epoch % config.run.eval_every == 0:
             record["eval"] = evaluate_during_training(trainer)
         if processes.is_main:
             finished = trainer.epoch == config.optim.epochs

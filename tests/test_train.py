@@ -86,6 +86,8 @@ def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "absent.yaml")
     assert load_config(None, ["optim.milestones=[5, 9]", "model.strategy=uniform"]).optim.milestones == [5, 9]
+    with pytest.raises(ConfigError, match="test_root"):
+        load_config(None, ["run.eval_every=5"])
 
 
 def test_training_lowers_the_loss_and_writes_the_run_folder(train_root, tmp_path):
