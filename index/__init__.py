@@ -1,1 +1,8 @@
-"""Gallery ingestion and the FAISS + SQLite store (filled by the index issue)."""
+"""The gallery index: ingestion (image folders, GeoTIFF tiles, flight records), the build job, and the
+FAISS + SQLite store that the service searches. Depends on `model`, never on `service`."""
+
+from index.gallery import GalleryIndex, Near, SearchHit
+from index.records import GalleryRecord, Window
+from index.store import IndexFormatError, Manifest
+
+__all__ = ["GalleryIndex", "GalleryRecord", "IndexFormatError", "Manifest", "Near", "SearchHit", "Window"]

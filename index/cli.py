@@ -1,0 +1,245 @@
+"""`asa-index build | info | query | merge`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model.checkpoint import DEMO_CHECKPOINT
+
+PROG = "asa-index"
+
+
+def _near(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, radius = (float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"expected lat,lon,radius_m (e.g. 47.37,8.54,500), got {text!r}"
+        ) from exc
+    return lat, lon, radius
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Build, inspect, query and merge gallery indexes."
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    build = commands.add_parser("build", help="embed a geo-tagged gallery into a new index directory")
+    build.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
+    build.add_argument(
+        "--out", type=Path, required=True, help="index directory to write (replaced atomically)"
+    )
+    build.add_argument(
+        "--view",
+        choices=("satellite", "drone"),
+        required=True,
+        help="which branch the gallery is: satellite tiles (/localize) or drone images (/navigate)",
+    )
+    build.add_argument(
+        "--images",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="image folder (recursive); pair each with a --geotags table",
+    )
+    build.add_argument(
+        "--geotags",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="CSV",
+        help="table with id (or path), lat, lon[, footprint] for the matching --images",
+    )
+    build.add_argument(
+        "--geotiff", type=Path, nargs="+", default=[], metavar="FILE", help="orthomosaics to tile"
+    )
+    build.add_argument("--tile-size-m", type=_positive_float, help="GeoTIFF tile side in ground metres")
+    build.add_argument(
+        "--stride-m", type=_positive_float, help="GeoTIFF tile stride (default: the tile size)"
+    )
+    build.add_argument(
+        "--scales",
+        type=_positive_float,
+        nargs="+",
+        default=[1.0],
+        help="tile-size multipliers, e.g. 0.75 1 1.5",
+    )
+    build.add_argument("--max-nodata", type=float, default=0.5, help="skip tiles with more nodata than this")
+    build.add_argument(
+        "--flights",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="UAV flight-record folder (EXIF GPS/time, optional pose table)",
+    )
+    build.add_argument(
+        "--index-key", default="Flat", help="FAISS factory string, e.g. IVF1024,Flat or HNSW32"
+    )
+    build.add_argument("--auto", action="store_true", help="pick the index type by gallery size and budget")
+    build.add_argument("--memory-budget", default="4G", help="for --auto: index memory budget (e.g. 4G)")
+    build.add_argument("--trained-from", type=Path, help="reuse this index's trained quantizer (for merging)")
+    build.add_argument("--batch-size", type=int, default=32)
+    build.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    build.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    build.add_argument("--no-progress", action="store_true")
+
+    info = commands.add_parser("info", help="print an index's manifest and counts")
+    info.add_argument("index", type=Path)
+    info.add_argument("--json", action="store_true")
+
+    query = commands.add_parser("query", help="localize image(s) against an index")
+    query.add_argument("index", type=Path)
+    query.add_argument("images", type=Path, nargs="+")
+    query.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
+    query.add_argument("--top-k", type=int, default=5)
+    query.add_argument("--near", type=_near, help="lat,lon,radius_m: search only items within the radius")
+    query.add_argument("--device", default="cpu")
+    query.add_argument("--json", action="store_true", help="print GeoJSON FeatureCollections")
+
+    merge = commands.add_parser("merge", help="combine indexes built separately into one")
+    merge.add_argument("out", type=Path)
+    merge.add_argument("shards", type=Path, nargs="+")
+    return parser
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from index.build import BuildOptions, build_index
+    from index.faiss_index import parse_memory
+    from index.sources import GeoTiffOptions, SourceError, Sources
+    from index.store import read_manifest
+
+    if len(args.images) != len(args.geotags):
+        raise SourceError(
+            f"{len(args.images)} --images but {len(args.geotags)} --geotags: give one table per folder"
+        )
+    if args.batch_size < 1 or args.workers < 0:
+        raise SourceError("--batch-size must be >= 1 and --workers >= 0")
+    tiling = None
+    if args.geotiff:
+        if args.tile_size_m is None:
+            raise SourceError("--geotiff needs --tile-size-m")
+        tiling = GeoTiffOptions(
+            args.tile_size_m, args.stride_m or args.tile_size_m, tuple(args.scales), args.max_nodata
+        )
+    sources = Sources(
+        list(zip(args.images, args.geotags, strict=True)), list(args.geotiff), tiling, list(args.flights)
+    )
+    if not (sources.images or sources.geotiffs or sources.flights):
+        raise SourceError("no source: give --images DIR --geotags CSV, --geotiff FILE..., or --flights DIR")
+    factory = "auto" if args.auto else args.index_key
+    if args.trained_from is not None:
+        factory = read_manifest(args.trained_from).factory
+    options = BuildOptions(
+        view=args.view,
+        factory=factory,
+        memory_budget=parse_memory(args.memory_budget),
+        batch_size=args.batch_size,
+        workers=args.workers,
+        trained_from=args.trained_from,
+    )
+    manifest = build_index(args.out, sources, args.checkpoint, options, args.device, not args.no_progress)
+    if manifest is not None:
+        print(
+            f"{args.out}: {manifest.count} {manifest.view} vectors, {manifest.factory}, "
+            f"{manifest.build_seconds:.1f} s"
+        )
+    return 0
+
+
+def format_info(manifest: dict, path: Path) -> str:
+    recall = manifest.get("recall")
+    if recall:
+        recall_text = f"@1 {recall['at_1']:.3f}  @10 {recall['at_10']:.3f} on {recall['queries']} queries"
+    else:
+        recall_text = "exact search" if manifest["factory"] == "Flat" else "not measured"
+    model = manifest["model"]
+    lines = [
+        f"index      {path}",
+        f"view       {manifest['view']}  ({manifest['count']} vectors, {manifest['dim']}-d, "
+        f"{manifest['metric']})",
+        f"factory    {manifest['factory']}  search params {manifest['search_params'] or '-'}",
+        f"recall     {recall_text}",
+        f"checkpoint {manifest['checkpoint_sha256']}  ({model['backbone']}, {model['img_size']} px, "
+        f"K={model['num_parts']})",
+        f"built      {manifest['built_at']} in {manifest['build_seconds']:.1f} s",
+        *(f"source     {s}" for s in manifest["sources"]),
+    ]
+    return "\n".join(lines)
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from index.gallery import GalleryIndex
+
+    index = GalleryIndex.open(args.index)
+    manifest = index.manifest.model_dump(mode="json")
+    index.close()
+    print(json.dumps(manifest, indent=2) if args.json else format_info(manifest, args.index))
+    return 0
+
+
+def run_query(args: argparse.Namespace) -> int:
+    from index.embed import Embedder
+    from index.faiss_index import IndexConfigError
+    from index.gallery import GalleryIndex, Near
+    from index.query import feature_collection, localize_files
+
+    if args.top_k < 1:
+        raise IndexConfigError(f"--top-k must be >= 1, got {args.top_k}")
+    missing = [str(p) for p in args.images if not p.is_file()]
+    if missing:
+        raise IndexConfigError(f"image(s) not found: {', '.join(missing)}")
+    embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
+    index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
+    near = Near(*args.near) if args.near else None
+    results = localize_files(embedder, index, [str(p) for p in args.images], args.top_k, near)
+    for image, hits in zip(args.images, results, strict=True):
+        if args.json:
+            print(json.dumps(feature_collection(hits, query=str(image))))
+            continue
+        print(f"{image}:")
+        for hit in hits:
+            where = (
+                f"{hit.record.lat:.6f}, {hit.record.lon:.6f}" if hit.record.has_position else "no position"
+            )
+            print(f"  {hit.rank:>3}  {hit.record.name:<32} score {hit.score:.4f}  ({where})")
+        if not hits:
+            print("  no gallery item matches (is --near too tight?)")
+    index.close()
+    return 0
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    from index.merge import merge_indexes
+
+    manifest = merge_indexes(args.out, args.shards)
+    print(f"{args.out}: {manifest.count} vectors from {len(args.shards)} shards")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from index.errors import USER_ERRORS
+
+    args = build_parser().parse_args(argv)
+    handler = {"build": run_build, "info": run_info, "query": run_query, "merge": run_merge}[args.command]
+    try:
+        return handler(args)
+    except USER_ERRORS as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

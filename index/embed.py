@@ -1,0 +1,53 @@
+"""Turning images into gallery/query descriptors with a checkpoint: the one place the index and the service
+call the model. Preprocessing is the evaluation transform of the model core (resize to the model's input
+size, ImageNet normalisation); the descriptor is `ASANet.describe` (unit norm, flip-summed by default)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from model.checkpoint import file_sha256, load_checkpoint
+from model.config import ModelConfig
+from model.network import ASANet
+from model.transforms import EvalTransform
+
+
+@dataclass
+class Embedder:
+    model: ASANet
+    checkpoint_sha256: str
+    device: torch.device
+    flip: bool = True
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", flip: bool = True) -> Embedder:
+        """Load a checkpoint (CheckpointError on a bad file) in eval mode on `device`."""
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        return cls(load_checkpoint(path, device), file_sha256(path), torch.device(device), flip)
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.model.config
+
+    @property
+    def dim(self) -> int:
+        return self.config.descriptor_dim
+
+    @property
+    def transform(self) -> EvalTransform:
+        return EvalTransform(self.config.img_size)
+
+    def describe_tensors(self, batch: torch.Tensor) -> np.ndarray:
+        """[B, 3, S, S] normalised images -> [B, dim] float32 descriptors."""
+        return self.model.describe(batch.to(self.device, non_blocking=True), flip=self.flip).cpu().numpy()
+
+    def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray:
+        transform = self.transform
+        return self.describe_tensors(torch.stack([transform(image) for image in images]))

@@ -1,0 +1,229 @@
+"""FAISS index construction: factory strings, the `--auto` choice, training, recall and search parameters.
+
+Vectors are unit-norm descriptors and the metric is L2 (FAISS returns squared L2 = 2 - 2 cos). Search
+parameters (nprobe, efSearch) are never set on the shared index: they travel with each search call as
+`SearchParameters*` objects, together with an optional `IDSelector`, so concurrent searches cannot interfere.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+
+from index.store import Recall
+
+RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
+RECALL_TARGET = 0.95  # recall@10 the build tunes nprobe / efSearch to reach
+MIN_TRAIN_PER_LIST = 39  # FAISS warns below 39 training points per centroid
+HNSW_DEFAULT_EF = 64
+IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
+
+
+class IndexConfigError(ValueError):
+    """A factory string, memory budget or search parameter that cannot be used."""
+
+
+def parse_memory(text: str) -> int:
+    """'4G', '512M', '1.5g', '1000000' -> bytes."""
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)[bB]?\s*", text)
+    if not match:
+        raise IndexConfigError(f"memory budget {text!r}: expected a number with an optional K/M/G/T suffix")
+    scale = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}[match.group(2).lower()]
+    return int(float(match.group(1)) * scale)
+
+
+def nlist_for(count: int) -> int:
+    """Inverted lists for N vectors: 4·sqrt(N) (the low end of FAISS's 4√N..16√N), a power of two."""
+    return max(1, 2 ** round(math.log2(4 * math.sqrt(max(count, 1)))))
+
+
+def bytes_per_vector(factory: str, dim: int) -> float:
+    """Rough resident bytes per vector of a factory string (for `--auto`); ids in IVF lists are 8 bytes."""
+    if factory == "Flat":
+        return 4 * dim
+    if factory.startswith("HNSW"):
+        m = int(re.match(r"HNSW(\d+)", factory).group(1))
+        return 4 * dim + 2 * m * 4 * 1.05  # level-0 links dominate
+    if "PQ" in factory:
+        m = int(re.search(r"PQ(\d+)", factory).group(1))
+        return m + 8
+    if "SQ8" in factory:
+        return dim + 8
+    return 4 * dim + 8  # IVF...,Flat
+
+
+def pq_subquantizers(dim: int, bytes_available: float) -> int:
+    """The largest PQ M (bytes per code) that divides dim and fits in bytes_available (at least 8)."""
+    for m in (192, 128, 96, 64, 48, 32, 24, 16, 12, 8):
+        if dim % m == 0 and m + 8 <= bytes_available:
+            return m
+    raise IndexConfigError(f"no PQ code size fits {bytes_available:.1f} bytes per vector for dimension {dim}")
+
+
+def auto_factory(count: int, dim: int, memory_budget: int) -> str:
+    """Index type by gallery size and memory budget, after FAISS's guidelines (notes §6).
+
+    Up to 1e5 vectors: exact Flat. 1e5..1e6: HNSW32 if it fits, else IVF(4√N),Flat, else IVF,PQ.
+    1e6..1e7: IVF65536_HNSW32 with Flat, SQ8 or PQ by budget. Beyond: OPQ + IVF + PQ.
+    """
+    per_vector = memory_budget / max(count, 1)
+
+    def fits(factory: str) -> bool:
+        return bytes_per_vector(factory, dim) <= per_vector
+
+    if count <= 100_000 and fits("Flat"):
+        return "Flat"
+    if count <= 1_000_000:
+        ivf = f"IVF{nlist_for(count)}"
+        for factory in ("HNSW32,Flat", f"{ivf},Flat", f"{ivf},SQ8"):
+            if fits(factory):
+                return factory
+        return f"{ivf},PQ{pq_subquantizers(dim, per_vector)}"
+    if count <= 10_000_000:
+        for factory in ("IVF65536_HNSW32,Flat", "IVF65536_HNSW32,SQ8"):
+            if fits(factory):
+                return factory
+        return f"IVF65536_HNSW32,PQ{pq_subquantizers(dim, per_vector)}"
+    m = pq_subquantizers(dim, min(per_vector, 64 + 8))
+    return f"OPQ{m},IVF262144_HNSW32,PQ{m}"
+
+
+def new_index(factory: str, dim: int) -> faiss.Index:
+    try:
+        return faiss.index_factory(dim, factory, faiss.METRIC_L2)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "invalid"
+        raise IndexConfigError(f"FAISS cannot build index {factory!r}: {first}") from exc
+
+
+def training_size(index: faiss.Index) -> int:
+    """Vectors to train on: 39 per inverted list (or 10k for PQ/other trained indexes), at least 10k."""
+    ivf = _ivf(index)
+    return max(10_000, MIN_TRAIN_PER_LIST * ivf.nlist) if ivf is not None else 10_000
+
+
+def _ivf(index: faiss.Index) -> faiss.IndexIVF | None:
+    try:
+        return faiss.extract_index_ivf(index)
+    except RuntimeError:
+        return None
+
+
+def _hnsw(index: faiss.Index) -> faiss.IndexHNSW | None:
+    downcast = faiss.downcast_index(index)
+    return downcast if isinstance(downcast, faiss.IndexHNSW) else None
+
+
+def default_search_params(index: faiss.Index) -> dict[str, int]:
+    if _ivf(index) is not None:
+        return {"nprobe": 16}
+    if _hnsw(index) is not None:
+        return {"efSearch": HNSW_DEFAULT_EF}
+    return {}
+
+
+def search_parameters(
+    index: faiss.Index, params: dict[str, int], selector: faiss.IDSelector | None = None
+) -> faiss.SearchParameters:
+    """A per-call parameter object for this index type; unknown keys are an IndexConfigError."""
+    allowed = set(default_search_params(index))
+    unknown = set(params) - allowed
+    if unknown:
+        raise IndexConfigError(
+            f"search parameter(s) {sorted(unknown)} do not apply to this index (it takes {sorted(allowed)})"
+        )
+    for key, value in params.items():
+        if not isinstance(value, int) or value < 1:
+            raise IndexConfigError(f"search parameter {key} must be a positive integer, got {value!r}")
+    if "nprobe" in params:
+        ivf = _ivf(index)
+        out = faiss.SearchParametersIVF(nprobe=min(params["nprobe"], ivf.nlist))
+    elif "efSearch" in params:
+        out = faiss.SearchParametersHNSW(efSearch=params["efSearch"])
+    else:
+        out = faiss.SearchParameters()
+    if selector is not None:
+        out.sel = selector
+    return out
+
+
+@dataclass(frozen=True)
+class Trained:
+    index: faiss.Index  # trained, empty
+    sample_size: int
+
+
+def train_index(factory: str, vectors: np.ndarray, seed: int = 0) -> Trained:
+    """An empty index of `factory`, trained on a seeded sample of `vectors` when the type needs training."""
+    index = new_index(factory, vectors.shape[1])
+    if index.is_trained:
+        return Trained(index, 0)
+    need = training_size(index)
+    rng = np.random.default_rng(seed)
+    sample = (
+        vectors if len(vectors) <= need else vectors[np.sort(rng.choice(len(vectors), need, replace=False))]
+    )
+    ivf = _ivf(index)
+    if ivf is not None and len(sample) < ivf.nlist:
+        raise IndexConfigError(
+            f"{factory}: {ivf.nlist} inverted lists need at least that many vectors, the gallery has "
+            f"{len(vectors)}; use fewer lists or Flat"
+        )
+    index.train(np.ascontiguousarray(sample, dtype=np.float32))
+    return Trained(index, len(sample))
+
+
+def measure_recall(
+    index: faiss.Index,
+    vectors: np.ndarray,
+    params: dict[str, int],
+    queries: int = RECALL_QUERIES,
+    seed: int = 0,
+) -> Recall:
+    """Recall@1 and @10 of `index` (with `params`) against exact search over the same vectors.
+
+    Queries are gallery items chosen at random; each query's own entry is removed from both result lists,
+    so the measure asks "are the nearest *other* items found", not the trivial self-match.
+    """
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(len(vectors), min(queries, len(vectors)), replace=False))
+    q = np.ascontiguousarray(vectors[chosen], dtype=np.float32)
+    k = min(11, len(vectors))
+    exact = faiss.IndexFlatL2(vectors.shape[1])
+    exact.add(np.ascontiguousarray(vectors, dtype=np.float32))
+    _, truth = exact.search(q, k)
+    _, found = index.search(q, k, params=search_parameters(index, params))
+    hits1, hits10 = 0.0, 0.0
+    for own, t, f in zip(chosen, truth, found, strict=True):
+        t, f = [i for i in t if i != own][:10], [i for i in f if i != own][:10]
+        if not t:
+            continue
+        hits1 += float(bool(f) and f[0] == t[0])
+        hits10 += len(set(t) & set(f)) / len(t)
+    n = len(chosen)
+    return Recall(
+        at_1=hits1 / n, at_10=hits10 / n, queries=n, method="gallery items as queries, self excluded"
+    )
+
+
+def tune_search_params(
+    index: faiss.Index, vectors: np.ndarray, target: float = RECALL_TARGET
+) -> tuple[dict[str, int], Recall | None]:
+    """The smallest nprobe / efSearch whose measured recall@10 reaches `target` (exact indexes: none)."""
+    if _ivf(index) is not None:
+        key, values = "nprobe", [v for v in IVF_NPROBES if v <= _ivf(index).nlist] or [1]
+    elif _hnsw(index) is not None:
+        key, values = "efSearch", list(HNSW_EFS)
+    else:
+        return {}, None
+    recall = None
+    for value in values:
+        recall = measure_recall(index, vectors, {key: value})
+        if recall.at_10 >= target:
+            return {key: value}, recall
+    return {key: values[-1]}, recall

@@ -1,0 +1,88 @@
+"""`asa-index merge`: indexes built separately (same checkpoint, same factory, same trained quantizer)
+combined into one; ids are renumbered shard after shard, so they stay unique and equal the SQLite rows."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import faiss
+
+from index.gallery import GalleryIndex
+from index.publish import publish_directory
+from index.store import (
+    FAISS_FILE,
+    SQLITE_FILE,
+    TRAINED_FILE,
+    IndexFormatError,
+    Manifest,
+    write_gallery,
+    write_manifest,
+)
+
+# Manifest fields that must agree for shards to be one index.
+MUST_MATCH = ("view", "checkpoint_sha256", "model", "flip", "dim", "metric", "factory", "trained_sha256")
+
+
+def check_compatible(shards: list[GalleryIndex]) -> None:
+    first = shards[0]
+    for shard in shards[1:]:
+        for field in MUST_MATCH:
+            a, b = getattr(first.manifest, field), getattr(shard.manifest, field)
+            if a != b:
+                raise IndexFormatError(
+                    f"cannot merge {shard.path} into {first.path}: "
+                    f"{field} differs ({_short(a)} vs {_short(b)})"
+                )
+
+
+def _short(value: object) -> str:
+    text = str(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _append(target: faiss.Index, shard: faiss.Index) -> None:
+    """Append a shard's vectors with ids continuing after the target's."""
+    try:
+        target.merge_from(shard, target.ntotal)
+    except RuntimeError:  # e.g. HNSW: no merge_from; its flat storage reconstructs exactly
+        target.add(shard.reconstruct_n(0, shard.ntotal))
+
+
+def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
+    if len(shard_paths) < 2:
+        raise IndexFormatError("merge needs at least two index directories")
+    started = time.perf_counter()
+    out = Path(out).resolve()
+    shards = [GalleryIndex.open(p) for p in shard_paths]
+    try:
+        check_compatible(shards)
+        merged = faiss.clone_index(shards[0].index)
+        for shard in shards[1:]:
+            _append(merged, shard.index)
+        staging = out.parent / f".{out.name}.new-{os.getpid()}"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        faiss.write_index(merged, str(staging / FAISS_FILE))
+        if (shards[0].path / TRAINED_FILE).is_file():
+            shutil.copyfile(shards[0].path / TRAINED_FILE, staging / TRAINED_FILE)
+        write_gallery(staging / SQLITE_FILE, (r for s in shards for r in s.table.all_records()))
+        first = shards[0].manifest
+        manifest = first.model_copy(
+            update={
+                "count": int(merged.ntotal),
+                "recall": None,  # not re-measured: the shards' vectors are not all recoverable (PQ)
+                "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
+                "build_seconds": round(time.perf_counter() - started, 3),
+                "sources": [f"merged:{s.path}" for s in shards],
+            }
+        )
+        write_manifest(staging, manifest)
+        publish_directory(staging, out)
+        return manifest
+    finally:
+        for shard in shards:
+            shard.close()

@@ -1,0 +1,188 @@
+"""Gallery sources: an image folder with a geotag table, GeoTIFF orthomosaics, UAV flight records; and the
+one function that loads an item's pixels (used by the build and by the service's tile endpoint)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+from PIL import Image, ImageOps
+
+from index.records import GalleryRecord
+
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp"})
+
+
+class SourceError(ValueError):
+    """A gallery source that cannot be read; the message names the file and the problem."""
+
+
+@dataclass(frozen=True)
+class Location:
+    lat: float
+    lon: float
+    footprint: dict | None
+
+
+def read_location_table(path: str | Path) -> dict[str, Location]:
+    """A geotag table: an `id` (or `path`) column, `lat`, `lon` and an optional GeoJSON `footprint`.
+
+    `asa-synth`'s geotags.csv is one. Keys are matched against an image's relative path, file name, stem
+    and parent folder name (University-1652 layout: the folder is the location id).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SourceError(f"geotag table not found: {path}")
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        columns = set(reader.fieldnames or ())
+        key = "id" if "id" in columns else "path" if "path" in columns else None
+        if key is None or not {"lat", "lon"} <= columns:
+            raise SourceError(f"{path}: needs columns id (or path), lat, lon; header is {reader.fieldnames}")
+        table = {}
+        for line, row in enumerate(reader, start=2):
+            table[row[key].strip()] = _location(row, path, line)
+    return table
+
+
+def _location(row: dict[str, str], path: Path, line: int) -> Location:
+    try:
+        lat, lon = float(row["lat"]), float(row["lon"])
+        footprint = json.loads(row["footprint"]) if row.get("footprint") else None
+    except (TypeError, ValueError) as exc:
+        raise SourceError(f"{path}:{line}: {exc}") from exc
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise SourceError(f"{path}:{line}: lat/lon out of range ({lat}, {lon})")
+    if footprint is not None and footprint.get("type") != "Polygon":
+        raise SourceError(f"{path}:{line}: footprint must be a GeoJSON Polygon")
+    return Location(lat, lon, footprint)
+
+
+def image_files(directory: Path) -> list[Path]:
+    """Image files under `directory` (recursive), sorted by relative path; hidden files skipped."""
+    return sorted(
+        p
+        for p in directory.rglob("*")
+        if p.suffix.lower() in IMAGE_SUFFIXES
+        and p.is_file()
+        and not any(part.startswith(".") for part in p.relative_to(directory).parts)
+    )
+
+
+def image_folder_records(
+    directory: str | Path, geotags: str | Path, source_name: str = "images"
+) -> list[GalleryRecord]:
+    """One record per image under `directory`, positioned by the geotag table; unmatched images are kept
+    with no position (extra['location'] is None).
+
+    `name` is the matched location id when that location has a single image (a satellite gallery), else
+    the image's relative path (a drone gallery, many views per location).
+    """
+    directory = Path(directory).resolve()
+    if not directory.is_dir():
+        raise SourceError(f"image folder not found: {directory}")
+    table = read_location_table(geotags)
+    files = image_files(directory)
+    if not files:
+        raise SourceError(f"{directory}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    matches = [_match(f.relative_to(directory), table) for f in files]
+    per_location: dict[str, int] = {}
+    for key in matches:
+        if key is not None:
+            per_location[key] = per_location.get(key, 0) + 1
+    records = []
+    for file, key in zip(files, matches, strict=True):
+        relative = file.relative_to(directory).as_posix()
+        location = table.get(key) if key is not None else None
+        records.append(
+            GalleryRecord(
+                name=key if key is not None and per_location[key] == 1 else relative,
+                source="images",
+                path=str(file),
+                lat=location.lat if location else None,
+                lon=location.lon if location else None,
+                footprint=location.footprint if location else None,
+                extra={"location": key, "relative_path": relative},
+            )
+        )
+    return records
+
+
+def _match(relative: Path, table: dict[str, Location]) -> str | None:
+    candidates = [relative.as_posix(), relative.name, relative.stem]
+    if len(relative.parts) > 1:
+        candidates.append(relative.parts[-2])
+    return next((c for c in candidates if c in table), None)
+
+
+@dataclass(frozen=True)
+class GeoTiffOptions:
+    tile_size_m: float
+    stride_m: float
+    scales: Sequence[float] = (1.0,)
+    max_nodata: float = 0.5
+
+
+@dataclass
+class Sources:
+    """What `asa-index build` was asked to index, in order: image folders, GeoTIFFs, flight folders."""
+
+    images: list[tuple[Path, Path]] = field(default_factory=list)  # (folder, geotag table)
+    geotiffs: list[Path] = field(default_factory=list)
+    geotiff_options: GeoTiffOptions | None = None
+    flights: list[Path] = field(default_factory=list)
+
+    def describe(self) -> list[str]:
+        return (
+            [f"images:{folder} geotags:{table}" for folder, table in self.images]
+            + [f"geotiff:{path}" for path in self.geotiffs]
+            + [f"flights:{path}" for path in self.flights]
+        )
+
+    def records(self) -> list[GalleryRecord]:
+        out: list[GalleryRecord] = []
+        for folder, table in self.images:
+            out += image_folder_records(folder, table)
+        if self.geotiffs:
+            if self.geotiff_options is None:
+                raise SourceError("GeoTIFF sources need --tile-size-m (and --stride-m)")
+            from index.geotiff import plan_tiles
+
+            o = self.geotiff_options
+            for path in self.geotiffs:
+                out += plan_tiles(path, o.tile_size_m, o.stride_m, o.scales, o.max_nodata)
+        if self.flights:
+            from index.flights import read_flight
+
+            for folder in self.flights:
+                out += read_flight(folder)
+        if not out:
+            raise SourceError("the sources hold no gallery items")
+        return out
+
+
+def load_item_image(record: GalleryRecord, size: int | None = None) -> Image.Image:
+    """The item's pixels as RGB; with `size`, resized to size x size (see `decode_image`)."""
+    if record.source == "geotiff":
+        from index import geotiff
+
+        return geotiff.read_tile(record.path, record.window, size)
+    return decode_image(record.path, size)
+
+
+# JPEG draft decoding (at 1/2, 1/4 or 1/8 scale) only when the photo is this many times the target size:
+# a 16-megapixel flight photo then decodes ~8x faster, while ordinary tiles decode exactly as asa-eval does.
+DRAFT_FACTOR = 8
+
+
+def decode_image(source: str | Path | BinaryIO, size: int | None = None) -> Image.Image:
+    """Open, apply EXIF orientation, convert to RGB and (with `size`) bicubic-resize to size x size."""
+    with Image.open(source) as image:
+        if size is not None and image.format == "JPEG" and min(image.size) >= DRAFT_FACTOR * size:
+            image.draft("RGB", (DRAFT_FACTOR // 2 * size, DRAFT_FACTOR // 2 * size))
+        upright = ImageOps.exif_transpose(image).convert("RGB")
+    return upright if size is None else upright.resize((size, size), Image.Resampling.BICUBIC)

@@ -1,0 +1,277 @@
+"""The on-disk index directory: `manifest.json`, `index.faiss` and `gallery.sqlite`.
+
+Row ids of `gallery.sqlite` are the FAISS ids: row i holds the metadata of the i-th vector added, so the
+FAISS index needs no id map and a merge only has to offset ids. Positions live in an R*Tree (bounding box of
+the footprint, or the point itself) so that "items near (lat, lon)" is an index lookup, not a scan.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+from index.records import GalleryRecord, Window
+
+FORMAT = "asa-geoloc-index"
+FORMAT_VERSION = 1
+MANIFEST_FILE = "manifest.json"
+FAISS_FILE = "index.faiss"
+SQLITE_FILE = "gallery.sqlite"
+TRAINED_FILE = "trained.faiss"  # the empty trained index (IVF/PQ only): what shards must share to merge
+EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius (IUGG)
+
+
+class IndexFormatError(ValueError):
+    """An index directory that cannot be used; the message names the file and the mismatch."""
+
+
+class Recall(BaseModel):
+    """Recall of an approximate index against exact search, measured at build time."""
+
+    model_config = ConfigDict(extra="forbid")
+    at_1: float
+    at_10: float
+    queries: int
+    method: str
+
+
+class Manifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    format: str = FORMAT
+    format_version: int = FORMAT_VERSION
+    view: str
+    checkpoint_sha256: str
+    model: dict[str, Any]  # the checkpoint's ModelConfig
+    flip: bool
+    dim: int
+    metric: str = "L2"
+    factory: str
+    search_params: dict[str, int]
+    count: int
+    trained_sha256: str | None = None
+    recall: Recall | None = None
+    built_at: str
+    build_seconds: float
+    sources: list[str]
+
+
+def write_manifest(directory: Path, manifest: Manifest) -> None:
+    (directory / MANIFEST_FILE).write_text(manifest.model_dump_json(indent=2) + "\n")
+
+
+def read_manifest(directory: Path) -> Manifest:
+    path = directory / MANIFEST_FILE
+    if not path.is_file():
+        raise IndexFormatError(f"{directory}: not an index directory (no {MANIFEST_FILE})")
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise IndexFormatError(f"{path}: unreadable manifest ({exc})") from exc
+    if raw.get("format") != FORMAT:
+        raise IndexFormatError(f"{path}: not an asa-geoloc index manifest (format {raw.get('format')!r})")
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise IndexFormatError(
+            f"{path}: index format version {raw.get('format_version')!r}, this code reads {FORMAT_VERSION}"
+        )
+    try:
+        return Manifest.model_validate(raw)
+    except ValueError as exc:
+        raise IndexFormatError(f"{path}: invalid manifest: {exc}") from exc
+
+
+# --- gallery.sqlite ----------------------------------------------------------------------------------------
+
+_SCHEMA = """
+CREATE TABLE items (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL,
+    source TEXT NOT NULL,
+    path TEXT NOT NULL,
+    window TEXT,
+    lat REAL,
+    lon REAL,
+    footprint TEXT,
+    altitude REAL,
+    heading REAL,
+    timestamp TEXT,
+    flight TEXT,
+    extra TEXT NOT NULL
+);
+CREATE INDEX items_name ON items(name);
+CREATE VIRTUAL TABLE items_rtree USING rtree(id, min_lon, max_lon, min_lat, max_lat);
+"""
+
+_COLUMNS = (
+    "id",
+    "name",
+    "source",
+    "path",
+    "window",
+    "lat",
+    "lon",
+    "footprint",
+    "altitude",
+    "heading",
+    "timestamp",
+    "flight",
+    "extra",
+)
+
+
+def _bbox(record: GalleryRecord) -> tuple[float, float, float, float] | None:
+    """(min_lon, max_lon, min_lat, max_lat) of the footprint, else of the point; None without a position."""
+    if record.footprint:
+        ring = record.footprint["coordinates"][0]
+        lons, lats = [p[0] for p in ring], [p[1] for p in ring]
+        return min(lons), max(lons), min(lats), max(lats)
+    if record.has_position:
+        return record.lon, record.lon, record.lat, record.lat
+    return None
+
+
+def _row(row_id: int, r: GalleryRecord) -> tuple:
+    window = json.dumps(asdict(r.window)) if r.window else None
+    footprint = json.dumps(r.footprint, separators=(",", ":")) if r.footprint else None
+    return (
+        row_id,
+        r.name,
+        r.source,
+        r.path,
+        window,
+        r.lat,
+        r.lon,
+        footprint,
+        r.altitude,
+        r.heading,
+        r.timestamp,
+        r.flight,
+        json.dumps(r.extra, separators=(",", ":")),
+    )
+
+
+def write_gallery(path: Path, records: Iterable[GalleryRecord], first_id: int = 0) -> int:
+    """Create `gallery.sqlite` with rows first_id, first_id + 1, ...; returns the number of rows."""
+    connection = sqlite3.connect(path)
+    try:
+        connection.executescript(_SCHEMA)
+        count = append_gallery(connection, records, first_id)
+        connection.commit()
+    finally:
+        connection.close()
+    return count
+
+
+def append_gallery(connection: sqlite3.Connection, records: Iterable[GalleryRecord], first_id: int) -> int:
+    count = 0
+    rows, boxes = [], []
+    for count, record in enumerate(records, start=1):
+        row_id = first_id + count - 1
+        rows.append(_row(row_id, record))
+        box = _bbox(record)
+        if box is not None:
+            boxes.append((row_id, *box))
+    connection.executemany(f"INSERT INTO items VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
+    connection.executemany("INSERT INTO items_rtree VALUES (?, ?, ?, ?, ?)", boxes)
+    return count
+
+
+def record_from_row(row: sqlite3.Row | Sequence) -> tuple[int, GalleryRecord]:
+    values = dict(zip(_COLUMNS, row, strict=True))
+    window = Window(**json.loads(values["window"])) if values["window"] else None
+    record = GalleryRecord(
+        name=values["name"],
+        source=values["source"],
+        path=values["path"],
+        window=window,
+        lat=values["lat"],
+        lon=values["lon"],
+        footprint=json.loads(values["footprint"]) if values["footprint"] else None,
+        altitude=values["altitude"],
+        heading=values["heading"],
+        timestamp=values["timestamp"],
+        flight=values["flight"],
+        extra=json.loads(values["extra"]),
+    )
+    return values["id"], record
+
+
+class GalleryTable:
+    """Read access to `gallery.sqlite`. One connection per thread: sqlite3 connections are not shared."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._local = threading.local()
+
+    def _connection(self) -> sqlite3.Connection:
+        connection = getattr(self._local, "connection", None)
+        if connection is None:
+            connection = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            self._local.connection = connection
+        return connection
+
+    def count(self) -> int:
+        return self._connection().execute("SELECT COUNT(*) FROM items").fetchone()[0]
+
+    def id_range(self) -> tuple[int | None, int | None]:
+        return self._connection().execute("SELECT MIN(id), MAX(id) FROM items").fetchone()
+
+    def records(self, ids: Sequence[int]) -> dict[int, GalleryRecord]:
+        if not ids:
+            return {}
+        placeholders = ", ".join("?" * len(ids))
+        rows = self._connection().execute(
+            f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id IN ({placeholders})", [int(i) for i in ids]
+        )
+        return dict(record_from_row(row) for row in rows)
+
+    def all_records(self) -> Iterable[GalleryRecord]:
+        for row in self._connection().execute(f"SELECT {', '.join(_COLUMNS)} FROM items ORDER BY id"):
+            yield record_from_row(row)[1]
+
+    def ids_by_name(self, name: str) -> list[int]:
+        rows = self._connection().execute("SELECT id FROM items WHERE name = ? ORDER BY id", (name,))
+        return [row[0] for row in rows]
+
+    def ids_near(self, lat: float, lon: float, radius_m: float) -> list[int]:
+        """Ids whose footprint (or position) comes within radius_m of (lat, lon).
+
+        The R*Tree gives candidates whose bounding box meets the circle's bounding box; the exact test is
+        the great-circle distance from the point to the box (footprint bounding box, or the position).
+        """
+        dlat = math.degrees(radius_m / EARTH_RADIUS_M)
+        dlon = dlat / max(math.cos(math.radians(lat)), 1e-6)
+        rows = self._connection().execute(
+            "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
+            "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?",
+            (lon - dlon, lon + dlon, lat - dlat, lat + dlat),
+        )
+        near = []
+        for row_id, min_lon, max_lon, min_lat, max_lat in rows:
+            closest_lat = min(max(lat, min_lat), max_lat)
+            closest_lon = min(max(lon, min_lon), max_lon)
+            if haversine_m(lat, lon, closest_lat, closest_lon) <= radius_m:
+                near.append(row_id)
+        return sorted(near)
+
+    def close(self) -> None:
+        connection = getattr(self._local, "connection", None)
+        if connection is not None:
+            connection.close()
+            self._local.connection = None
+
+
+def haversine_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """Great-circle distance in metres on the mean-radius sphere (enough for a search radius)."""
+    p1, p2 = math.radians(lat1), math.radians(lat2)
+    dp, dl = p2 - p1, math.radians(lon2 - lon1)
+    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a)))
