@@ -27,7 +27,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from index.embed import Embedder
-from index.faiss_index import auto_factory, measure_recall, train_index, tune_search_params
+from index.faiss_index import auto_factory, measure_recall, new_index, train_index, tune_search_params
 from index.publish import publish_directory
 from index.records import GalleryRecord
 from index.sources import Sources, load_item_image
@@ -39,6 +39,7 @@ from index.store import (
     write_gallery,
     write_manifest,
 )
+from model.train import Processes, start_processes
 
 PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)
 
@@ -246,15 +247,30 @@ def build_index(
     progress: bool = True,
 ) -> Manifest | None:
     """The whole job. Returns the manifest on rank 0 (None on other ranks)."""
-    from model.train import start_processes
 
     started = time.perf_counter()
-    out = Path(out).resolve()
     processes = start_processes(device)
+    try:
+        return _build(Path(out).resolve(), sources, checkpoint, options, processes, progress, started)
+    finally:
+        if processes.distributed:
+            torch.distributed.destroy_process_group()
+
+
+def _build(
+    out: Path,
+    sources: Sources,
+    checkpoint: str | Path,
+    options: BuildOptions,
+    processes: Processes,
+    progress: bool,
+    started: float,
+) -> Manifest | None:
     embedder = Embedder.from_checkpoint(checkpoint, str(processes.device))
     records = sources.records()
     if options.factory == "auto":
         options = replace(options, factory=auto_factory(len(records), embedder.dim, options.memory_budget))
+    new_index(options.factory, embedder.dim)  # an unusable factory string fails before any embedding
     plan = plan_hash(records, embedder, options)
     work = work_directory(out, plan)
     work.mkdir(parents=True, exist_ok=True)
@@ -270,6 +286,4 @@ def build_index(
     kept = [r for r, good in zip(records, ok, strict=True) if good]
     manifest = assemble_index(out, kept, vectors[ok], embedder, options, sources.describe(), started)
     shutil.rmtree(work, ignore_errors=True)
-    if processes.distributed:
-        torch.distributed.destroy_process_group()
     return manifest

@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--memory-budget", default="4G", help="for --auto: index memory budget (e.g. 4G)")
     build.add_argument("--trained-from", type=Path, help="reuse this index's trained quantizer (for merging)")
     build.add_argument("--batch-size", type=int, default=32)
+    build.add_argument(
+        "--partition-size",
+        type=int,
+        default=1024,
+        help="items per saved partition (the unit a resumed build skips)",
+    )
     build.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
     build.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     build.add_argument("--no-progress", action="store_true")
@@ -125,8 +131,10 @@ def run_build(args: argparse.Namespace) -> int:
         raise SourceError(
             f"{len(args.images)} --images but {len(args.geotags)} --geotags: give one table per folder"
         )
-    if args.batch_size < 1 or args.workers < 0:
-        raise SourceError("--batch-size must be >= 1 and --workers >= 0")
+    if args.batch_size < 1 or args.workers < 0 or args.partition_size % args.batch_size:
+        raise SourceError(
+            "need --batch-size >= 1, --workers >= 0, --partition-size a multiple of --batch-size"
+        )
     tiling = None
     if args.geotiff:
         if args.tile_size_m is None:
@@ -148,6 +156,7 @@ def run_build(args: argparse.Namespace) -> int:
         memory_budget=parse_memory(args.memory_budget),
         batch_size=args.batch_size,
         workers=args.workers,
+        partition_size=args.partition_size,
         trained_from=args.trained_from,
     )
     manifest = build_index(args.out, sources, args.checkpoint, options, args.device, not args.no_progress)

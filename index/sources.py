@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,14 +64,17 @@ def _location(row: dict[str, str], path: Path, line: int) -> Location:
 
 
 def image_files(directory: Path) -> list[Path]:
-    """Image files under `directory` (recursive), sorted by relative path; hidden files skipped."""
-    return sorted(
-        p
-        for p in directory.rglob("*")
-        if p.suffix.lower() in IMAGE_SUFFIXES
-        and p.is_file()
-        and not any(part.startswith(".") for part in p.relative_to(directory).parts)
-    )
+    """Image files under `directory` (recursive, following symlinked folders), sorted by relative path;
+    hidden files and folders skipped."""
+    found = []
+    for folder, subfolders, names in os.walk(directory, followlinks=True):
+        subfolders[:] = [d for d in subfolders if not d.startswith(".")]
+        found += [
+            Path(folder, n)
+            for n in names
+            if not n.startswith(".") and Path(n).suffix.lower() in IMAGE_SUFFIXES
+        ]
+    return sorted(found, key=lambda p: p.relative_to(directory).as_posix())
 
 
 def image_folder_records(

@@ -1,0 +1,389 @@
+"""The index store and build: search correctness, the near filter, validation on open, atomic replacement,
+resume, merge, and the 2-process build, on a tiny asa-synth gallery with the committed demo model."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import faiss
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from index.build import BuildOptions, build_index, plan_hash, work_directory
+from index.cli import main as index_main
+from index.embed import Embedder
+from index.gallery import GalleryIndex, Near
+from index.merge import merge_indexes
+from index.sources import Sources, load_item_image
+from index.store import MANIFEST_FILE, IndexFormatError, haversine_m
+from model.checkpoint import DEMO_CHECKPOINT
+from model.synth.writer import SynthConfig, generate
+from tests.test_train import free_port
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    generate(
+        SynthConfig(root, seed=11, train_locations=0, test_locations=8, distractors=4, views=2, size=64),
+        progress=False,
+    )
+    return root
+
+
+def gallery_sources(synth: Path, view: str = "satellite") -> Sources:
+    folder = "gallery_satellite" if view == "satellite" else "gallery_drone"
+    return Sources(images=[(synth / "test" / folder, synth / "geotags.csv")])
+
+
+def build(out: Path, sources: Sources, **options) -> None:
+    options = {"view": "satellite", "workers": 0, "batch_size": 4, **options}
+    build_index(out, sources, DEMO_CHECKPOINT, BuildOptions(**options), device="cpu", progress=False)
+
+
+@pytest.fixture(scope="module")
+def satellite_index(synth, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("indexes") / "satellite"
+    build(out, gallery_sources(synth))
+    return out
+
+
+@pytest.fixture(scope="module")
+def embedder() -> Embedder:
+    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+
+
+def test_gallery_item_finds_itself_first(synth, satellite_index, embedder):
+    index = GalleryIndex.open(satellite_index, embedder.checkpoint_sha256)
+    records = index.table.records(range(len(index)))
+    images = [load_item_image(records[i], embedder.config.img_size) for i in range(len(index))]
+    results = index.search(embedder.describe_images(images), k=3)
+    assert [hits[0].id for hits in results] == list(range(len(index)))
+    assert all(abs(hits[0].score - 1.0) < 1e-4 for hits in results)
+    assert all(hits[0].score > hits[1].score for hits in results)
+    assert index.manifest.count == 12 and index.manifest.dim == 1536 and index.manifest.factory == "Flat"
+    folders = sorted(p.name for p in (synth / "test" / "gallery_satellite").iterdir())
+    assert [records[i].name for i in range(len(index))] == folders  # one tile per location: named by it
+
+
+def test_records_carry_geotags(synth, satellite_index):
+    index = GalleryIndex.open(satellite_index)
+    tags = {row.split(",")[0]: row for row in (synth / "geotags.csv").read_text().splitlines()[1:]}
+    for record in index.table.all_records():
+        _, _, lat, lon = tags[record.name].split(",")[:4]
+        assert record.lat == pytest.approx(float(lat)) and record.lon == pytest.approx(float(lon))
+        assert record.footprint["type"] == "Polygon"
+
+
+def test_near_filter_restricts_to_radius(satellite_index, embedder):
+    index = GalleryIndex.open(satellite_index)
+    records = list(index.table.all_records())
+    centre = records[0]
+    distances = sorted(haversine_m(centre.lat, centre.lon, r.lat, r.lon) for r in records[1:])
+    radius = (distances[1] + distances[2]) / 2  # the item, and the two nearest neighbours' footprints at most
+    query = embedder.describe_images([load_item_image(records[5], embedder.config.img_size)])
+    hits = index.search(query, k=12, near=Near(centre.lat, centre.lon, radius))[0]
+    allowed = set(index.table.ids_near(centre.lat, centre.lon, radius))
+    assert {h.id for h in hits} == allowed and 0 in allowed and len(allowed) < len(records)
+    assert [h.rank for h in hits] == list(range(1, len(hits) + 1))
+    unfiltered = index.search(query, k=12)[0]
+    assert [h.id for h in unfiltered if h.id in allowed] == [h.id for h in hits]  # same order, subset
+    assert index.search(query, k=5, near=Near(0.0, 0.0, 10.0)) == [[]]  # nothing there
+
+
+def test_open_names_mismatches(satellite_index, tmp_path):
+    broken = tmp_path / "broken"
+    subprocess.run(["cp", "-r", str(satellite_index), str(broken)], check=True)
+    manifest = json.loads((broken / MANIFEST_FILE).read_text())
+    with pytest.raises(IndexFormatError, match="checkpoint"):
+        GalleryIndex.open(broken, checkpoint_sha256="0" * 64)
+    for field, value, message in [
+        ("count", 13, "manifest count is 13"),
+        ("dim", 512, "dimension 1536 != manifest"),
+    ]:
+        (broken / MANIFEST_FILE).write_text(json.dumps({**manifest, field: value}))
+        with pytest.raises(IndexFormatError, match=message):
+            GalleryIndex.open(broken)
+    (broken / MANIFEST_FILE).write_text(json.dumps({**manifest, "format_version": 99}))
+    with pytest.raises(IndexFormatError, match="version 99"):
+        GalleryIndex.open(broken)
+    (broken / MANIFEST_FILE).write_text(json.dumps(manifest))
+    (broken / "index.faiss").write_bytes(b"not faiss")
+    with pytest.raises(IndexFormatError, match="not a readable FAISS index"):
+        GalleryIndex.open(broken)
+    with pytest.raises(IndexFormatError, match="not found"):
+        GalleryIndex.open(tmp_path / "nowhere")
+
+
+def vectors_of(path: Path) -> np.ndarray:
+    index = faiss.read_index(str(path / "index.faiss"))
+    return index.reconstruct_n(0, index.ntotal)
+
+
+def names_of(path: Path) -> list[str]:
+    return [r.name for r in GalleryIndex.open(path).table.all_records()]
+
+
+def test_merge_of_two_shards_equals_one_build(synth, tmp_path):
+    gallery = synth / "test" / "gallery_drone"
+    table = synth / "geotags.csv"
+    locations = sorted(p.name for p in gallery.iterdir())
+    halves = [tmp_path / "a", tmp_path / "b"]
+    for half, names in zip(halves, (locations[:5], locations[5:]), strict=True):
+        half.mkdir()
+        for name in names:
+            (half / name).symlink_to(gallery / name)
+    build(tmp_path / "shard-a", Sources(images=[(halves[0], table)]), view="drone")
+    build(tmp_path / "shard-b", Sources(images=[(halves[1], table)]), view="drone")
+    build(tmp_path / "whole", Sources(images=[(halves[0], table), (halves[1], table)]), view="drone")
+    merge_indexes(tmp_path / "merged", [tmp_path / "shard-a", tmp_path / "shard-b"])
+    assert names_of(tmp_path / "merged") == names_of(tmp_path / "whole")
+    np.testing.assert_allclose(vectors_of(tmp_path / "merged"), vectors_of(tmp_path / "whole"), atol=1e-6)
+    merged = GalleryIndex.open(tmp_path / "merged")
+    assert len(merged) == 24 and merged.manifest.view == "drone"
+
+
+def test_merge_refuses_different_views(satellite_index, synth, tmp_path):
+    build(tmp_path / "drone", gallery_sources(synth, "drone"), view="drone")
+    with pytest.raises(IndexFormatError, match="view differs"):
+        merge_indexes(tmp_path / "m", [satellite_index, tmp_path / "drone"])
+
+
+def test_ivf_index_records_tuned_recall(synth, tmp_path):
+    build(tmp_path / "ivf", gallery_sources(synth, "drone"), view="drone", factory="IVF2,Flat")
+    manifest = GalleryIndex.open(tmp_path / "ivf").manifest
+    assert manifest.factory == "IVF2,Flat" and manifest.trained_sha256 is not None
+    assert manifest.recall is not None and manifest.recall.at_10 >= 0.95
+    assert set(manifest.search_params) == {"nprobe"}
+    # the same vectors as the exact index, whatever the inverted lists
+    build(tmp_path / "flat", gallery_sources(synth, "drone"), view="drone")
+    ivf_index = faiss.read_index(str(tmp_path / "ivf" / "index.faiss"))
+    faiss.extract_index_ivf(ivf_index).make_direct_map()
+    np.testing.assert_allclose(
+        ivf_index.reconstruct_n(0, ivf_index.ntotal), vectors_of(tmp_path / "flat"), atol=1e-6
+    )
+
+
+def test_rebuild_replaces_and_failed_build_keeps_old(synth, satellite_index, tmp_path, monkeypatch):
+    out = tmp_path / "index"
+    subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
+    before = vectors_of(out)
+    import index.build as build_module
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(build_module, "write_gallery", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        build(out, gallery_sources(synth, "drone"), view="drone")
+    old = GalleryIndex.open(out)
+    assert old.manifest.view == "satellite" and np.array_equal(vectors_of(out), before)
+    monkeypatch.undo()
+    build(out, gallery_sources(synth, "drone"), view="drone")
+    assert GalleryIndex.open(out).manifest.view == "drone"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging or work dirs left
+
+
+def cli_build(out: Path, gallery: Path, geotags: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "index.cli",
+        "build",
+        "--out",
+        str(out),
+        "--view",
+        "drone",
+        "--device",
+        "cpu",
+        "--images",
+        str(gallery),
+        "--geotags",
+        str(geotags),
+        "--workers",
+        "0",
+        "--no-progress",
+        *extra,
+    ]
+
+
+def test_killed_build_keeps_old_index_and_resumes(synth, satellite_index, tmp_path):
+    out = tmp_path / "index"
+    subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
+    gallery = tmp_path / "gallery"  # 20 copies of the drone gallery: long enough a build to kill mid-way
+    for copy in range(20):
+        (gallery / f"copy{copy:02d}").mkdir(parents=True)
+        for location in (synth / "test" / "gallery_drone").iterdir():
+            (gallery / f"copy{copy:02d}" / location.name).symlink_to(location)
+    args = cli_build(out, gallery, synth / "geotags.csv", "--batch-size", "4", "--partition-size", "8")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    job = subprocess.Popen(args, env=env, cwd=REPO, stderr=subprocess.DEVNULL)
+    work_dirs: list[Path] = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(len(list(w.glob("part-*.npz"))) >= 2 for w in work_dirs):
+        time.sleep(0.02)
+        work_dirs = list(tmp_path.glob(".index.work-*"))
+    job.send_signal(signal.SIGKILL)
+    job.wait()
+    assert work_dirs, "the build never saved a partition"
+    kept = {p.name: p.stat().st_mtime_ns for p in work_dirs[0].glob("part-*.npz")}
+    assert 2 <= len(kept) < 60  # killed mid-way (480 items = 60 partitions)
+    assert GalleryIndex.open(out).manifest.view == "satellite"  # the old index, untouched and loadable
+    assert not list(tmp_path.glob(".index.new-*"))  # no half-assembled index either
+
+    resumed = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert GalleryIndex.open(out).manifest.view == "drone" and len(GalleryIndex.open(out)) == 480
+    assert not work_dirs[0].exists()  # cleaned up after success
+    fresh = tmp_path / "fresh"
+    subprocess.run(
+        cli_build(fresh, gallery, synth / "geotags.csv", "--batch-size", "4", "--partition-size", "8"),
+        env=env,
+        cwd=REPO,
+        check=True,
+        stderr=subprocess.DEVNULL,
+    )
+    np.testing.assert_allclose(vectors_of(out), vectors_of(fresh), atol=1e-6)
+    assert names_of(out) == names_of(fresh)
+
+
+def test_resume_skips_finished_partitions(synth, tmp_path, monkeypatch):
+    sources = gallery_sources(synth, "drone")
+    options = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
+    embedder = Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    work = work_directory((tmp_path / "out").resolve(), plan_hash(sources.records(), embedder, options))
+    work.mkdir(parents=True)
+    marker = np.full((4, 1536), 7.0, dtype=np.float32)  # a "finished" partition 0 with recognisable vectors
+    np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))
+    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    vectors = vectors_of(tmp_path / "out")
+    assert np.all(vectors[:4] == 7.0) and not np.any(vectors[4:] == 7.0)
+
+
+def ddp_build(rank: int, world_size: int, port: int, synth: str, out: str) -> None:
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world_size),
+        LOCAL_RANK=str(rank),
+    )
+    torch.set_num_threads(1)
+    options = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
+    build_index(
+        out, gallery_sources(Path(synth), "drone"), DEMO_CHECKPOINT, options, device="cpu", progress=False
+    )
+
+
+def test_two_process_build_equals_one(synth, tmp_path):
+    mp.spawn(ddp_build, args=(2, free_port(), str(synth), str(tmp_path / "two")), nprocs=2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each rank ran
+    try:
+        build(tmp_path / "one", gallery_sources(synth, "drone"), view="drone", batch_size=2, partition_size=4)
+    finally:
+        torch.set_num_threads(threads)
+    assert names_of(tmp_path / "two") == names_of(tmp_path / "one")
+    np.testing.assert_allclose(vectors_of(tmp_path / "two"), vectors_of(tmp_path / "one"), atol=1e-6)
+
+
+def test_cli_info_and_query(satellite_index, synth, capsys):
+    assert index_main(["info", str(satellite_index), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["count"] == 12 and info["view"] == "satellite" and info["metric"] == "L2"
+    tile = next((synth / "test" / "gallery_satellite" / "0003").iterdir())
+    assert index_main(["query", str(satellite_index), str(tile), "--top-k", "2", "--json"]) == 0
+    collection = json.loads(capsys.readouterr().out)
+    assert collection["type"] == "FeatureCollection" and len(collection["features"]) == 2
+    top = collection["features"][0]
+    assert top["properties"]["name"] == "0003" and top["properties"]["rank"] == 1
+    lon, lat = collection["best"]["coordinates"]
+    ring = top["geometry"]["coordinates"][0]
+    assert min(p[0] for p in ring) <= lon <= max(p[0] for p in ring)  # [lon, lat] order
+    assert min(p[1] for p in ring) <= lat <= max(p[1] for p in ring)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["info", "/nonexistent/index"], "index directory not found"),
+        (["query", "{index}", "/nonexistent.jpg"], "image(s) not found"),
+        (["query", "{index}", "{tile}", "--top-k", "0"], "--top-k must be >= 1"),
+        (
+            ["build", "--out", "{tmp}/x", "--view", "satellite", "--images", "{tmp}"],
+            "1 --images but 0 --geotags",
+        ),
+        (["build", "--out", "{tmp}/x", "--view", "satellite"], "no source"),
+        (
+            [
+                "build",
+                "--out",
+                "{tmp}/x",
+                "--view",
+                "satellite",
+                "--images",
+                "{tmp}",
+                "--geotags",
+                "{tmp}/no.csv",
+            ],
+            "geotag table not found",
+        ),
+        (
+            [
+                "build",
+                "--out",
+                "{tmp}/x",
+                "--view",
+                "satellite",
+                "--checkpoint",
+                "{tmp}/none.safetensors",
+                "--images",
+                "{tmp}",
+                "--geotags",
+                "{tmp}/no.csv",
+            ],
+            "checkpoint not found",
+        ),
+        (
+            [
+                "build",
+                "--out",
+                "{tmp}/x",
+                "--view",
+                "drone",
+                "--index-key",
+                "Nonsense",
+                "--images",
+                "{gallery}",
+                "--geotags",
+                "{geotags}",
+                "--workers",
+                "0",
+                "--no-progress",
+            ],
+            "FAISS cannot build index",
+        ),
+    ],
+)
+def test_cli_user_errors_are_one_line(argv, message, satellite_index, synth, tmp_path, capsys):
+    tile = next((synth / "test" / "gallery_satellite" / "0003").iterdir())
+    fill = {
+        "index": satellite_index,
+        "tile": tile,
+        "tmp": tmp_path,
+        "gallery": synth / "test" / "gallery_drone",
+        "geotags": synth / "geotags.csv",
+    }
+    assert index_main([a.format(**fill) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("asa-index: error: ") and message in err and "Traceback" not in err
