@@ -12,18 +12,13 @@ from PIL import Image, ImageFile
 from PIL.TiffImagePlugin import IFDRational
 
 from index.flights import FlightRecordError, FlightRecordWarning, read_flight
+from tests.shared_data import shared_path
 
-SHARED_DATA = Path(
-    os.environ.get("ASA_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
-)
 GPS_IFD, EXIF_IFD = 0x8825, 0x8769
 
 
 def shared_flight(name: str) -> Path:
-    folder = SHARED_DATA / "drone" / name
-    if not folder.is_dir():
-        pytest.skip(f"shared test data not found: {folder} (set ASA_SHARED_DATA to the shared data folder)")
-    return folder
+    return shared_path(f"drone/{name}")
 
 
 def keio_table(folder: Path) -> dict[str, dict[str, float]]:

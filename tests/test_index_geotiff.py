@@ -21,19 +21,14 @@ from rasterio.transform import Affine
 from index import geotiff
 from index.geotiff import GeoTiffError, plan_tiles, read_tile
 from index.records import Window
+from tests.shared_data import shared_path
 
-SHARED_DATA = Path(
-    os.environ.get("ASA_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
-)
 GEOD = pyproj.Geod(ellps="WGS84")
 UTM32 = "EPSG:32632"  # central meridian 9°E: no grid convergence at easting 500 km
 
 
 def shared_raster(name: str) -> Path:
-    path = SHARED_DATA / "geotiff" / name
-    if not path.is_file():
-        pytest.skip(f"shared test data not found: {path} (set ASA_SHARED_DATA to the shared data folder)")
-    return path
+    return shared_path(f"geotiff/{name}")
 
 
 def write_raster(path, data, transform=None, crs=UTM32, **profile):

@@ -1,0 +1,76 @@
+"""Real sources through the whole build: GeoTIFF orthophotos and UAV flight records from ../shared/data."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from index.build import BuildOptions, build_index
+from index.embed import Embedder
+from index.gallery import GalleryIndex, Near
+from index.geotiff import plan_tiles, read_tile
+from index.sources import GeoTiffOptions, Sources, decode_image
+from model.checkpoint import DEMO_CHECKPOINT
+from tests.shared_data import shared_path
+
+
+def build(out: Path, sources: Sources, view: str) -> GalleryIndex:
+    options = BuildOptions(view=view, workers=0, batch_size=8)
+    build_index(out, sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    return GalleryIndex.open(out)
+
+
+@pytest.fixture(scope="module")
+def embedder() -> Embedder:
+    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+
+
+def test_geotiff_gallery_localizes_its_own_tiles(tmp_path, embedder):
+    rasters = [
+        shared_path("geotiff/lausanne_1091-322_00.tif"),
+        shared_path("geotiff/denver_hro_2014_0.15m.tif"),
+    ]
+    tiling = GeoTiffOptions(tile_size_m=25.0, stride_m=25.0, scales=(1.0, 1.3))
+    index = build(tmp_path / "ortho", Sources(geotiffs=rasters, geotiff_options=tiling), "satellite")
+    planned = [r for raster in rasters for r in plan_tiles(raster, 25.0, 25.0, (1.0, 1.3))]
+    stored = list(index.table.all_records())
+    assert [(r.name, r.window, r.footprint) for r in stored] == [
+        (r.name, r.window, r.footprint) for r in planned
+    ]
+    probes = [0, len(stored) // 2, len(stored) - 1]  # a Lausanne tile, one in the middle, a Denver tile
+    images = [read_tile(stored[i].path, stored[i].window) for i in probes]
+    results = index.search(embedder.describe_images(images), k=3)
+    assert [hits[0].id for hits in results] == probes
+    first = stored[0]
+    near = index.search(embedder.describe_images(images[:1]), k=50, near=Near(first.lat, first.lon, 30.0))[0]
+    assert near and all(h.record.path == first.path for h in near)  # Denver is 8,000 km away
+
+
+def test_alpha_raster_skips_nodata_tiles(tmp_path):
+    raster = shared_path("geotiff/pix4d_alpha_nodata.tif")
+    tiling = GeoTiffOptions(tile_size_m=30.0, stride_m=30.0, max_nodata=0.5)
+    index = build(tmp_path / "alpha", Sources(geotiffs=[raster], geotiff_options=tiling), "satellite")
+    everything = plan_tiles(raster, 30.0, 30.0, max_nodata=1.0)
+    assert 0 < len(index) < len(everything)
+    assert all(r.extra["nodata"] <= 0.5 for r in index.table.all_records())
+
+
+def test_flight_records_index_with_and_without_positions(tmp_path, embedder):
+    keio = shared_path("drone/keio")
+    flight = tmp_path / "flight"
+    flight.mkdir()
+    for photo in sorted(keio.glob("IMG_*.JPG"))[:2]:
+        (flight / photo.name).symlink_to(photo)
+    shutil.copy(keio / "geoinfo_2014_07_16.txt", flight)
+    no_gps = tmp_path / "flight" / "IMG_9999.JPG"
+    Image.open(sorted(keio.glob("IMG_*.JPG"))[2]).reduce(8).save(no_gps)  # pixels only, no EXIF
+    index = build(tmp_path / "flights", Sources(flights=[flight]), "drone")
+    records = list(index.table.all_records())
+    assert [r.name for r in records] == ["IMG_2312.JPG", "IMG_2314.JPG", "IMG_9999.JPG"]
+    assert all(r.has_position and r.timestamp and r.flight == "flight" for r in records[:2])
+    assert not records[2].has_position  # kept, with a null position
+    query = embedder.describe_images([decode_image(flight / "IMG_2314.JPG")])
+    assert index.search(query, k=1)[0][0].record.name == "IMG_2314.JPG"
