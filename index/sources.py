@@ -3,6 +3,7 @@ one function that loads an item's pixels (used by the build and by the service's
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -14,6 +15,7 @@ from typing import BinaryIO
 from PIL import Image, ImageOps
 
 from index.records import GalleryRecord
+from model.transforms import to_rgb
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp"})
 
@@ -186,7 +188,20 @@ DRAFT_FACTOR = 8
 def decode_image(source: str | Path | BinaryIO, size: int | None = None) -> Image.Image:
     """Open, apply EXIF orientation, convert to RGB and (with `size`) bicubic-resize to size x size."""
     with Image.open(source) as image:
-        if size is not None and image.format == "JPEG" and min(image.size) >= DRAFT_FACTOR * size:
-            image.draft("RGB", (DRAFT_FACTOR // 2 * size, DRAFT_FACTOR // 2 * size))
-        upright = ImageOps.exif_transpose(image).convert("RGB")
-    return upright if size is None else upright.resize((size, size), Image.Resampling.BICUBIC)
+        use_draft(image, size)
+        return finish_image(image, size)
+
+
+def use_draft(image: Image.Image, size: int | None) -> None:
+    """Ask a large JPEG to decode at 1/2..1/8 scale (still >= DRAFT_FACTOR/2 x size); a no-op otherwise."""
+    if size is not None and image.format == "JPEG" and min(image.size) >= DRAFT_FACTOR * size:
+        image.draft("RGB", (DRAFT_FACTOR // 2 * size, DRAFT_FACTOR // 2 * size))
+
+
+def finish_image(image: Image.Image, size: int | None) -> Image.Image:
+    """Upright (EXIF orientation), RGB (any mode), optionally resized: the query and gallery preprocessing."""
+    with contextlib.suppress(ValueError, TypeError, SyntaxError):  # a malformed orientation tag: as stored
+        image = ImageOps.exif_transpose(image)
+    rgb = to_rgb(image)
+    rgb.load()  # pixels read now, while the source is open
+    return rgb if size is None else rgb.resize((size, size), Image.Resampling.BICUBIC)

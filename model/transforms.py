@@ -28,6 +28,24 @@ _STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 _ENHANCERS = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
 
 
+def to_rgb(image: Image.Image) -> Image.Image:
+    """Any Pillow mode as 8-bit RGB. 16-bit integer images are scaled by 1/257 and float or 32-bit images
+    min-max stretched (a plain convert would clip them to white); alpha is dropped."""
+    if image.mode == "RGB":
+        return image
+    if image.mode in ("I", "F") or image.mode.startswith("I;16"):
+        values = np.asarray(image, dtype=np.float64)
+        if image.mode.startswith("I;16"):
+            scaled = values / 257.0
+        else:
+            low, high = float(values.min()), float(values.max())
+            scaled = (values - low) * (255.0 / (high - low)) if high > low else np.zeros_like(values)
+        return Image.fromarray(np.clip(scaled + 0.5, 0, 255).astype(np.uint8), "L").convert("RGB")
+    if image.mode == "P" and "transparency" in image.info:
+        image = image.convert("RGBA")  # palette transparency is applied through RGBA, as Pillow advises
+    return image.convert("RGB")
+
+
 def load_rgb(path: str | Path) -> Image.Image:
     """Open an image, apply its EXIF orientation and return an RGB copy.
 
@@ -35,8 +53,9 @@ def load_rgb(path: str | Path) -> Image.Image:
     (important with DataLoader workers and many open files).
     """
     with Image.open(path) as image:
-        upright = ImageOps.exif_transpose(image)
-        return upright.convert("RGB")
+        rgb = to_rgb(ImageOps.exif_transpose(image))
+        rgb.load()  # while the file is open
+        return rgb
 
 
 def to_normalized_tensor(image: Image.Image) -> torch.Tensor:
