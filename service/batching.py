@@ -1,0 +1,157 @@
+"""Micro-batching: concurrent queries share one model forward.
+
+Requests put a `Query` (a preprocessed tensor and what to search) on a bounded asyncio queue. One collector
+task takes the first waiting query, then more until `max_batch_size` or `max_wait_ms` after the first, and
+hands the batch to a single inference thread (describe + search), so the event loop never runs tensor work.
+A full queue is refused at once (503 + Retry-After); a query that waits past its timeout is answered 503
+and dropped from any batch not yet started.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from index.embed import Embedder
+from index.gallery import GalleryIndex, Near, SearchHit
+from service.metrics import ServiceMetrics
+from service.problems import Problem
+
+
+@dataclass
+class Query:
+    image: torch.Tensor  # [3, S, S], normalised
+    index: GalleryIndex
+    k: int
+    near: Near | None
+    future: asyncio.Future = field(repr=False)
+    enqueued: float = field(default_factory=time.perf_counter)
+
+
+@dataclass(frozen=True)
+class Answer:
+    hits: list[SearchHit]
+    timing_ms: dict[str, float]  # queue, inference (the batch's forward), search
+    batch_size: int
+
+
+@dataclass(frozen=True)
+class BatchSettings:
+    max_batch_size: int
+    max_wait_ms: float
+    queue_size: int
+    request_timeout_s: float
+
+
+class MicroBatcher:
+    def __init__(self, embedder: Embedder, settings: BatchSettings, metrics: ServiceMetrics) -> None:
+        self.embedder, self.settings, self.metrics = embedder, settings, metrics
+        self.queue: asyncio.Queue[Query] = asyncio.Queue(maxsize=settings.queue_size)
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+        self._task: asyncio.Task | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._collect_forever())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        self.executor.shutdown(wait=True)
+
+    async def submit(self, image: torch.Tensor, index: GalleryIndex, k: int, near: Near | None) -> Answer:
+        query = Query(image, index, k, near, asyncio.get_running_loop().create_future())
+        try:
+            self.queue.put_nowait(query)
+        except asyncio.QueueFull:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise Problem(
+                503,
+                "Service busy",
+                "the inference queue is full; retry shortly",
+                headers={"Retry-After": "1"},
+            ) from None
+        self.metrics.queue_depth.set(self.queue.qsize())
+        try:
+            return await asyncio.wait_for(asyncio.shield(query.future), self.settings.request_timeout_s)
+        except TimeoutError:
+            query.future.cancel()  # a batch not yet started skips it
+            self.metrics.rejected.labels("timeout").inc()
+            raise Problem(
+                503,
+                "Timed out",
+                f"no inference slot within {self.settings.request_timeout_s:g} s",
+                headers={"Retry-After": "1"},
+            ) from None
+
+    async def _collect_forever(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = await self._collect()
+            self.metrics.queue_depth.set(self.queue.qsize())
+            batch = [q for q in batch if not q.future.done()]  # timed out while waiting
+            if not batch:
+                continue
+            try:
+                answers = await loop.run_in_executor(self.executor, self._infer, batch)
+            except Exception as exc:
+                for query in batch:
+                    if not query.future.done():
+                        query.future.set_exception(exc)
+                continue
+            for query, answer in zip(batch, answers, strict=True):
+                if not query.future.done():
+                    query.future.set_result(answer)
+
+    async def _collect(self) -> list[Query]:
+        batch = [await self.queue.get()]
+        deadline = time.perf_counter() + self.settings.max_wait_ms / 1000
+        while len(batch) < self.settings.max_batch_size:
+            try:
+                batch.append(self.queue.get_nowait())
+                continue
+            except asyncio.QueueEmpty:
+                pass
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                break
+            try:
+                batch.append(await asyncio.wait_for(self.queue.get(), remaining))
+            except TimeoutError:
+                break
+        return batch
+
+    def _infer(self, batch: list[Query]) -> list[Answer]:
+        """Runs on the inference thread: one forward for the batch, one search per (index, prior) group."""
+        started = time.perf_counter()
+        descriptors = self.embedder.describe_tensors(torch.stack([q.image for q in batch]))
+        inferred = time.perf_counter()
+        groups: dict[tuple[int, Near | None], list[int]] = defaultdict(list)
+        for i, q in enumerate(batch):
+            groups[(id(q.index), q.near)].append(i)
+        hits: list[list[SearchHit]] = [[] for _ in batch]
+        for members in groups.values():
+            first = batch[members[0]]
+            k = max(batch[i].k for i in members)
+            found = first.index.search(np.ascontiguousarray(descriptors[members]), k, near=first.near)
+            for i, result in zip(members, found, strict=True):
+                hits[i] = result[: batch[i].k]
+        searched = time.perf_counter()
+        self.metrics.batch_size.observe(len(batch))
+        self.metrics.stage.labels("inference").observe(inferred - started)
+        self.metrics.stage.labels("search").observe(searched - inferred)
+        timing = {"inference": (inferred - started) * 1000, "search": (searched - inferred) * 1000}
+        answers = []
+        for q, h in zip(batch, hits, strict=True):
+            queued = (started - q.enqueued) * 1000
+            self.metrics.stage.labels("queue").observe(queued / 1000)
+            answers.append(Answer(h, {"queue": queued, **timing}, len(batch)))
+        return answers

@@ -1,0 +1,64 @@
+"""Uploaded images: format from the bytes, size limits before decoding, every failure a client error.
+
+Order matters for safety: `Image.open` only parses the header, so the format and the pixel count are checked
+before any pixel is decoded (a decompression bomb is refused by its header, never expanded).
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from dataclasses import dataclass
+
+from PIL import Image, UnidentifiedImageError
+
+from index.sources import finish_image, use_draft
+from service.problems import Problem
+
+FORMATS = ("JPEG", "PNG", "WEBP", "TIFF")
+MEDIA_TYPES = ("image/jpeg", "image/png", "image/webp", "image/tiff")
+
+
+@dataclass(frozen=True)
+class ImageLimits:
+    max_pixels: int
+    min_side: int
+
+
+def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
+    """The upload as an upright RGB image of size x size, or a Problem (400 / 413 / 415)."""
+    if not data:
+        raise Problem(400, "Empty image", "the request carried no image bytes")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            image = Image.open(io.BytesIO(data), formats=FORMATS)
+    except UnidentifiedImageError as exc:
+        raise Problem(
+            415, "Unsupported image format", "the body is not a JPEG, PNG, WebP or TIFF image"
+        ) from exc
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise Problem(413, "Image too large", str(exc)) from exc
+    except (OSError, SyntaxError, ValueError) as exc:  # a recognised format with a broken header
+        raise Problem(400, "Corrupt image", f"the image header cannot be read: {exc}") from exc
+    with image:
+        check_dimensions(image, limits)
+        try:
+            use_draft(image, size)
+            return finish_image(image, size)  # the first frame of a multi-frame image
+        except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
+            raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
+
+
+def check_dimensions(image: Image.Image, limits: ImageLimits) -> None:
+    width, height = image.size
+    if width * height > limits.max_pixels:
+        raise Problem(
+            413,
+            "Image too large",
+            f"{width}x{height} = {width * height} pixels; the limit is {limits.max_pixels}",
+        )
+    if min(width, height) < limits.min_side:
+        raise Problem(
+            400, "Image too small", f"{width}x{height}; each side must be >= {limits.min_side} pixels"
+        )

@@ -1,0 +1,71 @@
+"""Service settings: every option of `asa-serve` also settable as an `ASA_*` environment variable.
+
+Precedence: command-line option > environment variable > default. Values are validated up front (pydantic)
+so that a bad setting stops the start with one line naming it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from model.checkpoint import DEMO_CHECKPOINT
+
+ENV_PREFIX = "ASA_"
+
+
+class ServiceSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    checkpoint: Path = Field(DEMO_CHECKPOINT, description="asa-geoloc checkpoint (.safetensors)")
+    satellite_index: Path = Field(..., description="index directory of the satellite gallery (/localize)")
+    drone_index: Path | None = Field(None, description="index directory of UAV flight records (/navigate)")
+    host: str = Field("127.0.0.1", description="interface to listen on")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port")
+    workers: int = Field(1, ge=1, description="uvicorn worker processes (each loads the model)")
+    device: str = Field("cpu", description="torch device for inference: cpu, cuda, cuda:1 ...")
+    max_body_bytes: int = Field(20 * 2**20, ge=1024, description="largest accepted request body (bytes)")
+    max_pixels: int = Field(50_000_000, ge=1, description="largest accepted image (width x height)")
+    min_side: int = Field(16, ge=1, description="smallest accepted image side (pixels)")
+    max_batch_size: int = Field(16, ge=1, description="micro-batch: most images per inference")
+    max_wait_ms: float = Field(5.0, ge=0, description="micro-batch: longest wait for more requests")
+    queue_size: int = Field(64, ge=1, description="requests that may wait for inference; beyond: 503")
+    request_timeout_s: float = Field(30.0, gt=0, description="longest wait in the queue; beyond: 503")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads (0: the CPU count)")
+    faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
+    decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")
+    thumbnail_max: int = Field(1024, ge=16, description="largest tile thumbnail side (pixels)")
+
+    @model_validator(mode="after")
+    def _paths_exist(self) -> ServiceSettings:
+        if not self.checkpoint.is_file():
+            raise ValueError(f"checkpoint not found: {self.checkpoint}")
+        for name in ("satellite_index", "drone_index"):
+            path = getattr(self, name)
+            if path is not None and not path.is_dir():
+                raise ValueError(f"{name}: index directory not found: {path}")
+        return self
+
+
+def environment_values(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """Settings given as ASA_<NAME> variables (e.g. ASA_SATELLITE_INDEX), as raw strings."""
+    environ = os.environ if environ is None else environ
+    values = {}
+    for name in ServiceSettings.model_fields:
+        key = ENV_PREFIX + name.upper()
+        if environ.get(key, "") != "":
+            values[name] = environ[key]
+    return values
+
+
+def env_reference() -> list[tuple[str, str, str]]:
+    """(variable, default, description) of every setting: the README's configuration table."""
+    rows = []
+    for name, field in ServiceSettings.model_fields.items():
+        default = "required" if field.is_required() else str(field.default)
+        if name == "checkpoint":
+            default = "weights/demo-synth.safetensors"
+        rows.append((ENV_PREFIX + name.upper(), default, field.description or ""))
+    return rows
