@@ -34,6 +34,10 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             image = Image.open(io.BytesIO(data), formats=FORMATS)
     except UnidentifiedImageError as exc:
+        if signature(data):  # the right magic bytes, an unreadable header
+            raise Problem(
+                400, "Corrupt image", f"a {signature(data)} signature but no readable header"
+            ) from exc
         raise Problem(
             415, "Unsupported image format", "the body is not a JPEG, PNG, WebP or TIFF image"
         ) from exc
@@ -48,6 +52,19 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
             return finish_image(image, size)  # the first frame of a multi-frame image
         except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
             raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
+
+
+def signature(data: bytes) -> str | None:
+    """The supported format whose magic bytes start `data`, if any."""
+    if data.startswith(b"\xff\xd8\xff"):
+        return "JPEG"
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return "PNG"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WebP"
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return "TIFF"
+    return None
 
 
 def check_dimensions(image: Image.Image, limits: ImageLimits) -> None:
