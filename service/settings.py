@@ -32,7 +32,9 @@ class ServiceSettings(BaseModel):
     max_batch_size: int = Field(16, ge=1, description="micro-batch: most images per inference")
     max_wait_ms: float = Field(5.0, ge=0, description="micro-batch: longest wait for more requests")
     queue_size: int = Field(64, ge=1, description="requests that may wait for inference; beyond: 503")
-    request_timeout_s: float = Field(30.0, gt=0, description="longest wait in the queue; beyond: 503")
+    request_timeout_s: float = Field(
+        30.0, gt=0, description="longest wait for inference after decoding; beyond: 503, work dropped"
+    )
     torch_threads: int = Field(0, ge=0, description="torch intra-op threads (0: the CPU count)")
     faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
     decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")

@@ -1,0 +1,143 @@
+"""`asa-serve`: options and ASA_* variables, one-line start-up errors, and a real uvicorn run."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import torch
+
+from model.checkpoint import DEMO_CHECKPOINT, save_checkpoint
+from model.config import ModelConfig
+from model.network import ASANet
+from service.cli import build_parser, main, settings_from
+from service.settings import env_reference
+from tests.test_service import drone_photo, region  # noqa: F401 - the module fixture
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_command_line_beats_environment(region):  # noqa: F811
+    environ = {
+        "ASA_SATELLITE_INDEX": str(region / "satellite"),
+        "ASA_PORT": "9001",
+        "ASA_MAX_BATCH_SIZE": "4",
+    }
+    args = build_parser().parse_args(["--port", "9002"])
+    settings = settings_from(args, environ)
+    assert settings.satellite_index == region / "satellite" and settings.port == 9002
+    assert settings.max_batch_size == 4 and settings.checkpoint == DEMO_CHECKPOINT
+
+
+def test_every_setting_has_a_documented_variable():
+    names = [row[0] for row in env_reference()]
+    assert "ASA_SATELLITE_INDEX" in names and "ASA_MAX_WAIT_MS" in names
+    readme = (REPO / "README.md").read_text()
+    missing = [n for n in names if n not in readme]
+    assert not missing, f"README lacks {missing}"
+
+
+def run_main(argv: list[str], capsys) -> tuple[int, str]:
+    code = main(argv)
+    return code, capsys.readouterr().err
+
+
+def test_bad_paths_stop_with_one_line(region, tmp_path, capsys):  # noqa: F811
+    cases = [
+        (["--satellite-index", str(tmp_path / "none")], "index directory not found"),
+        (
+            ["--satellite-index", str(region / "satellite"), "--checkpoint", str(tmp_path / "x.safetensors")],
+            "checkpoint not found",
+        ),
+        (["--satellite-index", str(region / "drone")], "is a drone index"),
+        (
+            ["--satellite-index", str(region / "satellite"), "--drone-index", str(region / "satellite")],
+            "is a satellite index",
+        ),
+        ([], "satellite_index: Field required"),
+        (["--satellite-index", str(region / "satellite"), "--max-batch-size", "0"], "max_batch_size"),
+    ]
+    for argv, message in cases:
+        code, err = run_main(argv, capsys)
+        assert code == 2 and message in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
+
+
+def test_index_from_another_checkpoint_is_refused(region, tmp_path, capsys):  # noqa: F811
+    torch.manual_seed(1)
+    other = save_checkpoint(
+        tmp_path / "other.safetensors", ASANet(ModelConfig(backbone="vit_micro", img_size=64))
+    )
+    code, err = run_main(["--satellite-index", str(region / "satellite"), "--checkpoint", str(other)], capsys)
+    assert code == 2 and "built with checkpoint" in err
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(region / "satellite", corrupt)
+    (corrupt / "manifest.json").write_text("{")
+    code, err = run_main(["--satellite-index", str(corrupt)], capsys)
+    assert code == 2 and "unreadable manifest" in err
+
+
+def wait_ready(url: str, job: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if job.poll() is not None:
+            raise AssertionError(f"asa-serve exited with {job.returncode}")
+        try:
+            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError("asa-serve never became ready")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_real_server_answers(region, workers):  # noqa: F811
+    port = free_port()
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(REPO),
+        "ASA_SATELLITE_INDEX": str(region / "satellite"),
+        "ASA_TORCH_THREADS": "1",
+    }
+    job = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "--port",
+            str(port),
+            "--workers",
+            str(workers),
+            "--drone-index",
+            str(region / "drone"),
+            "--log-level",
+            "warning",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, job)
+        photo = drone_photo(region)
+        response = httpx.post(url + "/localize?top_k=2", files={"image": photo.open("rb")}, timeout=30)
+        assert response.status_code == 200 and len(response.json()["features"]) == 2
+        assert httpx.post(url + "/localize", content=b"junk", timeout=30).status_code == 415
+    finally:
+        job.terminate()
+        job.wait(timeout=30)
