@@ -8,6 +8,7 @@ decoded in a thread pool, and the tensor work is micro-batched on one inference 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import logging
 import os
 import time
@@ -25,6 +26,7 @@ import torch
 from fastapi import FastAPI, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from PIL import Image
@@ -175,20 +177,34 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings, app.state.metrics = settings, metrics
-    install_middleware(app, metrics)
+    install_middleware(app, settings, metrics)
     install_error_handlers(app)
     install_routes(app, settings, metrics)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app
 
 
-def install_middleware(app: FastAPI, metrics: ServiceMetrics) -> None:
+PUBLIC_PATHS = ("/healthz", "/readyz", "/", "/favicon.ico")  # and /static/: page assets hold no data
+
+
+def install_middleware(app: FastAPI, settings: ServiceSettings, metrics: ServiceMetrics) -> None:
+    keys = settings.keys()
+
     @app.middleware("http")
     async def request_context(request: Request, call_next):
         given = request.headers.get("x-request-id", "")
         request.state.request_id = given if given.isalnum() and len(given) <= 64 else uuid.uuid4().hex
         started = time.perf_counter()
-        response = await call_next(request)
+        path = request.url.path
+        refusal = None
+        if (
+            keys
+            and path not in PUBLIC_PATHS
+            and not path.startswith("/static/")
+            and request.method != "OPTIONS"
+        ):
+            refusal = check_api_key(request, keys)
+        response = refusal or await call_next(request)
         elapsed = time.perf_counter() - started
         route = request.scope.get("route")
         endpoint = getattr(route, "path", "unmatched")
@@ -204,6 +220,35 @@ def install_middleware(app: FastAPI, metrics: ServiceMetrics) -> None:
             elapsed * 1000,
         )
         return response
+
+    if settings.origins():  # added last: outermost, so that 401/403 answers carry CORS headers too
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.origins(),
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "X-API-Key", "Content-Type", "X-Request-ID"],
+            expose_headers=["X-Request-ID"],
+        )
+
+
+def check_api_key(request: Request, keys: tuple[str, ...]) -> Response | None:
+    """None when the request carries a valid key (Bearer token or X-API-Key), else its 401/403 problem."""
+    given = request.headers.get("x-api-key", "")
+    authorization = request.headers.get("authorization", "")
+    if not given and authorization[:7].lower() == "bearer ":
+        given = authorization[7:].strip()
+    if not given:
+        return problem_response(
+            request,
+            401,
+            "Unauthorized",
+            "send an API key as 'Authorization: Bearer KEY' or 'X-API-Key: KEY'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    matches = [hmac.compare_digest(given.encode(), key.encode()) for key in keys]  # no early exit
+    if not any(matches):
+        return problem_response(request, 403, "Forbidden", "the API key is not valid")
+    return None
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -273,7 +318,8 @@ async def image_bytes(request: Request, limit: int) -> bytes:
     try:
         form = await Request(request.scope, replay).form(max_files=1, max_fields=16)
     except Exception as exc:
-        raise Problem(400, "Malformed multipart body", str(exc) or type(exc).__name__) from exc
+        detail = getattr(exc, "detail", None) or str(exc) or type(exc).__name__
+        raise Problem(400, "Malformed multipart body", str(detail)) from exc
     upload = form.get("image")
     if upload is None or isinstance(upload, str):
         raise Problem(422, "Missing image", "multipart requests need a file field named 'image'")

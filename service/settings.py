@@ -39,6 +39,9 @@ class ServiceSettings(BaseModel):
     faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
     decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")
     thumbnail_max: int = Field(1024, ge=16, description="largest tile thumbnail side (pixels)")
+    api_keys: str = Field("", description="comma-separated API keys; set: all but /healthz, /readyz need one")
+    api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
+    cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")
 
     @model_validator(mode="after")
     def _paths_exist(self) -> ServiceSettings:
@@ -48,7 +51,20 @@ class ServiceSettings(BaseModel):
             path = getattr(self, name)
             if path is not None and not path.is_dir():
                 raise ValueError(f"{name}: index directory not found: {path}")
+        if self.api_keys_file is not None and not self.api_keys_file.is_file():
+            raise ValueError(f"api_keys_file not found: {self.api_keys_file}")
         return self
+
+    def keys(self) -> tuple[str, ...]:
+        """The accepted API keys (empty: no authentication)."""
+        keys = [k.strip() for k in self.api_keys.split(",")]
+        if self.api_keys_file is not None:
+            lines = self.api_keys_file.read_text().splitlines()
+            keys += [line.strip() for line in lines if not line.lstrip().startswith("#")]
+        return tuple(k for k in keys if k)
+
+    def origins(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
 
 
 def environment_values(environ: dict[str, str] | None = None) -> dict[str, str]:

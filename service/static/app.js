@@ -8,6 +8,27 @@ const PANELS = {
 };
 let overview = {};
 
+// With API keys configured on the server, the key typed into the page is kept for this tab only.
+const apiKey = () => sessionStorage.getItem("asa-api-key") || "";
+const authHeaders = () => (apiKey() ? { "X-API-Key": apiKey() } : {});
+
+async function loadThumbnail(img, url) {
+  if (!apiKey()) { img.src = url; return; }
+  const response = await fetch(url, { headers: authHeaders() });
+  if (response.ok) img.src = URL.createObjectURL(await response.blob());
+}
+
+function askForKey() {
+  const form = document.getElementById("key-form");
+  form.hidden = false;
+  form.onsubmit = (e) => {
+    e.preventDefault();
+    sessionStorage.setItem("asa-api-key", document.getElementById("key-input").value.trim());
+    form.hidden = true;
+    start();
+  };
+}
+
 function el(tag, attrs = {}, text = "") {
   const node = document.createElementNS(tag === "svg" || attrs.svg ? "http://www.w3.org/2000/svg" : "http://www.w3.org/1999/xhtml", tag);
   for (const [k, v] of Object.entries(attrs)) if (k !== "svg") node.setAttribute(k, v);
@@ -50,7 +71,9 @@ function showResults(name, collection) {
     const p = f.properties;
     const item = el("li", { "data-rank": p.rank });
     item.append(el("span", { class: "rank" }, `#${p.rank}`));
-    item.append(el("img", { src: `${PANELS[name].images}${p.id}?size=192`, alt: p.name, loading: "lazy" }));
+    const img = el("img", { alt: p.name });
+    loadThumbnail(img, `${PANELS[name].images}${p.id}?size=192`);
+    item.append(img);
     const text = el("div");
     text.append(el("div", { class: "name" }, p.name));
     text.append(el("div", {}, `score ${p.score.toFixed(3)}`));
@@ -70,8 +93,9 @@ async function submit(name, file) {
   const body = new FormData();
   body.append("image", file);
   try {
-    const response = await fetch(`${PANELS[name].endpoint}?top_k=5`, { method: "POST", body });
+    const response = await fetch(`${PANELS[name].endpoint}?top_k=5`, { method: "POST", body, headers: authHeaders() });
     const data = await response.json();
+    if (response.status === 401 || response.status === 403) askForKey();
     if (!response.ok) {
       message.className = "message error";
       message.textContent = `${data.title || response.status}: ${data.detail || ""} (request ${data.request_id || "?"})`;
@@ -105,7 +129,9 @@ async function start() {
     const response = await fetch("/readyz");
     const ready = await response.json();
     if (!response.ok) throw new Error(ready.detail || response.status);
-    overview = await (await fetch("/overview")).json();
+    const extent = await fetch("/overview", { headers: authHeaders() });
+    if (extent.status === 401 || extent.status === 403) askForKey();
+    overview = extent.ok ? await extent.json() : {};
     status.textContent = `ready: ${ready.satellite_vectors} satellite tiles` +
       (ready.drone_vectors ? `, ${ready.drone_vectors} flight photos` : ", no flight records loaded");
     if (!ready.drone_vectors) document.getElementById("navigate-panel").classList.add("muted");
@@ -114,8 +140,8 @@ async function start() {
   } catch (error) {
     status.textContent = `server not ready: ${error}`;
   }
-  wire("localize");
-  wire("navigate");
 }
 
+wire("localize");
+wire("navigate");
 start();
