@@ -1,0 +1,113 @@
+"""Index types: --auto rules, memory budgets, per-call search parameters, filtered and concurrent search."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import faiss
+import numpy as np
+import pytest
+
+from index.faiss_index import (
+    IndexConfigError,
+    auto_factory,
+    measure_recall,
+    nlist_for,
+    parse_memory,
+    search_parameters,
+    train_index,
+    tune_search_params,
+)
+
+
+def clustered(n: int, dim: int = 64, seed: int = 0) -> np.ndarray:
+    """Unit vectors around n/20 random centres: neighbourhoods like real descriptors have."""
+    rng = np.random.default_rng(seed)
+    centres = rng.standard_normal((max(n // 20, 1), dim))
+    x = centres[rng.integers(0, len(centres), n)] + 0.6 * rng.standard_normal((n, dim))
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_parse_memory():
+    assert parse_memory("4G") == 4 * 2**30 and parse_memory("512m") == 512 * 2**20
+    assert parse_memory("1.5GB") == int(1.5 * 2**30) and parse_memory("1000") == 1000
+    with pytest.raises(IndexConfigError, match="memory budget"):
+        parse_memory("lots")
+
+
+@pytest.mark.parametrize(
+    "count, budget, expected",
+    [
+        (50_000, "4G", "Flat"),
+        (500_000, "8G", "HNSW32,Flat"),  # 6.4 KB/vector fits
+        (500_000, "2.9G", f"IVF{nlist_for(500_000)},Flat"),  # HNSW links no longer fit, IVF,Flat does
+        (500_000, "1G", f"IVF{nlist_for(500_000)},SQ8"),
+        (500_000, "100M", f"IVF{nlist_for(500_000)},PQ192"),
+        (5_000_000, "4G", "IVF65536_HNSW32,PQ192"),  # the largest code that fits
+        (50_000_000, "4G", "OPQ64,IVF262144_HNSW32,PQ64"),
+    ],
+)
+def test_auto_factory_by_size_and_budget(count, budget, expected):
+    assert auto_factory(count, 1536, parse_memory(budget)) == expected
+
+
+def test_auto_factory_refuses_an_impossible_budget():
+    with pytest.raises(IndexConfigError, match="no PQ code size fits"):
+        auto_factory(500_000, 1536, parse_memory("1M"))
+
+
+def test_nlist_rule():
+    assert nlist_for(1_000_000) == 4096 and nlist_for(10_000) == 512 and nlist_for(1) == 4
+
+
+def test_search_parameters_are_per_call_and_checked():
+    vectors = clustered(3000)
+    ivf = train_index("IVF16,Flat", vectors).index
+    ivf.add(vectors)
+    with pytest.raises(IndexConfigError, match="efSearch"):
+        search_parameters(ivf, {"efSearch": 16})
+    with pytest.raises(IndexConfigError, match="positive integer"):
+        search_parameters(ivf, {"nprobe": 0})
+    assert search_parameters(ivf, {"nprobe": 999}).nprobe == 16  # capped at nlist
+    assert faiss.extract_index_ivf(ivf).nprobe == 1  # the shared index is never changed
+
+
+def test_tuning_reaches_the_recall_target():
+    vectors = clustered(4000)
+    for factory, key in (("IVF32,Flat", "nprobe"), ("HNSW16,Flat", "efSearch")):
+        trained = train_index(factory, vectors).index
+        trained.add(vectors)
+        params, recall = tune_search_params(trained, vectors, target=0.95)
+        assert set(params) == {key} and recall.at_10 >= 0.95
+        again = measure_recall(trained, vectors, params)
+        assert again.at_10 == pytest.approx(recall.at_10)
+
+
+@pytest.mark.parametrize("factory", ["Flat", "IVF16,Flat", "HNSW16,Flat", "IVF16,PQ8"])
+def test_selector_restricts_every_index_type(factory):
+    vectors = clustered(2000)
+    index = train_index(factory, vectors).index
+    index.add(vectors)
+    allowed = np.arange(100, 2000, 7, dtype=np.int64)
+    params = {"nprobe": 16} if "IVF" in factory else {"efSearch": 256} if "HNSW" in factory else {}
+    selector = faiss.IDSelectorBatch(allowed)
+    _, ids = index.search(vectors[:20], 5, params=search_parameters(index, params, selector))
+    found = ids[ids >= 0]
+    assert len(found) > 0 and np.isin(found, allowed).all()
+
+
+def test_concurrent_searches_with_different_parameters():
+    vectors = clustered(5000)
+    index = train_index("IVF64,Flat", vectors).index
+    index.add(vectors)
+    queries = vectors[:200]
+
+    def run(nprobe: int) -> np.ndarray:
+        return index.search(queries, 10, params=search_parameters(index, {"nprobe": nprobe}))[1]
+
+    sequential = {n: run(n) for n in (1, 4, 64)}
+    with ThreadPoolExecutor(6) as pool:
+        parallel = list(pool.map(run, [1, 4, 64] * 4))
+    for n, ids in zip([1, 4, 64] * 4, parallel, strict=True):
+        assert np.array_equal(ids, sequential[n])
+    assert not np.array_equal(sequential[1], sequential[64])  # the parameter really differed
