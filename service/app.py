@@ -381,11 +381,12 @@ def install_routes(app: FastAPI, settings: ServiceSettings, metrics: ServiceMetr
         data = await image_bytes(request, settings.max_body_bytes)
         loop = asyncio.get_running_loop()
         size = loaded.embedder.config.img_size
-        t0 = time.perf_counter()
-        image = await loop.run_in_executor(loaded.decoder, decode_upload, data, limits, size)
-        t1 = time.perf_counter()
-        tensor = await loop.run_in_executor(loaded.decoder, to_normalized_tensor, image)
-        t2 = time.perf_counter()
+        with loaded.batcher.announce():
+            t0 = time.perf_counter()
+            image = await loop.run_in_executor(loaded.decoder, decode_upload, data, limits, size)
+            t1 = time.perf_counter()
+            tensor = await loop.run_in_executor(loaded.decoder, to_normalized_tensor, image)
+            t2 = time.perf_counter()
         metrics.stage.labels("decode").observe(t1 - t0)
         metrics.stage.labels("preprocess").observe(t2 - t1)
         answer = await loaded.batcher.submit(tensor, index, k, near)

@@ -3,6 +3,7 @@
 Requests put a `Query` (a preprocessed tensor and what to search) on a bounded asyncio queue. One collector
 task takes the first waiting query, then more until `max_batch_size` or `max_wait_ms` after the first, and
 hands the batch to a single inference thread (describe + search), so the event loop never runs tensor work.
+The batch only waits while other requests are still being decoded (a lone request is never delayed).
 A full queue is refused at once (503 + Retry-After); a query that waits past its timeout is answered 503
 and dropped from any batch not yet started.
 """
@@ -13,6 +14,7 @@ import asyncio
 import contextlib
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -56,6 +58,17 @@ class MicroBatcher:
         self.queue: asyncio.Queue[Query] = asyncio.Queue(maxsize=settings.queue_size)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self._task: asyncio.Task | None = None
+        self.incoming = 0  # requests being decoded: the only ones worth waiting for
+
+    @contextlib.contextmanager
+    def announce(self) -> Iterator[None]:
+        """Wrap a request's decoding: while any is in progress, a batch may wait for it (up to max_wait_ms);
+        with none, a batch closes at once, so a lone request pays no batching delay."""
+        self.incoming += 1
+        try:
+            yield
+        finally:
+            self.incoming -= 1
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._collect_forever())
@@ -121,12 +134,12 @@ class MicroBatcher:
             except asyncio.QueueEmpty:
                 pass
             remaining = deadline - time.perf_counter()
-            if remaining <= 0:
+            if remaining <= 0 or self.incoming == 0:
                 break
-            try:
-                batch.append(await asyncio.wait_for(self.queue.get(), remaining))
+            try:  # short waits: a request that finishes decoding meanwhile is taken at once
+                batch.append(await asyncio.wait_for(self.queue.get(), min(remaining, 0.001)))
             except TimeoutError:
-                break
+                continue
         return batch
 
     def _infer(self, batch: list[Query]) -> list[Answer]:

@@ -399,3 +399,11 @@ def test_threads_do_not_deadlock_under_mixed_load(client, region):
     for t in threads:
         t.join(timeout=60)
     assert not errors and not any(t.is_alive() for t in threads)
+
+
+def test_a_lone_request_does_not_wait_for_a_batch(region):
+    with TestClient(create_app(settings(region, max_wait_ms=2000))) as c:
+        started = time.perf_counter()
+        body = c.post("/localize", content=drone_photo(region).read_bytes()).json()
+        assert time.perf_counter() - started < 1.5  # nothing else was being decoded: no 2 s wait
+        assert body["timing_ms"]["queue"] < 1000 and body["batch_size"] == 1
