@@ -238,6 +238,15 @@ class GalleryTable:
         for row in self._connection().execute(f"SELECT {', '.join(_COLUMNS)} FROM items ORDER BY id"):
             yield record_from_row(row)[1]
 
+    def bounds(self) -> tuple[float, float, float, float] | None:
+        """[west, south, east, north] of all footprints and positions (the R*Tree's extent); None if empty."""
+        row = (
+            self._connection()
+            .execute("SELECT MIN(min_lon), MIN(min_lat), MAX(max_lon), MAX(max_lat) FROM items_rtree")
+            .fetchone()
+        )
+        return None if row[0] is None else tuple(row)
+
     def ids_by_name(self, name: str) -> list[int]:
         rows = self._connection().execute("SELECT id FROM items WHERE name = ? ORDER BY id", (name,))
         return [row[0] for row in rows]

@@ -24,9 +24,7 @@ from tests.test_service import drone_photo, png_bytes, region, satellite_tile, s
 PROBLEM = "application/problem+json"
 
 
-def start_server(
-    root: Path, *extra: str, env: dict[str, str] | None = None
-) -> tuple[subprocess.Popen, str]:
+def start_server(root: Path, *extra: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
     port = free_port()
     environ = {**os.environ, "PYTHONPATH": str(REPO), "ASA_TORCH_THREADS": "1", **(env or {})}
     job = subprocess.Popen(
