@@ -293,7 +293,7 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     from model.checkpoint import DEMO_CHECKPOINT
 
     parser = argparse.ArgumentParser(
@@ -319,7 +319,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--geotags", type=Path, default=None, help="geotags.csv: adds metre-level drone->satellite errors"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     from model.checkpoint import CheckpointError
     from model.data import DatasetError

@@ -399,7 +399,7 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="asa-train", description="Train the two-branch ASA network.")
     parser.add_argument(
         "--config", type=Path, help="YAML config (see configs/); default: the run's saved one"
@@ -412,7 +412,11 @@ def main(argv: list[str] | None = None) -> int:
         "--pretrained", help="ImageNet ViT weights for the backbone (overrides run.pretrained)"
     )
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     overrides = list(args.set)
     if args.data:
         overrides.append(f"data.root={args.data}")

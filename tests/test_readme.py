@@ -1,0 +1,73 @@
+"""Every command in the README's bash blocks is one the project really accepts: project commands parse with
+their own argument parsers (so a renamed or removed option fails here), make targets exist, and any other
+program is on a short list of tools the README may mention. The demo flow itself runs in test_e2e_demo.py."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from index.cli import build_parser as index_parser
+from model.evaluate import build_parser as eval_parser
+from model.synth.cli import build_parser as synth_parser
+from model.train import build_parser as train_parser
+from service.cli import build_parser as serve_parser
+
+REPO = Path(__file__).resolve().parents[1]
+PARSERS = {
+    "asa-index": index_parser,
+    "asa-eval": eval_parser,
+    "asa-synth": synth_parser,
+    "asa-train": train_parser,
+    "asa-serve": serve_parser,
+}
+MODULES = {"index.cli": "asa-index", "model.train": "asa-train", "service.cli": "asa-serve"}
+OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
+
+
+def readme_commands() -> list[str]:
+    text = (REPO / "README.md").read_text()
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            line = line.split(" # ")[0].strip()
+            if line and not line.startswith("#"):
+                commands += [part.strip() for part in line.split("&&")]
+    return commands
+
+
+def make_targets() -> set[str]:
+    return set(re.findall(r"^([a-z][a-z-]*):", (REPO / "Makefile").read_text(), flags=re.M))
+
+
+def check(words: list[str]) -> None:
+    program, args = words[0], words[1:]
+    if program == "torchrun":  # torchrun [options] -m MODULE args...
+        module_at = args.index("-m")
+        check([MODULES[args[module_at + 1]], *args[module_at + 2 :]])
+    elif program in PARSERS:
+        PARSERS[program]().parse_args(args)  # argparse exits (SystemExit) on an unknown option
+    elif program == "make":
+        assert set(a for a in args if "=" not in a) <= make_targets(), args
+    else:
+        assert program in OTHER_TOOLS, f"README runs {program!r}: test it or add it to OTHER_TOOLS"
+
+
+COMMANDS = readme_commands()
+
+
+def test_readme_has_the_two_commands():
+    assert "make demo" in COMMANDS[:3] and any(c.startswith("make test") for c in COMMANDS[:3])
+    assert len(COMMANDS) > 20
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_readme_command_is_accepted(command):
+    words = shlex.split(command)
+    try:
+        check(words)
+    except SystemExit as exc:
+        pytest.fail(f"{words[0]} rejects the README's arguments (exit {exc.code}): {command}")
