@@ -5,9 +5,10 @@ small satellite index from an asa-synth region, starts `asa-serve` twice — mic
 (max_batch_size 16, max_wait_ms 5) and one forward per request (max_batch_size 1) — and drives each with
 concurrency 1, 4, 16 and 64 (asyncio + httpx, raw-body POST /localize of held-out drone views). It reports
 requests/s, p50/p95/p99 latency and errors, next to the offline ceiling: `describe()` on ready tensors at
-batch 16 in one process. Client and server share this machine's cores, so the client's own cost is part of
-what is measured. `--soak S` adds an S-second run at concurrency 16 on the demo model with the server's RSS
-at start and end.
+batch 16 in one process. The server's queue timeout is raised to 600 s so that slow points measure
+throughput, not the 503 back-pressure. Client and server share this machine's cores, so the client's own
+cost is part of what is measured. `--soak S` adds an S-second run at concurrency 16 on the demo model with
+the server's RSS at start and end.
 
 Usage: python bench/bench_load.py [--models demo vit_small_fsra] [--requests 64] [--soak 300] [--json OUT]
 """
@@ -90,6 +91,8 @@ class Server:
                 "warning",
                 "--queue-size",
                 "256",
+                "--request-timeout-s",
+                "600",
                 *MODES[mode],
             ],
             env=env,
