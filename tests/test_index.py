@@ -387,3 +387,32 @@ def test_cli_user_errors_are_one_line(argv, message, satellite_index, synth, tmp
     assert index_main([a.format(**fill) for a in argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("asa-index: error: ") and message in err and "Traceback" not in err
+
+
+def test_trained_shards_merge_only_with_the_same_quantizer(synth, tmp_path):
+    gallery, table = synth / "test" / "gallery_drone", synth / "geotags.csv"
+    halves = [tmp_path / "a", tmp_path / "b"]
+    locations = sorted(p.name for p in gallery.iterdir())
+    for half, names in zip(halves, (locations[:6], locations[6:]), strict=True):
+        half.mkdir()
+        for name in names:
+            (half / name).symlink_to(gallery / name)
+    build(tmp_path / "shard-a", Sources(images=[(halves[0], table)]), view="drone", factory="IVF4,Flat")
+    build(
+        tmp_path / "shard-b",
+        Sources(images=[(halves[1], table)]),
+        view="drone",
+        factory="IVF4,Flat",
+        trained_from=tmp_path / "shard-a",
+    )
+    build(tmp_path / "own", Sources(images=[(halves[1], table)]), view="drone", factory="IVF4,Flat")
+    with pytest.raises(IndexFormatError, match="trained_sha256 differs"):
+        merge_indexes(tmp_path / "bad", [tmp_path / "shard-a", tmp_path / "own"])
+    merge_indexes(tmp_path / "merged", [tmp_path / "shard-a", tmp_path / "shard-b"])
+    merged = faiss.read_index(str(tmp_path / "merged" / "index.faiss"))
+    faiss.extract_index_ivf(merged).make_direct_map()
+    build(tmp_path / "flat", Sources(images=[(halves[0], table), (halves[1], table)]), view="drone")
+    np.testing.assert_allclose(
+        merged.reconstruct_n(0, merged.ntotal), vectors_of(tmp_path / "flat"), atol=1e-6
+    )
+    assert names_of(tmp_path / "merged") == names_of(tmp_path / "flat")
