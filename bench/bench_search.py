@@ -19,8 +19,18 @@ IVF: nlist = round(4 * sqrt(N)), trained on the first min(N, max(39 * nlist, 100
 gallery is an i.i.d. draw, so its first vectors are a uniform sample). Bytes/vector: size of
 `faiss.write_index` output (streamed to a counting writer, not held in memory) / N.
 
+Timings: QPS@64 = queries / fastest pass over all queries in batches of 64; QPS@1 = best rate of a loop
+over single queries (up to 200, or --budget seconds); both with --threads OpenMP threads. Build time =
+train + add, excluding the time spent drawing the synthetic vectors. HNSW builds are skipped above
+--skip-hnsw-above (default: skipped at 1M, where the N log N extrapolation exceeds ~25 min on 2 cores).
+`ivfpqr` is IndexRefineFlat over the same trained IVF-PQ (full vectors kept for re-ranking).
+
+On a machine whose cores are busy with other work, run with `nice -n 19` and `--threads 1`: with 2
+OpenMP threads at low priority every barrier waits for a descheduled thread (PQ training ran > 25x slower).
+
 Usage: python bench/bench_search.py [--sizes 10000,100000,1000000] [--dim 1536] [--queries 1000]
-       [--configs flat,ivf,hnsw,ivfpq] [--skip-hnsw-above 100000] [--out bench/results/search.json]
+       [--configs flat,ivf,ivfpq,hnsw[,ivfpqr]] [--pq-m 96] [--threads 2] [--skip-hnsw-above 100000]
+       [--out bench/results/search.json]
 """
 
 from __future__ import annotations
@@ -43,7 +53,6 @@ CHUNK = 50_000  # gallery vectors generated / added at a time (307 MB at 1536 di
 K = 10
 BATCH = 64
 CONFIGS = ("flat", "ivf", "ivfpq", "hnsw", "ivfpqr")
-HNSW_BUILD_BUDGET_S = 25 * 60
 
 
 def nlist_for(n: int) -> int:
