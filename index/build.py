@@ -27,15 +27,25 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from index.embed import Embedder
-from index.faiss_index import auto_factory, measure_recall, new_index, train_index, tune_search_params
-from index.publish import publish_directory
+from index.faiss_index import (
+    RecallSample,
+    auto_factory,
+    measure_recall,
+    new_index,
+    train_index,
+    tune_search_params,
+)
+from index.publish import check_replaceable, publish_directory
 from index.records import GalleryRecord
-from index.sources import Sources, load_item_image
+from index.sources import DECODE_ERRORS, SourceError, Sources, load_item_image
 from index.store import (
     FAISS_FILE,
     SQLITE_FILE,
     TRAINED_FILE,
+    IndexFormatError,
     Manifest,
+    Recall,
+    read_manifest,
     write_gallery,
     write_manifest,
 )
@@ -70,7 +80,7 @@ class ItemImages(Dataset):
         try:
             image = load_item_image(self.records[position], self.size)
             return self._to_tensor(image), position, True
-        except (OSError, ValueError) as exc:  # corrupt file, unreadable window: reported, not indexed
+        except DECODE_ERRORS as exc:  # corrupt file, unreadable window: reported, not indexed
             print(f"asa-index: skipping {self.records[position].path}: {exc}", file=sys.stderr)
             return torch.zeros(3, self.size, self.size), position, False
 
@@ -207,11 +217,45 @@ def assemble_index(
     index.add(np.ascontiguousarray(vectors, dtype=np.float32))
     params, recall = tune_search_params(index, vectors)
     if recall is None and options.factory != "Flat":
-        recall = measure_recall(index, vectors, params)
+        recall = measure_recall(index, RecallSample.draw(vectors), params)
 
     staging = out.parent / f".{out.name}.new-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
+    try:
+        manifest = _write_staging(
+            staging,
+            index,
+            trained_bytes,
+            records,
+            vectors,
+            embedder,
+            options,
+            params,
+            recall,
+            sources,
+            started,
+        )
+        publish_directory(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)  # a failed build leaves nothing behind
+        raise
+    return manifest
+
+
+def _write_staging(
+    staging: Path,
+    index: faiss.Index,
+    trained_bytes: np.ndarray | None,
+    records: list[GalleryRecord],
+    vectors: np.ndarray,
+    embedder: Embedder,
+    options: BuildOptions,
+    params: dict[str, int],
+    recall: Recall | None,
+    sources: list[str],
+    started: float,
+) -> Manifest:
     faiss.write_index(index, str(staging / FAISS_FILE))
     if trained_bytes is not None:
         (staging / TRAINED_FILE).write_bytes(trained_bytes.tobytes())
@@ -234,7 +278,6 @@ def assemble_index(
         sources=sources,
     )
     write_manifest(staging, manifest)
-    publish_directory(staging, out)
     return manifest
 
 
@@ -257,6 +300,17 @@ def build_index(
             torch.distributed.destroy_process_group()
 
 
+def check_trained_from(source: Path, embedder: Embedder) -> None:
+    """The index whose trained quantizer a shard reuses must have one, and fit this model."""
+    manifest = read_manifest(source)
+    if not (source / TRAINED_FILE).is_file():
+        raise IndexFormatError(
+            f"--trained-from {source}: a {manifest.factory} index has no trained quantizer"
+        )
+    if manifest.dim != embedder.dim or manifest.checkpoint_sha256 != embedder.checkpoint_sha256:
+        raise IndexFormatError(f"--trained-from {source}: built with another checkpoint or dimension")
+
+
 def _build(
     out: Path,
     sources: Sources,
@@ -266,7 +320,10 @@ def _build(
     progress: bool,
     started: float,
 ) -> Manifest | None:
+    check_replaceable(out)  # before any work: never embed for minutes, then refuse
     embedder = Embedder.from_checkpoint(checkpoint, str(processes.device))
+    if options.trained_from is not None:
+        check_trained_from(options.trained_from, embedder)
     records = sources.records()
     if options.factory == "auto":
         options = replace(options, factory=auto_factory(len(records), embedder.dim, options.memory_budget))
@@ -284,6 +341,8 @@ def _build(
     if skipped:
         print(f"asa-index: {len(skipped)} unreadable item(s) left out, e.g. {skipped[:3]}", file=sys.stderr)
     kept = [r for r, good in zip(records, ok, strict=True) if good]
+    if not kept:
+        raise SourceError(f"none of the {len(records)} gallery items could be read")
     manifest = assemble_index(out, kept, vectors[ok], embedder, options, sources.describe(), started)
     shutil.rmtree(work, ignore_errors=True)
     return manifest

@@ -152,6 +152,22 @@ def search_parameters(
     return out
 
 
+def widest_search_params(index: faiss.Index, k: int) -> dict[str, int]:
+    """Search parameters that visit (nearly) everything: for selector searches over a few allowed ids."""
+    if _ivf(index) is not None:
+        return {"nprobe": _ivf(index).nlist}
+    if _hnsw(index) is not None:
+        return {"efSearch": max(1024, 4 * k)}
+    return {}
+
+
+def enable_reconstruction(index: faiss.Index) -> None:
+    """IVF indexes need a direct map (8 bytes per vector) to give back stored vectors by id."""
+    ivf = _ivf(index)
+    if ivf is not None:
+        ivf.make_direct_map()
+
+
 @dataclass(frozen=True)
 class Trained:
     index: faiss.Index  # trained, empty
@@ -174,41 +190,52 @@ def train_index(factory: str, vectors: np.ndarray, seed: int = 0) -> Trained:
             f"{factory}: {ivf.nlist} inverted lists need at least that many vectors, the gallery has "
             f"{len(vectors)}; use fewer lists or Flat"
         )
-    index.train(np.ascontiguousarray(sample, dtype=np.float32))
+    try:
+        index.train(np.ascontiguousarray(sample, dtype=np.float32))
+    except RuntimeError as exc:  # e.g. PQ needs >= 256 training vectors per code book
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else "training failed"
+        raise IndexConfigError(
+            f"{factory}: cannot train on {len(sample)} gallery vectors ({reason}); use Flat or fewer lists"
+        ) from exc
     return Trained(index, len(sample))
 
 
-def measure_recall(
-    index: faiss.Index,
-    vectors: np.ndarray,
-    params: dict[str, int],
-    queries: int = RECALL_QUERIES,
-    seed: int = 0,
-) -> Recall:
+@dataclass(frozen=True)
+class RecallSample:
+    """Gallery items used as queries and their exact neighbours, computed once per build."""
+
+    chosen: np.ndarray
+    queries: np.ndarray
+    truth: np.ndarray
+
+    @classmethod
+    def draw(cls, vectors: np.ndarray, queries: int = RECALL_QUERIES, seed: int = 0) -> RecallSample:
+        rng = np.random.default_rng(seed)
+        chosen = np.sort(rng.choice(len(vectors), min(queries, len(vectors)), replace=False))
+        q = np.ascontiguousarray(vectors[chosen], dtype=np.float32)
+        exact = faiss.IndexFlatL2(vectors.shape[1])
+        exact.add(np.ascontiguousarray(vectors, dtype=np.float32))
+        return cls(chosen, q, exact.search(q, min(11, len(vectors)))[1])
+
+
+def measure_recall(index: faiss.Index, sample: RecallSample, params: dict[str, int]) -> Recall:
     """Recall@1 and @10 of `index` (with `params`) against exact search over the same vectors.
 
     Queries are gallery items chosen at random; each query's own entry is removed from both result lists,
     so the measure asks "are the nearest *other* items found", not the trivial self-match.
     """
-    rng = np.random.default_rng(seed)
-    chosen = np.sort(rng.choice(len(vectors), min(queries, len(vectors)), replace=False))
-    q = np.ascontiguousarray(vectors[chosen], dtype=np.float32)
-    k = min(11, len(vectors))
-    exact = faiss.IndexFlatL2(vectors.shape[1])
-    exact.add(np.ascontiguousarray(vectors, dtype=np.float32))
-    _, truth = exact.search(q, k)
-    _, found = index.search(q, k, params=search_parameters(index, params))
+    k = sample.truth.shape[1]
+    _, found = index.search(sample.queries, k, params=search_parameters(index, params))
     hits1, hits10 = 0.0, 0.0
-    for own, t, f in zip(chosen, truth, found, strict=True):
+    for own, t, f in zip(sample.chosen, sample.truth, found, strict=True):
         t, f = [i for i in t if i != own][:10], [i for i in f if i != own][:10]
         if not t:
             continue
         hits1 += float(bool(f) and f[0] == t[0])
         hits10 += len(set(t) & set(f)) / len(t)
-    n = len(chosen)
-    return Recall(
-        at_1=hits1 / n, at_10=hits10 / n, queries=n, method="gallery items as queries, self excluded"
-    )
+    n = len(sample.chosen)
+    method = "gallery items as queries, self excluded"
+    return Recall(at_1=hits1 / n, at_10=hits10 / n, queries=n, method=method)
 
 
 def tune_search_params(
@@ -221,9 +248,9 @@ def tune_search_params(
         key, values = "efSearch", list(HNSW_EFS)
     else:
         return {}, None
-    recall = None
+    sample, recall = RecallSample.draw(vectors), None
     for value in values:
-        recall = measure_recall(index, vectors, {key: value})
+        recall = measure_recall(index, sample, {key: value})
         if recall.at_10 >= target:
             return {key: value}, recall
     return {key: values[-1]}, recall

@@ -8,9 +8,11 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from index.faiss_index import IndexConfigError, search_parameters
+from index.faiss_index import IndexConfigError, enable_reconstruction, search_parameters, widest_search_params
 from index.records import GalleryRecord
 from index.store import FAISS_FILE, SQLITE_FILE, GalleryTable, IndexFormatError, Manifest, read_manifest
+
+NEAR_EXACT_LIMIT = 20_000  # allowed ids compared exactly (20k x 1536-d floats = 123 MB at most)
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,7 @@ class GalleryIndex:
         except IndexFormatError:
             table.close()
             raise
+        enable_reconstruction(index)
         return cls(path, manifest, index, table)
 
     @property
@@ -75,7 +78,7 @@ class GalleryIndex:
     ) -> list[list[SearchHit]]:
         """Ranked hits for each query descriptor ([B, dim] or [dim]).
 
-        `near` restricts the search to items within the radius (R*Tree candidates -> FAISS IDSelector); a
+        `near` restricts the search to items within the radius (R*Tree candidates, then `search_near`); a
         query may then get fewer than k hits. `params` override the manifest's search parameters for this
         call only. Safe to call from several threads at once.
         """
@@ -84,17 +87,43 @@ class GalleryIndex:
             raise IndexConfigError(f"descriptor dimension {queries.shape[1]} != index dimension {self.dim}")
         if k < 1:
             raise IndexConfigError(f"k must be >= 1, got {k}")
-        selector, allowed = None, None
-        if near is not None:
-            allowed = np.asarray(self.table.ids_near(near.lat, near.lon, near.radius_m), dtype=np.int64)
-            if len(allowed) == 0:
-                return [[] for _ in queries]
-            selector = faiss.IDSelectorBatch(allowed)
-        k = min(k, len(self) if allowed is None else len(allowed))
-        call_params = search_parameters(
-            self.index, {**self.manifest.search_params, **(params or {})}, selector
-        )
-        distances, ids = self.index.search(queries, k, params=call_params)
+        if near is None:
+            distances, ids = self._search_all(queries, min(k, len(self)), params or {})
+        else:
+            distances, ids = self.search_near(
+                queries, k, self.table.ids_near(near.lat, near.lon, near.radius_m)
+            )
+        return self.hits(distances, ids)
+
+    def _search_all(
+        self, queries: np.ndarray, k: int, params: dict[str, int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if k == 0:
+            return np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
+        call_params = search_parameters(self.index, {**self.manifest.search_params, **params})
+        return self.index.search(queries, k, params=call_params)
+
+    def search_near(self, queries: np.ndarray, k: int, allowed: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Search only the `allowed` ids. Up to NEAR_EXACT_LIMIT of them are compared exactly with their
+        stored vectors (an IVF or HNSW search with a selector would miss allowed items outside the probed
+        lists or graph neighbourhood); beyond, a FAISS IDSelector search with the widest search parameters."""
+        allowed_ids = np.asarray(allowed, dtype=np.int64)
+        k = min(k, len(allowed_ids))
+        if k == 0:
+            return self._search_all(queries, 0, {})
+        if len(allowed_ids) <= NEAR_EXACT_LIMIT:
+            stored = self.index.reconstruct_batch(allowed_ids)
+            distances = (
+                (queries**2).sum(1, keepdims=True) - 2 * queries @ stored.T + (stored**2).sum(1)[None]
+            ).clip(min=0)
+            order = np.argsort(distances, axis=1, kind="stable")[:, :k]
+            return np.take_along_axis(distances, order, axis=1), allowed_ids[order]
+        selector = faiss.IDSelectorBatch(allowed_ids)
+        params = search_parameters(self.index, widest_search_params(self.index, k), selector)
+        return self.index.search(queries, k, params=params)
+
+    def hits(self, distances: np.ndarray, ids: np.ndarray) -> list[list[SearchHit]]:
+        """FAISS-style results ([B, k] distances and ids, -1 = none) as ranked hits with their records."""
         records = self.table.records(sorted({int(i) for i in ids.ravel() if i >= 0}))
         return [
             [

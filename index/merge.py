@@ -12,7 +12,7 @@ from pathlib import Path
 import faiss
 
 from index.gallery import GalleryIndex
-from index.publish import publish_directory
+from index.publish import check_replaceable, publish_directory
 from index.store import (
     FAISS_FILE,
     SQLITE_FILE,
@@ -57,6 +57,7 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
         raise IndexFormatError("merge needs at least two index directories")
     started = time.perf_counter()
     out = Path(out).resolve()
+    check_replaceable(out)
     shards = [GalleryIndex.open(p) for p in shard_paths]
     try:
         check_compatible(shards)

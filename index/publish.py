@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import json
 import os
 import shutil
 from pathlib import Path
@@ -23,6 +24,26 @@ def _exchange(a: Path, b: Path) -> bool:
     return result == 0
 
 
+def check_replaceable(target: Path) -> None:
+    """Only an absent path, an empty folder or an existing index may be replaced: an index build must never
+    delete a folder of images that a user passed as --out by mistake."""
+    from index.store import FORMAT, MANIFEST_FILE, IndexFormatError
+
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise IndexFormatError(f"{target} exists and is not a directory; choose another --out")
+    if not any(target.iterdir()):
+        return
+    manifest = target / MANIFEST_FILE
+    try:
+        is_index = manifest.is_file() and json.loads(manifest.read_text()).get("format") == FORMAT
+    except (OSError, ValueError):
+        is_index = False
+    if not is_index:
+        raise IndexFormatError(f"{target} is not empty and not an asa-geoloc index; refusing to replace it")
+
+
 def publish_directory(staging: Path, target: Path) -> None:
     """Make the complete directory `staging` appear as `target`, replacing any previous one.
 
@@ -30,7 +51,12 @@ def publish_directory(staging: Path, target: Path) -> None:
     kernel can (Linux); elsewhere the old one is renamed aside first, leaving a moment with no target but
     never a partial one. The old directory is deleted afterwards.
     """
+    check_replaceable(target)
     if not target.exists():
+        staging.rename(target)
+        return
+    if not any(target.iterdir()):
+        target.rmdir()
         staging.rename(target)
         return
     if _exchange(staging, target):

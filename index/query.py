@@ -8,13 +8,19 @@ import numpy as np
 
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near, SearchHit
-from index.sources import decode_image
+from index.sources import DECODE_ERRORS, SourceError, decode_image
 
 
 def describe_files(embedder: Embedder, paths: list[str]) -> np.ndarray:
     """Descriptors of image files, decoded as the service decodes uploads."""
     size = embedder.config.img_size
-    return embedder.describe_images([decode_image(path, size) for path in paths])
+    images = []
+    for path in paths:
+        try:
+            images.append(decode_image(path, size))
+        except DECODE_ERRORS as exc:
+            raise SourceError(f"{path}: not a readable image ({exc})") from exc
+    return embedder.describe_images(images)
 
 
 def hit_feature(hit: SearchHit) -> dict[str, Any]:

@@ -18,6 +18,14 @@ from index.records import GalleryRecord
 from model.transforms import to_rgb
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp"})
+# What Pillow (and rasterio) raise for files that are not, or no longer, readable images.
+DECODE_ERRORS: tuple[type[Exception], ...] = (
+    OSError,
+    ValueError,
+    SyntaxError,
+    EOFError,
+    Image.DecompressionBombError,
+)
 
 
 class SourceError(ValueError):
@@ -60,9 +68,24 @@ def _location(row: dict[str, str], path: Path, line: int) -> Location:
         raise SourceError(f"{path}:{line}: {exc}") from exc
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
         raise SourceError(f"{path}:{line}: lat/lon out of range ({lat}, {lon})")
-    if footprint is not None and footprint.get("type") != "Polygon":
-        raise SourceError(f"{path}:{line}: footprint must be a GeoJSON Polygon")
+    if footprint is not None and not is_polygon(footprint):
+        raise SourceError(f"{path}:{line}: footprint must be a GeoJSON Polygon of [lon, lat] positions")
     return Location(lat, lon, footprint)
+
+
+def is_polygon(geometry: object) -> bool:
+    """A GeoJSON Polygon whose outer ring is a closed list of >= 4 in-range [lon, lat] positions."""
+    if not isinstance(geometry, dict) or geometry.get("type") != "Polygon":
+        return False
+    rings = geometry.get("coordinates")
+    if not isinstance(rings, list) or not rings or not isinstance(rings[0], list) or len(rings[0]) < 4:
+        return False
+    ring = rings[0]
+    try:
+        valid = all(-180 <= float(p[0]) <= 180 and -90 <= float(p[1]) <= 90 for p in ring)
+    except (TypeError, ValueError, IndexError):
+        return False
+    return valid and list(ring[0]) == list(ring[-1])
 
 
 def image_files(directory: Path) -> list[Path]:

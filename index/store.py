@@ -11,11 +11,12 @@ import json
 import math
 import sqlite3
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from index.records import GalleryRecord, Window
@@ -205,83 +206,84 @@ def record_from_row(row: sqlite3.Row | Sequence) -> tuple[int, GalleryRecord]:
 
 
 class GalleryTable:
-    """Read access to `gallery.sqlite`. One connection per thread: sqlite3 connections are not shared."""
+    """Read access to `gallery.sqlite` through one connection opened at once, so that a reader keeps the
+    file it opened even if the index directory is replaced meanwhile. A lock serialises use across threads
+    (queries are short)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._local = threading.local()
+        uri = f"{path.resolve().as_uri()}?mode=ro"  # read-only; as_uri escapes odd characters
+        try:
+            self._db = sqlite3.connect(uri, uri=True, check_same_thread=False)
+            self._db.execute("SELECT 1 FROM items LIMIT 1")
+        except sqlite3.DatabaseError as exc:
+            raise IndexFormatError(f"{path}: not a readable gallery table ({exc})") from exc
+        self._lock = threading.Lock()
 
-    def _connection(self) -> sqlite3.Connection:
-        connection = getattr(self._local, "connection", None)
-        if connection is None:
-            uri = f"{self.path.resolve().as_uri()}?mode=ro"  # read-only; as_uri escapes odd characters
-            connection = sqlite3.connect(uri, uri=True, check_same_thread=False)
-            self._local.connection = connection
-        return connection
+    def _query(self, sql: str, parameters: Sequence = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, parameters).fetchall()
 
     def count(self) -> int:
-        return self._connection().execute("SELECT COUNT(*) FROM items").fetchone()[0]
+        return self._query("SELECT COUNT(*) FROM items")[0][0]
 
     def id_range(self) -> tuple[int | None, int | None]:
-        return self._connection().execute("SELECT MIN(id), MAX(id) FROM items").fetchone()
+        return self._query("SELECT MIN(id), MAX(id) FROM items")[0]
 
     def records(self, ids: Sequence[int]) -> dict[int, GalleryRecord]:
+        ids = [int(i) for i in ids if 0 <= int(i) < 2**63]  # SQLite integers are 64-bit
         if not ids:
             return {}
         placeholders = ", ".join("?" * len(ids))
-        rows = self._connection().execute(
-            f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id IN ({placeholders})", [int(i) for i in ids]
-        )
+        rows = self._query(f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id IN ({placeholders})", ids)
         return dict(record_from_row(row) for row in rows)
 
-    def all_records(self) -> Iterable[GalleryRecord]:
-        for row in self._connection().execute(f"SELECT {', '.join(_COLUMNS)} FROM items ORDER BY id"):
-            yield record_from_row(row)[1]
+    def all_records(self, chunk: int = 10_000) -> Iterator[GalleryRecord]:
+        """Every record in id order, read in chunks (the lock is never held between them)."""
+        next_id = 0
+        while rows := self._query(
+            f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id >= ? ORDER BY id LIMIT ?", (next_id, chunk)
+        ):
+            for row in rows:
+                yield record_from_row(row)[1]
+            next_id = rows[-1][0] + 1
 
     def bounds(self) -> tuple[float, float, float, float] | None:
         """[west, south, east, north] of all footprints and positions (the R*Tree's extent); None if empty."""
-        row = (
-            self._connection()
-            .execute("SELECT MIN(min_lon), MIN(min_lat), MAX(max_lon), MAX(max_lat) FROM items_rtree")
-            .fetchone()
-        )
+        row = self._query("SELECT MIN(min_lon), MIN(min_lat), MAX(max_lon), MAX(max_lat) FROM items_rtree")[0]
         return None if row[0] is None else tuple(row)
-
-    def ids_by_name(self, name: str) -> list[int]:
-        rows = self._connection().execute("SELECT id FROM items WHERE name = ? ORDER BY id", (name,))
-        return [row[0] for row in rows]
 
     def ids_near(self, lat: float, lon: float, radius_m: float) -> list[int]:
         """Ids whose footprint (or position) comes within radius_m of (lat, lon).
 
         The R*Tree gives candidates whose bounding box meets the circle's bounding box; the exact test is
-        the great-circle distance from the point to the box (footprint bounding box, or the position).
+        the great-circle distance from the point to the nearest point of each box (vectorised).
         """
         dlat = math.degrees(radius_m / EARTH_RADIUS_M)
         dlon = dlat / max(math.cos(math.radians(lat)), 1e-6)
-        rows = self._connection().execute(
+        rows = self._query(
             "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
             "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?",
             (lon - dlon, lon + dlon, lat - dlat, lat + dlat),
         )
-        near = []
-        for row_id, min_lon, max_lon, min_lat, max_lat in rows:
-            closest_lat = min(max(lat, min_lat), max_lat)
-            closest_lon = min(max(lon, min_lon), max_lon)
-            if haversine_m(lat, lon, closest_lat, closest_lon) <= radius_m:
-                near.append(row_id)
-        return sorted(near)
+        if not rows:
+            return []
+        box = np.asarray(rows, dtype=np.float64)
+        nearest_lon = np.clip(lon, box[:, 1], box[:, 2])
+        nearest_lat = np.clip(lat, box[:, 3], box[:, 4])
+        inside = haversine_m(lat, lon, nearest_lat, nearest_lon) <= radius_m
+        return sorted(int(i) for i in box[inside, 0])
 
     def close(self) -> None:
-        connection = getattr(self._local, "connection", None)
-        if connection is not None:
-            connection.close()
-            self._local.connection = None
+        self._db.close()
 
 
-def haversine_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+def haversine_m(
+    lat1: float, lon1: float, lat2: float | np.ndarray, lon2: float | np.ndarray
+) -> float | np.ndarray:
     """Great-circle distance in metres on the mean-radius sphere (enough for a search radius)."""
-    p1, p2 = math.radians(lat1), math.radians(lat2)
-    dp, dl = p2 - p1, math.radians(lon2 - lon1)
-    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    return 2 * EARTH_RADIUS_M * math.asin(min(1.0, math.sqrt(a)))
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    dp, dl = p2 - p1, np.radians(np.asarray(lon2) - lon1)
+    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    distance = 2 * EARTH_RADIUS_M * np.arcsin(np.minimum(1.0, np.sqrt(a)))
+    return float(distance) if np.ndim(distance) == 0 else distance

@@ -13,6 +13,7 @@ import logging
 import os
 import time
 import uuid
+import warnings
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -21,7 +22,6 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Annotated, Any
 
-import faiss
 import torch
 from fastapi import FastAPI, Query, Request
 from fastapi import Path as PathParam
@@ -32,6 +32,7 @@ from fastapi.staticfiles import StaticFiles
 from PIL import Image
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
@@ -110,11 +111,16 @@ def check_startup(settings: ServiceSettings) -> None:
 
 def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loaded:
     torch.set_num_threads(settings.torch_threads or os.cpu_count() or 1)
-    faiss.omp_set_num_threads(settings.faiss_threads)
+    Image.MAX_IMAGE_PIXELS = settings.max_pixels  # Pillow's own bomb check agrees with ours (413 above it)
+    warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # check_dimensions answers those
     embedder = load_embedder(settings)
     satellite, drone = open_checked(settings, embedder)
     batch = BatchSettings(
-        settings.max_batch_size, settings.max_wait_ms, settings.queue_size, settings.request_timeout_s
+        settings.max_batch_size,
+        settings.max_wait_ms,
+        settings.queue_size,
+        settings.request_timeout_s,
+        settings.faiss_threads,
     )
     for view, index in (("satellite", satellite), ("drone", drone)):
         if index is not None:
@@ -204,7 +210,11 @@ def install_middleware(app: FastAPI, settings: ServiceSettings, metrics: Service
             and request.method != "OPTIONS"
         ):
             refusal = check_api_key(request, keys)
-        response = refusal or await call_next(request)
+        try:
+            response = refusal or await call_next(request)
+        except Exception:  # counted, logged and answered here, so 500s get metrics, a log line and CORS
+            log.exception("%s unhandled error on %s", request.state.request_id, path)
+            response = internal_error(request)
         elapsed = time.perf_counter() - started
         route = request.scope.get("route")
         endpoint = getattr(route, "path", "unmatched")
@@ -273,14 +283,14 @@ def install_error_handlers(app: FastAPI) -> None:
         )
 
     @app.exception_handler(Exception)
-    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:  # outside the middleware
         log.exception("%s unhandled error on %s", request_id(request), request.url.path)
-        return problem_response(
-            request,
-            500,
-            "Internal error",
-            "the server failed on this request; quote the request id when reporting it",
-        )
+        return internal_error(request)
+
+
+def internal_error(request: Request) -> JSONResponse:
+    detail = "the server failed on this request; quote the request id when reporting it"
+    return problem_response(request, 500, "Internal error", detail)
 
 
 def _reason(status: int) -> str:
@@ -298,18 +308,21 @@ async def read_capped_body(request: Request, limit: int) -> bytes:
     if declared.isdigit() and int(declared) > limit:
         raise Problem(413, "Body too large", f"{declared} bytes; the limit is {limit}")
     chunks, total = [], 0
-    async for chunk in request.stream():
-        total += len(chunk)
-        if total > limit:
-            raise Problem(413, "Body too large", f"more than {limit} bytes")
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            total += len(chunk)
+            if total > limit:
+                raise Problem(413, "Body too large", f"more than {limit} bytes")
+            chunks.append(chunk)
+    except ClientDisconnect as exc:  # nobody left to answer; logged as a 400, not a server error
+        raise Problem(400, "Client disconnected", "the upload ended before its body was complete") from exc
     return b"".join(chunks)
 
 
 async def image_bytes(request: Request, limit: int) -> bytes:
     """The image of a request: multipart field `image`, or the raw body (any content type)."""
     body = await read_capped_body(request, limit)
-    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+    if not request.headers.get("content-type", "").lower().startswith("multipart/form-data"):
         return body
 
     async def replay() -> dict[str, Any]:
@@ -320,10 +333,13 @@ async def image_bytes(request: Request, limit: int) -> bytes:
     except Exception as exc:
         detail = getattr(exc, "detail", None) or str(exc) or type(exc).__name__
         raise Problem(400, "Malformed multipart body", str(detail)) from exc
-    upload = form.get("image")
-    if upload is None or isinstance(upload, str):
-        raise Problem(422, "Missing image", "multipart requests need a file field named 'image'")
-    return await upload.read()
+    try:
+        upload = form.get("image")
+        if upload is None or isinstance(upload, str):
+            raise Problem(422, "Missing image", "multipart requests need a file field named 'image'")
+        return await upload.read()
+    finally:
+        await form.close()  # spooled temporary files go now, not at garbage collection
 
 
 def parse_near(lat: float | None, lon: float | None, radius_m: float | None) -> Near | None:
@@ -342,7 +358,7 @@ Radius = Annotated[float | None, Query(gt=0, le=20_037_508, description="prior: 
 Size = Annotated[
     int | None, Query(ge=16, le=4096, description="longest side in pixels (capped by thumbnail_max)")
 ]
-ItemId = Annotated[int, PathParam(ge=0, description="gallery item id (the FAISS id)")]
+ItemId = Annotated[int, PathParam(ge=0, lt=2**63, description="gallery item id (the FAISS id)")]
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -387,9 +403,15 @@ def install_routes(app: FastAPI, settings: ServiceSettings, metrics: ServiceMetr
             t1 = time.perf_counter()
             tensor = await loop.run_in_executor(loaded.decoder, to_normalized_tensor, image)
             t2 = time.perf_counter()
+            # the prior's R*Tree lookup and distance test run here, off the single inference thread
+            allowed = None
+            if near is not None:
+                allowed = await loop.run_in_executor(
+                    loaded.decoder, index.table.ids_near, near.lat, near.lon, near.radius_m
+                )
         metrics.stage.labels("decode").observe(t1 - t0)
         metrics.stage.labels("preprocess").observe(t2 - t1)
-        answer = await loaded.batcher.submit(tensor, index, k, near)
+        answer = await loaded.batcher.submit(tensor, index, k, allowed)
         timing = {
             "receive": (t0 - started) * 1000,
             "decode": (t1 - t0) * 1000,

@@ -18,11 +18,12 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import faiss
 import numpy as np
 import torch
 
 from index.embed import Embedder
-from index.gallery import GalleryIndex, Near, SearchHit
+from index.gallery import GalleryIndex, SearchHit
 from service.metrics import ServiceMetrics
 from service.problems import Problem
 
@@ -32,7 +33,7 @@ class Query:
     image: torch.Tensor  # [3, S, S], normalised
     index: GalleryIndex
     k: int
-    near: Near | None
+    allowed: list[int] | None  # a search prior, resolved to gallery ids before queueing (None: everything)
     future: asyncio.Future = field(repr=False)
     enqueued: float = field(default_factory=time.perf_counter)
 
@@ -50,13 +51,20 @@ class BatchSettings:
     max_wait_ms: float
     queue_size: int
     request_timeout_s: float
+    faiss_threads: int = 1
 
 
 class MicroBatcher:
     def __init__(self, embedder: Embedder, settings: BatchSettings, metrics: ServiceMetrics) -> None:
         self.embedder, self.settings, self.metrics = embedder, settings, metrics
         self.queue: asyncio.Queue[Query] = asyncio.Queue(maxsize=settings.queue_size)
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+        # OpenMP thread counts are per calling thread: FAISS's must be set on the thread that searches.
+        self.executor = ThreadPoolExecutor(
+            max_workers=1,
+            thread_name_prefix="inference",
+            initializer=faiss.omp_set_num_threads,
+            initargs=(settings.faiss_threads,),
+        )
         self._task: asyncio.Task | None = None
         self.incoming = 0  # requests being decoded: the only ones worth waiting for
 
@@ -80,8 +88,10 @@ class MicroBatcher:
                 await self._task
         self.executor.shutdown(wait=True)
 
-    async def submit(self, image: torch.Tensor, index: GalleryIndex, k: int, near: Near | None) -> Answer:
-        query = Query(image, index, k, near, asyncio.get_running_loop().create_future())
+    async def submit(
+        self, image: torch.Tensor, index: GalleryIndex, k: int, allowed: list[int] | None = None
+    ) -> Answer:
+        query = Query(image, index, k, allowed, asyncio.get_running_loop().create_future())
         try:
             self.queue.put_nowait(query)
         except asyncio.QueueFull:
@@ -95,13 +105,16 @@ class MicroBatcher:
         self.metrics.queue_depth.set(self.queue.qsize())
         try:
             return await asyncio.wait_for(asyncio.shield(query.future), self.settings.request_timeout_s)
+        except asyncio.CancelledError:  # the client went away or the server stops: drop the work too
+            query.future.cancel()
+            raise
         except TimeoutError:
             query.future.cancel()  # a batch not yet started skips it
             self.metrics.rejected.labels("timeout").inc()
             raise Problem(
                 503,
                 "Timed out",
-                f"no inference slot within {self.settings.request_timeout_s:g} s",
+                f"no answer within {self.settings.request_timeout_s:g} s (queue and inference)",
                 headers={"Retry-After": "1"},
             ) from None
 
@@ -147,14 +160,17 @@ class MicroBatcher:
         started = time.perf_counter()
         descriptors = self.embedder.describe_tensors(torch.stack([q.image for q in batch]))
         inferred = time.perf_counter()
-        groups: dict[tuple[int, Near | None], list[int]] = defaultdict(list)
-        for i, q in enumerate(batch):
-            groups[(id(q.index), q.near)].append(i)
         hits: list[list[SearchHit]] = [[] for _ in batch]
+        groups: dict[int, list[int]] = defaultdict(list)  # queries without a prior, by index: one search each
+        for i, q in enumerate(batch):
+            if q.allowed is None:
+                groups[id(q.index)].append(i)
+            else:
+                hits[i] = q.index.hits(*q.index.search_near(descriptors[i : i + 1], q.k, q.allowed))[0]
         for members in groups.values():
             first = batch[members[0]]
             k = max(batch[i].k for i in members)
-            found = first.index.search(np.ascontiguousarray(descriptors[members]), k, near=first.near)
+            found = first.index.search(np.ascontiguousarray(descriptors[members]), k)
             for i, result in zip(members, found, strict=True):
                 hits[i] = result[: batch[i].k]
         searched = time.perf_counter()

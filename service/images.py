@@ -7,7 +7,6 @@ before any pixel is decoded (a decompression bomb is refused by its header, neve
 from __future__ import annotations
 
 import io
-import warnings
 from dataclasses import dataclass
 
 from PIL import Image, UnidentifiedImageError
@@ -29,10 +28,8 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
     """The upload as an upright RGB image of size x size, or a Problem (400 / 413 / 415)."""
     if not data:
         raise Problem(400, "Empty image", "the request carried no image bytes")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            image = Image.open(io.BytesIO(data), formats=FORMATS)
+    try:  # Pillow raises DecompressionBombError itself past 2x MAX_IMAGE_PIXELS (set from max_pixels)
+        image = Image.open(io.BytesIO(data), formats=FORMATS)
     except UnidentifiedImageError as exc:
         if signature(data):  # the right magic bytes, an unreadable header
             raise Problem(
@@ -41,7 +38,7 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
         raise Problem(
             415, "Unsupported image format", "the body is not a JPEG, PNG, WebP or TIFF image"
         ) from exc
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+    except Image.DecompressionBombError as exc:
         raise Problem(413, "Image too large", str(exc)) from exc
     except (OSError, SyntaxError, ValueError) as exc:  # a recognised format with a broken header
         raise Problem(400, "Corrupt image", f"the image header cannot be read: {exc}") from exc

@@ -416,3 +416,90 @@ def test_trained_shards_merge_only_with_the_same_quantizer(synth, tmp_path):
         merged.reconstruct_n(0, merged.ntotal), vectors_of(tmp_path / "flat"), atol=1e-6
     )
     assert names_of(tmp_path / "merged") == names_of(tmp_path / "flat")
+
+
+def test_build_never_replaces_a_folder_that_is_not_an_index(synth, tmp_path, capsys):
+    images = tmp_path / "my-photos"
+    images.mkdir()
+    (images / "keep.jpg").write_bytes(b"precious")
+    argv = [
+        "build",
+        "--out",
+        str(images),
+        "--view",
+        "drone",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--images",
+        str(synth / "test" / "gallery_drone"),
+        "--geotags",
+        str(synth / "geotags.csv"),
+    ]
+    assert index_main(argv) == 2
+    assert "not an asa-geoloc index; refusing" in capsys.readouterr().err
+    assert (images / "keep.jpg").read_bytes() == b"precious"
+
+
+@pytest.mark.parametrize("factory", ["HNSW8,Flat", "IVF8,Flat"])
+def test_near_finds_every_allowed_item_on_approximate_indexes(synth, tmp_path, embedder, factory):
+    build(tmp_path / "approx", gallery_sources(synth, "drone"), view="drone", factory=factory)
+    index = GalleryIndex.open(tmp_path / "approx")
+    records = list(index.table.all_records())
+    centre = next(r for r in records if r.has_position)
+    near = Near(centre.lat, centre.lon, 200.0)
+    allowed = index.table.ids_near(near.lat, near.lon, near.radius_m)
+    query = embedder.describe_images([load_item_image(records[-1], embedder.config.img_size)])
+    hits = index.search(query, k=len(records), near=near)[0]
+    assert sorted(h.id for h in hits) == allowed  # all of them, whatever lists or graph the query reaches
+    exact = {i: float(((index.index.reconstruct(i) - query[0]) ** 2).sum()) for i in allowed}
+    assert [h.id for h in hits] == sorted(allowed, key=lambda i: (exact[i], i))
+
+
+def test_unusable_builds_fail_with_one_line_before_or_instead_of_a_traceback(synth, tmp_path, capsys):
+    common = [
+        "--view",
+        "drone",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--images",
+        str(synth / "test" / "gallery_drone"),
+        "--geotags",
+        str(synth / "geotags.csv"),
+    ]
+    assert index_main(["build", "--out", str(tmp_path / "pq"), "--index-key", "IVF2,PQ8", *common]) == 2
+    assert "cannot train" in capsys.readouterr().err
+    build(tmp_path / "flat", gallery_sources(synth, "drone"), view="drone")
+    assert (
+        index_main(["build", "--out", str(tmp_path / "x"), "--trained-from", str(tmp_path / "flat"), *common])
+        == 2
+    )
+    assert "has no trained quantizer" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    (broken / "0001").mkdir(parents=True)
+    (broken / "0001" / "a.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
+    argv = [
+        "build",
+        "--out",
+        str(tmp_path / "y"),
+        "--view",
+        "drone",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--images",
+        str(broken),
+        "--geotags",
+        str(synth / "geotags.csv"),
+    ]
+    assert index_main(argv) == 2
+    assert "none of the 1 gallery items could be read" in capsys.readouterr().err
+
+
+def test_query_with_a_file_that_is_not_an_image(satellite_index, tmp_path, capsys):
+    text = tmp_path / "notes.jpg"
+    text.write_text("hello")
+    assert index_main(["query", str(satellite_index), str(text)]) == 2
+    err = capsys.readouterr().err
+    assert "not a readable image" in err and "Traceback" not in err

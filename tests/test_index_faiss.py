@@ -10,6 +10,7 @@ import pytest
 
 from index.faiss_index import (
     IndexConfigError,
+    RecallSample,
     auto_factory,
     measure_recall,
     nlist_for,
@@ -79,7 +80,7 @@ def test_tuning_reaches_the_recall_target():
         trained.add(vectors)
         params, recall = tune_search_params(trained, vectors, target=0.95)
         assert set(params) == {key} and recall.at_10 >= 0.95
-        again = measure_recall(trained, vectors, params)
+        again = measure_recall(trained, RecallSample.draw(vectors), params)
         assert again.at_10 == pytest.approx(recall.at_10)
 
 

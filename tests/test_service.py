@@ -407,3 +407,33 @@ def test_a_lone_request_does_not_wait_for_a_batch(region):
         body = c.post("/localize", content=drone_photo(region).read_bytes()).json()
         assert time.perf_counter() - started < 1.5  # nothing else was being decoded: no 2 s wait
         assert body["timing_ms"]["queue"] < 1000 and body["batch_size"] == 1
+
+
+def test_huge_ids_and_uppercase_multipart(client, region):
+    assert_problem(client.get("/tiles/99999999999999999999"), 422)
+    photo = drone_photo(region).read_bytes()
+    boundary = "XyZ"
+    body = (
+        (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="a.jpg"\r\n'
+            f"Content-Type: image/jpeg\r\n\r\n"
+        ).encode()
+        + photo
+        + f"\r\n--{boundary}--\r\n".encode()
+    )
+    response = client.post(
+        "/localize", content=body, headers={"content-type": f"Multipart/Form-Data; boundary={boundary}"}
+    )
+    assert response.status_code == 200
+
+
+def test_unexpected_errors_are_counted(region):
+    with TestClient(create_app(settings(region)), raise_server_exceptions=False) as c:
+
+        def boom(batch):
+            raise RuntimeError("kaput")
+
+        c.app.state.loaded.embedder.describe_tensors = boom
+        response = c.post("/localize", content=drone_photo(region).read_bytes())
+        assert_problem(response, 500)
+        assert 'asa_requests_total{endpoint="/localize",status="500"} 1.0' in c.get("/metrics").text
