@@ -147,9 +147,7 @@ async def drive(url: str, bodies: list[bytes], concurrency: int, requests: int, 
 
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=url, timeout=300, limits=limits) as http:
-        await client(http)  # warm connection path
-        latencies.clear()
-        errors = issued = 0
+        await http.post("/localize", content=bodies[0])  # warm the connection path
         started = time.perf_counter()
         await asyncio.gather(*(client(http) for _ in range(concurrency)))
         elapsed = time.perf_counter() - started
