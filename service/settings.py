@@ -39,7 +39,9 @@ class ServiceSettings(BaseModel):
     faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
     decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")
     thumbnail_max: int = Field(1024, ge=16, description="largest tile thumbnail side (pixels)")
-    api_keys: str = Field("", description="comma-separated API keys; set: all but /healthz, /readyz need one")
+    api_keys: str = Field(
+        "", description="comma-separated API keys; when set, all but /healthz, /readyz and the page need one"
+    )
     api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")
 
