@@ -228,11 +228,14 @@ def resample_pos_embed(pos_embed: Tensor, grid: int) -> Tensor:
 
 def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
     """Load ImageNet (timm-named) weights into `model`, resampling the position grid to the input grid.
+    The backbone of an asa-geoloc checkpoint (keys `backbone.*`) loads the same way (fine-tuning).
 
     Shape mismatches other than the position grid are errors; the classifier `head.*` of an ImageNet
     checkpoint is reported as unexpected and ignored.
     """
     state = read_state_dict(path)
+    if any(k.startswith("backbone.") for k in state):  # an asa-geoloc checkpoint: take its backbone
+        state = {k.removeprefix("backbone."): v for k, v in state.items() if k.startswith("backbone.")}
     own = model.state_dict()
     resampled = []
     if "pos_embed" in state and state["pos_embed"].shape != own["pos_embed"].shape:

@@ -148,3 +148,17 @@ def test_reports_missing_keys_and_rejects_wrong_shapes(tmp_path):
         load_pretrained(build_vit("vit_micro", 64), tmp_path / "tiny.pth")
     with pytest.raises(FileNotFoundError):
         load_pretrained(build_vit("vit_micro", 64), tmp_path / "absent.pth")
+
+
+def test_loads_the_backbone_of_an_asa_checkpoint(tmp_path):
+    from model.checkpoint import save_checkpoint
+    from model.config import ModelConfig
+    from model.network import ASANet
+
+    torch.manual_seed(3)
+    trained = ASANet(ModelConfig(backbone="vit_micro", img_size=64, num_classes=7))
+    path = save_checkpoint(tmp_path / "stage1.safetensors", trained)
+    fresh = build_vit("vit_micro", 64)
+    report = load_pretrained(fresh, path)
+    assert report.missing == [] and report.unexpected == []  # heads are not backbone weights: not offered
+    assert all(torch.equal(v, trained.backbone.state_dict()[k]) for k, v in fresh.state_dict().items())
