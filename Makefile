@@ -14,6 +14,9 @@ PORT ?= 8000
 DEMO ?= data/demo
 REGION := $(DEMO)/region
 CHECKPOINT := weights/demo-synth.safetensors
+# A held-out view the committed model places at rank 1 (the region is fixed by its seed; 128 of its 180
+# held-out views are right at rank 1, all 6 of location 0003's).
+DEMO_QUERY := $(REGION)/test/query_drone/0003/image-01.jpeg
 
 .PHONY: demo test lint bench docker docker-lint setup clean-demo
 
@@ -44,7 +47,7 @@ demo: $(DEMO)/index-satellite/manifest.json $(DEMO)/index-drone/manifest.json
 	@echo
 	@echo "asa-geoloc demo: $$(ls $(REGION)/test/gallery_satellite | wc -l) satellite tiles, serving on http://$(HOST):$(PORT)"
 	@echo "  web page:  http://$(HOST):$(PORT)/   (drop a photo from $(REGION)/test/query_drone/)"
-	@echo "  try:       curl -F image=@$$(ls -d $(REGION)/test/query_drone/*/ | head -1)image-01.jpeg 'http://$(HOST):$(PORT)/localize?top_k=3'"
+	@echo "  try:       curl -F image=@$(DEMO_QUERY) 'http://$(HOST):$(PORT)/localize?top_k=3'   (location 0003)"
 	@echo "  API docs:  http://$(HOST):$(PORT)/docs     stop: Ctrl-C"
 	@echo
 	$(BIN)/asa-serve --checkpoint $(CHECKPOINT) --satellite-index $(DEMO)/index-satellite \

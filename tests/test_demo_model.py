@@ -55,5 +55,5 @@ def test_demo_model_beats_chance_by_far_on_an_unseen_world(tmp_path):
         eval_main(["--data", str(root), "--workers", "0", "--json", str(out)]) == 0
     )  # the default checkpoint
     d2s = json.loads(out.read_text())["drone->satellite"]
-    # 30 gallery tiles: chance is 3.3%. Measured when committed: 75% (docs/models/demo-synth.md).
+    # 30 gallery tiles: chance is 3.3%. Measured with the committed model: 82.5% (stage 1 alone: 75%).
     assert d2s["R@1"] > 40, d2s

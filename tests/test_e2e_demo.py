@@ -1,7 +1,7 @@
 """End to end, as `make demo` does it: generate a small region, index it with the committed demo model,
 start asa-serve on a free loopback port, and localize held-out drone views of known locations.
 
-On this region (seed 99, 12 query locations + 6 distractors, 3 views each) the demo model places 88.9% of
+On this region (seed 99, 12 query locations + 6 distractors, 3 views each) the demo model places 97.2% of
 the 36 views at rank 1 (`asa-eval`); the test requires at least two thirds, so it checks the system, not
 one lucky image."""
 
