@@ -418,24 +418,30 @@ def test_trained_shards_merge_only_with_the_same_quantizer(synth, tmp_path):
     assert names_of(tmp_path / "merged") == names_of(tmp_path / "flat")
 
 
-def test_build_never_replaces_a_folder_that_is_not_an_index(synth, tmp_path, capsys):
-    images = tmp_path / "my-photos"
-    images.mkdir()
-    (images / "keep.jpg").write_bytes(b"precious")
-    argv = [
+def build_argv(out: Path, images: Path, geotags: Path, *extra: str) -> list[str]:
+    """`asa-index build` arguments for a drone build of one image folder, in-process and quiet."""
+    return [
         "build",
         "--out",
-        str(images),
+        str(out),
         "--view",
         "drone",
         "--workers",
         "0",
         "--no-progress",
         "--images",
-        str(synth / "test" / "gallery_drone"),
+        str(images),
         "--geotags",
-        str(synth / "geotags.csv"),
+        str(geotags),
+        *extra,
     ]
+
+
+def test_build_never_replaces_a_folder_that_is_not_an_index(synth, tmp_path, capsys):
+    images = tmp_path / "my-photos"
+    images.mkdir()
+    (images / "keep.jpg").write_bytes(b"precious")
+    argv = build_argv(images, synth / "test" / "gallery_drone", synth / "geotags.csv")
     assert index_main(argv) == 2
     assert "not an asa-geoloc index; refusing" in capsys.readouterr().err
     assert (images / "keep.jpg").read_bytes() == b"precious"
@@ -457,42 +463,18 @@ def test_near_finds_every_allowed_item_on_approximate_indexes(synth, tmp_path, e
 
 
 def test_unusable_builds_fail_with_one_line_before_or_instead_of_a_traceback(synth, tmp_path, capsys):
-    common = [
-        "--view",
-        "drone",
-        "--workers",
-        "0",
-        "--no-progress",
-        "--images",
-        str(synth / "test" / "gallery_drone"),
-        "--geotags",
-        str(synth / "geotags.csv"),
-    ]
-    assert index_main(["build", "--out", str(tmp_path / "pq"), "--index-key", "IVF2,PQ8", *common]) == 2
+    gallery, table = synth / "test" / "gallery_drone", synth / "geotags.csv"
+    assert index_main(build_argv(tmp_path / "pq", gallery, table, "--index-key", "IVF2,PQ8")) == 2
     assert "cannot train" in capsys.readouterr().err
     build(tmp_path / "flat", gallery_sources(synth, "drone"), view="drone")
     assert (
-        index_main(["build", "--out", str(tmp_path / "x"), "--trained-from", str(tmp_path / "flat"), *common])
-        == 2
+        index_main(build_argv(tmp_path / "x", gallery, table, "--trained-from", str(tmp_path / "flat"))) == 2
     )
     assert "has no trained quantizer" in capsys.readouterr().err
     broken = tmp_path / "broken"
     (broken / "0001").mkdir(parents=True)
     (broken / "0001" / "a.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
-    argv = [
-        "build",
-        "--out",
-        str(tmp_path / "y"),
-        "--view",
-        "drone",
-        "--workers",
-        "0",
-        "--no-progress",
-        "--images",
-        str(broken),
-        "--geotags",
-        str(synth / "geotags.csv"),
-    ]
+    argv = build_argv(tmp_path / "y", broken, table)
     assert index_main(argv) == 2
     assert "none of the 1 gallery items could be read" in capsys.readouterr().err
 

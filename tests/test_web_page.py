@@ -8,14 +8,13 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.test_serve_cli import REPO, free_port, wait_ready
 from tests.test_service import drone_photo, region, satellite_tile  # noqa: F401 - the module fixture
+from tests.test_service_live import start_server
 
 BROWSER = next((b for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None)
 
@@ -105,31 +104,9 @@ def page_socket(browser_ws: str) -> str:
 
 
 def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):  # noqa: F811
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(REPO), "ASA_TORCH_THREADS": "1"}
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-            "--satellite-index",
-            str(region / "satellite"),
-            "--drone-index",
-            str(region / "drone"),
-        ],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    server, url = start_server(region)
     browser, browser_ws = start_browser(tmp_path)
     try:
-        url = f"http://127.0.0.1:{port}"
-        wait_ready(url, server)
         page = DevTools(page_socket(browser_ws))
         page.call("Page.enable")
         page.call("Page.navigate", url=url + "/")
