@@ -14,7 +14,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.test_serve_cli import REPO, free_port, wait_ready
+from tests.test_serve_cli import REPO, start_serve
 
 
 def run(*args: str) -> None:
@@ -55,28 +55,8 @@ def test_demo_localizes_held_out_views(tmp_path):
         "--geotags",
         str(region / "geotags.csv"),
     )
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "--satellite-index",
-            str(tmp_path / "index"),
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
+    server, url = start_serve("--satellite-index", str(tmp_path / "index"))
     try:
-        wait_ready(url, server)
         views = sorted((region / "test" / "query_drone").glob("*/*"))
         assert len(views) == 36
         right = 0

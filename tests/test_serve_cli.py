@@ -103,30 +103,13 @@ def wait_ready(url: str, job: subprocess.Popen, timeout: float = 120) -> None:
     raise AssertionError("asa-serve never became ready")
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_real_server_answers(region, workers):  # noqa: F811
+def start_serve(*args: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
+    """`asa-serve ARGS` on a free loopback port (stderr piped for inspection), once /readyz says ready."""
     port = free_port()
-    env = {
-        **os.environ,
-        "PYTHONPATH": str(REPO),
-        "ASA_SATELLITE_INDEX": str(region / "satellite"),
-        "ASA_TORCH_THREADS": "1",
-    }
+    environ = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
     job = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "--port",
-            str(port),
-            "--workers",
-            str(workers),
-            "--drone-index",
-            str(region / "drone"),
-            "--log-level",
-            "warning",
-        ],
-        env=env,
+        [sys.executable, "-m", "service.cli", "--port", str(port), "--log-level", "warning", *args],
+        env=environ,
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -134,6 +117,17 @@ def test_real_server_answers(region, workers):  # noqa: F811
     url = f"http://127.0.0.1:{port}"
     try:
         wait_ready(url, job)
+    except AssertionError:
+        job.kill()
+        raise
+    return job, url
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_real_server_answers(region, workers):  # noqa: F811
+    env = {"ASA_SATELLITE_INDEX": str(region / "satellite"), "ASA_TORCH_THREADS": "1"}
+    job, url = start_serve("--workers", str(workers), "--drone-index", str(region / "drone"), env=env)
+    try:
         photo = drone_photo(region)
         response = httpx.post(url + "/localize?top_k=2", files={"image": photo.open("rb")}, timeout=30)
         assert response.status_code == 200 and len(response.json()["features"]) == 2

@@ -4,9 +4,7 @@ parameters that must never give a 5xx, 32 concurrent clients, API keys and CORS.
 from __future__ import annotations
 
 import asyncio
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import httpx
@@ -18,38 +16,22 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from service.app import create_app
-from tests.test_serve_cli import REPO, free_port, wait_ready
+from tests.test_serve_cli import REPO, start_serve
 from tests.test_service import drone_photo, png_bytes, region, satellite_tile, settings  # noqa: F401
 
 PROBLEM = "application/problem+json"
 
 
 def start_server(root: Path, *extra: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    environ = {**os.environ, "PYTHONPATH": str(REPO), "ASA_TORCH_THREADS": "1", **(env or {})}
-    job = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-            "--satellite-index",
-            str(root / "satellite"),
-            "--drone-index",
-            str(root / "drone"),
-            *extra,
-        ],
-        env=environ,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+    """asa-serve over the region's satellite and drone indexes, one torch thread."""
+    return start_serve(
+        "--satellite-index",
+        str(root / "satellite"),
+        "--drone-index",
+        str(root / "drone"),
+        *extra,
+        env={"ASA_TORCH_THREADS": "1", **(env or {})},
     )
-    url = f"http://127.0.0.1:{port}"
-    wait_ready(url, job)
-    return job, url
 
 
 @pytest.fixture(scope="module")
