@@ -15,8 +15,10 @@ gallery members. Everything is seeded and generated in chunks, so a 1M x 1536 ga
 The descriptor dimension is 1536 both for the committed demo model and for the paper's ViT-S model
 ((K+1) * 512 with K = 2), so one --dim covers both.
 
-IVF: nlist = round(4 * sqrt(N)), trained on the first min(N, max(39 * nlist, 10000)) gallery vectors (the
-gallery is an i.i.d. draw, so its first vectors are a uniform sample). Bytes/vector: size of
+IVF: nlist is `index.faiss_index.nlist_for` (4 * sqrt(N) rounded to a power of two, the rule `asa-index build
+--auto` uses, so the recommended row is an index the product builds), trained on the first
+min(N, max(39 * nlist, 10000)) gallery vectors (the gallery is an i.i.d. draw, so its first vectors are a
+uniform sample). Bytes/vector: size of
 `faiss.write_index` output (streamed to a counting writer, not held in memory) / N.
 
 Timings: QPS@64 = queries / fastest pass over all queries in batches of 64; QPS@1 = best rate of a loop
@@ -49,19 +51,16 @@ import faiss
 import numpy as np
 from common import machine, report
 
+from index.faiss_index import MIN_TRAIN_PER_LIST, nlist_for
+
 CHUNK = 50_000  # gallery vectors generated / added at a time (307 MB at 1536 dims)
 K = 10
 BATCH = 64
 CONFIGS = ("flat", "ivf", "ivfpq", "hnsw", "ivfpqr")
 
 
-def nlist_for(n: int) -> int:
-    """IVF list count for an N-vector gallery: 4 * sqrt(N), the low end of FAISS's 4..16 sqrt(N) guideline."""
-    return max(1, round(4 * math.sqrt(n)))
-
-
 def train_size(n: int, nlist: int) -> int:
-    return min(n, max(39 * nlist, 10_000))
+    return min(n, max(MIN_TRAIN_PER_LIST * nlist, 10_000))
 
 
 class Data:
@@ -423,7 +422,7 @@ def main() -> None:
             "queries": args.queries,
             "k": K,
             "batch": BATCH,
-            "nlist_rule": "round(4 * sqrt(N))",
+            "nlist_rule": "2 ** round(log2(4 * sqrt(N))) (index.faiss_index.nlist_for)",
             "ivf_train_rule": "first min(N, max(39 * nlist, 10000)) gallery vectors",
             "bytes_per_vector": "len(faiss.write_index output) / N",
         },
