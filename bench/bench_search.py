@@ -1,4 +1,4 @@
-"""Gallery search: exact Flat vs IVF-Flat, HNSW and IVF-PQ (FAISS, L2 on unit descriptors).
+"""Gallery search: exact Flat vs IVF-Flat, IVF-SQ8, HNSW and IVF-PQ (FAISS, L2 on unit descriptors).
 
 For each gallery size and index configuration it measures build time (train + add), serialized bytes per
 vector, queries/s at batch 1 and batch 64, and recall@1 / recall@10 against exact search (IndexFlatL2) on the
@@ -31,7 +31,7 @@ On a machine whose cores are busy with other work, run with `nice -n 19` and `--
 OpenMP threads at low priority every barrier waits for a descheduled thread (PQ training ran > 25x slower).
 
 Usage: python bench/bench_search.py [--sizes 10000,100000,1000000] [--dim 1536] [--queries 1000]
-       [--configs flat,ivf,ivfpq,hnsw[,ivfpqr]] [--pq-m 96] [--threads 2] [--skip-hnsw-above 100000]
+       [--configs flat,ivf,ivfsq,ivfpq,hnsw[,ivfpqr]] [--pq-m 96] [--threads 2] [--skip-hnsw-above 100000]
        [--out bench/results/search.json]
 """
 
@@ -51,12 +51,12 @@ import faiss
 import numpy as np
 from common import machine, report
 
-from index.faiss_index import MIN_TRAIN_PER_LIST, nlist_for
+from index.faiss_index import MIN_TRAIN_PER_LIST, new_index, nlist_for
 
 CHUNK = 50_000  # gallery vectors generated / added at a time (307 MB at 1536 dims)
 K = 10
 BATCH = 64
-CONFIGS = ("flat", "ivf", "ivfpq", "hnsw", "ivfpqr")
+CONFIGS = ("flat", "ivf", "ivfsq", "ivfpq", "hnsw", "ivfpqr")
 
 
 def train_size(n: int, nlist: int) -> int:
@@ -131,7 +131,7 @@ def build(
     size; FAISS then skips the coarse k-means, and those seconds are added to this build's train time, so
     build_s is what a standalone build costs. `refine` wraps the base in IndexRefineFlat before adding.
     """
-    index = faiss.index_factory(data.dim, factory, faiss.METRIC_L2)
+    index = new_index(factory, data.dim)  # as asa-index builds it (spherical k-means for IVF lists)
     ivf = faiss.try_extract_index_ivf(index)
     reused = 0.0
     if ivf is not None and coarse is not None:
@@ -214,6 +214,8 @@ def sweeps(name: str, nlist: int, pq_m: int) -> tuple[str, list[tuple[str, Any]]
         return "Flat", [("-", None)]
     if name == "ivf":
         return f"IVF{nlist},Flat", [(f"nprobe={p}", faiss.SearchParametersIVF(nprobe=p)) for p in probes]
+    if name == "ivfsq":
+        return f"IVF{nlist},SQ8", [(f"nprobe={p}", faiss.SearchParametersIVF(nprobe=p)) for p in probes]
     if name == "ivfpq":
         return f"IVF{nlist},PQ{pq_m}", [(f"nprobe={p}", faiss.SearchParametersIVF(nprobe=p)) for p in probes]
     if name == "ivfpqr":
@@ -259,7 +261,7 @@ def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]],
     print(f"\n## N = {n:,} ({data.clusters:,} clusters, nlist {nlist})", flush=True)
     # Exact Flat first: its results are the ground truth. The refined IVF-PQ comes from the IVF-PQ build.
     wanted = {"flat", *args.configs} | ({"ivfpq"} if "ivfpqr" in args.configs else set())
-    order = [c for c in ("flat", "ivf", "ivfpq", "hnsw") if c in wanted]
+    order = [c for c in ("flat", "ivf", "ivfsq", "ivfpq", "hnsw") if c in wanted]
     coarse, truth = None, {}
     for name in order:
         if name == "hnsw" and n > args.skip_hnsw_above:
@@ -384,7 +386,7 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=1536)
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument(
-        "--configs", default="flat,ivf,ivfpq,hnsw", help=f"comma list of {', '.join(CONFIGS)}"
+        "--configs", default="flat,ivf,ivfsq,ivfpq,hnsw", help=f"comma list of {', '.join(CONFIGS)}"
     )
     parser.add_argument("--pq-m", type=int, default=96, help="PQ sub-quantizers (8 bits each)")
     parser.add_argument("--cluster-size", type=int, default=20)

@@ -94,11 +94,19 @@ def auto_factory(count: int, dim: int, memory_budget: int) -> str:
 
 
 def new_index(factory: str, dim: int) -> faiss.Index:
+    """An empty L2 index of `factory`; IVF types get spherical k-means for their inverted lists."""
     try:
-        return faiss.index_factory(dim, factory, faiss.METRIC_L2)
+        index = faiss.index_factory(dim, factory, faiss.METRIC_L2)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "invalid"
         raise IndexConfigError(f"FAISS cannot build index {factory!r}: {first}") from exc
+    ivf = _ivf(index)
+    if ivf is not None:
+        # Descriptors are unit vectors; plain k-means leaves centroids of unequal norm, and the short ones
+        # (averages of many near-orthogonal descriptors) take most assignments. At 1M x 1536-d (bench_search)
+        # lists were 16x imbalanced and nprobe 16 scanned 7.4% of the gallery; spherical: 1.0x and 0.4%.
+        ivf.cp.spherical = True
+    return index
 
 
 def training_size(index: faiss.Index) -> int:

@@ -61,6 +61,16 @@ def test_nlist_rule():
     assert nlist_for(1_000_000) == 4096 and nlist_for(10_000) == 512 and nlist_for(1) == 4
 
 
+def test_inverted_lists_come_from_spherical_k_means():
+    vectors = clustered(20_000, dim=256)
+    index = train_index("IVF64,Flat", vectors).index
+    ivf = faiss.extract_index_ivf(index)
+    centroids = ivf.quantizer.reconstruct_n(0, ivf.nlist)
+    np.testing.assert_allclose(np.linalg.norm(centroids, axis=1), 1.0, atol=1e-5)  # on the unit sphere
+    index.add(vectors)
+    assert ivf.invlists.imbalance_factor() < 1.5
+
+
 def test_search_parameters_are_per_call_and_checked():
     vectors = clustered(3000)
     ivf = train_index("IVF16,Flat", vectors).index
