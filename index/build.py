@@ -18,7 +18,6 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
-from datetime import UTC, datetime
 from pathlib import Path
 
 import faiss
@@ -35,7 +34,7 @@ from index.faiss_index import (
     train_index,
     tune_search_params,
 )
-from index.publish import check_replaceable, publish_directory
+from index.publish import check_replaceable, staged_directory
 from index.records import GalleryRecord
 from index.sources import DECODE_ERRORS, SourceError, Sources, load_item_image
 from index.store import (
@@ -44,7 +43,6 @@ from index.store import (
     TRAINED_FILE,
     IndexFormatError,
     Manifest,
-    Recall,
     read_manifest,
     write_gallery,
     write_manifest,
@@ -106,7 +104,8 @@ class PartitionBatches(Sampler[list[int]]):
 
 
 def plan_hash(records: list[GalleryRecord], embedder: Embedder, options: BuildOptions) -> str:
-    """Identifies the work: same records, checkpoint, preprocessing and partitioning -> same partitions."""
+    """Identifies the work: same records (files unchanged), checkpoint, preprocessing and partitioning ->
+    same partitions. A file rewritten under its old name changes the plan: no stale partition is reused."""
     digest = hashlib.sha256()
     header = [
         embedder.checkpoint_sha256,
@@ -116,9 +115,22 @@ def plan_hash(records: list[GalleryRecord], embedder: Embedder, options: BuildOp
         options.batch_size,
     ]
     digest.update(json.dumps(header).encode())
+    versions: dict[str, list[int] | None] = {}  # a raster's many tiles share one stat
     for r in records:
-        digest.update(json.dumps([r.path, asdict(r.window) if r.window else None]).encode())
+        if r.path not in versions:
+            versions[r.path] = _file_version(r.path)
+        window = asdict(r.window) if r.window else None
+        digest.update(json.dumps([r.path, window, versions[r.path]]).encode())
     return digest.hexdigest()
+
+
+def _file_version(path: str) -> list[int] | None:
+    """Size and modification time in ns; None for a missing file (its item is then reported unreadable)."""
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    return [stat.st_size, stat.st_mtime_ns]
 
 
 def work_directory(out: Path, plan: str) -> Path:
@@ -205,61 +217,10 @@ def assemble_index(
     started: float,
 ) -> Manifest:
     """Train (if needed), fill, measure and write the index into a temporary sibling, then publish it."""
-    if options.trained_from is not None:
-        trained = faiss.read_index(str(options.trained_from / TRAINED_FILE))
-        trained_size = 0
-    else:
-        result = train_index(options.factory, vectors)
-        trained, trained_size = result.index, result.sample_size
-    needs_training = trained_size > 0 or options.trained_from is not None
-    trained_bytes = faiss.serialize_index(trained) if needs_training else None
-    index = faiss.deserialize_index(trained_bytes) if trained_bytes is not None else trained
-    index.add(np.ascontiguousarray(vectors, dtype=np.float32))
+    index, trained_bytes = _filled_index(vectors, options)
     params, recall = tune_search_params(index, vectors)
     if recall is None and options.factory != "Flat":
         recall = measure_recall(index, RecallSample.draw(vectors), params)
-
-    staging = out.parent / f".{out.name}.new-{os.getpid()}"
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
-        manifest = _write_staging(
-            staging,
-            index,
-            trained_bytes,
-            records,
-            vectors,
-            embedder,
-            options,
-            params,
-            recall,
-            sources,
-            started,
-        )
-        publish_directory(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)  # a failed build leaves nothing behind
-        raise
-    return manifest
-
-
-def _write_staging(
-    staging: Path,
-    index: faiss.Index,
-    trained_bytes: np.ndarray | None,
-    records: list[GalleryRecord],
-    vectors: np.ndarray,
-    embedder: Embedder,
-    options: BuildOptions,
-    params: dict[str, int],
-    recall: Recall | None,
-    sources: list[str],
-    started: float,
-) -> Manifest:
-    faiss.write_index(index, str(staging / FAISS_FILE))
-    if trained_bytes is not None:
-        (staging / TRAINED_FILE).write_bytes(trained_bytes.tobytes())
-    write_gallery(staging / SQLITE_FILE, records)
     manifest = Manifest(
         view=options.view,
         checkpoint_sha256=embedder.checkpoint_sha256,
@@ -273,12 +234,31 @@ def _write_staging(
         if trained_bytes is not None
         else None,
         recall=recall,
-        built_at=datetime.now(UTC).isoformat(timespec="seconds"),
-        build_seconds=round(time.perf_counter() - started, 3),
+        built_at="",  # stamped by write_manifest
+        build_seconds=0.0,
         sources=sources,
     )
-    write_manifest(staging, manifest)
-    return manifest
+    with staged_directory(out) as staging:
+        faiss.write_index(index, str(staging / FAISS_FILE))
+        if trained_bytes is not None:
+            (staging / TRAINED_FILE).write_bytes(trained_bytes.tobytes())
+        write_gallery(staging / SQLITE_FILE, records)
+        return write_manifest(staging, manifest, started)
+
+
+def _filled_index(vectors: np.ndarray, options: BuildOptions) -> tuple[faiss.Index, np.ndarray | None]:
+    """The index holding `vectors`, and for trained types the serialized trained (empty) index."""
+    if options.trained_from is not None:
+        trained = faiss.read_index(str(options.trained_from / TRAINED_FILE))
+        trained_size = 0
+    else:
+        result = train_index(options.factory, vectors)
+        trained, trained_size = result.index, result.sample_size
+    needs_training = trained_size > 0 or options.trained_from is not None
+    trained_bytes = faiss.serialize_index(trained) if needs_training else None
+    index = faiss.deserialize_index(trained_bytes) if trained_bytes is not None else trained
+    index.add(np.ascontiguousarray(vectors, dtype=np.float32))
+    return index, trained_bytes
 
 
 def build_index(

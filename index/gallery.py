@@ -48,13 +48,18 @@ class GalleryIndex:
         self.path, self.manifest, self.index, self.table = path, manifest, index, table
 
     @classmethod
-    def open(cls, path: str | Path, checkpoint_sha256: str | None = None) -> GalleryIndex:
-        """Open and cross-check manifest, FAISS index and SQLite table; IndexFormatError names a mismatch."""
+    def open(cls, path: str | Path, checkpoint_sha256: str | None = None, mmap: bool = True) -> GalleryIndex:
+        """Open and cross-check manifest, FAISS index and SQLite table; IndexFormatError names a mismatch.
+
+        `mmap`: map the stored vectors and inverted lists from the file instead of copying them into memory:
+        opening costs no full read, and worker processes share one copy through the page cache. The mapped
+        index is read-only (adding to it raises); `merge` opens its shards with mmap=False.
+        """
         path = Path(path)
         if not path.is_dir():
             raise IndexFormatError(f"index directory not found: {path}")
         manifest = read_manifest(path)
-        index = _read_faiss(path / FAISS_FILE)
+        index = _read_faiss(path / FAISS_FILE, mmap)
         if not (path / SQLITE_FILE).is_file():
             raise IndexFormatError(f"{path}: missing {SQLITE_FILE}")
         table = GalleryTable(path / SQLITE_FILE)
@@ -139,11 +144,11 @@ class GalleryIndex:
         self.table.close()
 
 
-def _read_faiss(path: Path) -> faiss.Index:
+def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
     if not path.is_file():
         raise IndexFormatError(f"{path.parent}: missing {path.name}")
-    try:
-        return faiss.read_index(str(path))
+    try:  # IO_FLAG_MMAP_IFC: flat codes (Flat, HNSW storage) and IVF lists are views of the mapped file
+        return faiss.read_index(str(path), faiss.IO_FLAG_MMAP_IFC if mmap else 0)
     except RuntimeError as exc:
         raise IndexFormatError(f"{path}: not a readable FAISS index") from exc
 

@@ -3,16 +3,14 @@ combined into one; ids are renumbered shard after shard, so they stay unique and
 
 from __future__ import annotations
 
-import os
 import shutil
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import faiss
 
 from index.gallery import GalleryIndex
-from index.publish import check_replaceable, publish_directory
+from index.publish import check_replaceable, staged_directory
 from index.store import (
     FAISS_FILE,
     SQLITE_FILE,
@@ -58,32 +56,26 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
     started = time.perf_counter()
     out = Path(out).resolve()
     check_replaceable(out)
-    shards = [GalleryIndex.open(p) for p in shard_paths]
+    shards = [GalleryIndex.open(p, mmap=False) for p in shard_paths]  # merge_from empties a shard
     try:
         check_compatible(shards)
         merged = faiss.clone_index(shards[0].index)
         for shard in shards[1:]:
             _append(merged, shard.index)
-        staging = out.parent / f".{out.name}.new-{os.getpid()}"
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir(parents=True)
-        faiss.write_index(merged, str(staging / FAISS_FILE))
-        if (shards[0].path / TRAINED_FILE).is_file():
-            shutil.copyfile(shards[0].path / TRAINED_FILE, staging / TRAINED_FILE)
-        write_gallery(staging / SQLITE_FILE, (r for s in shards for r in s.table.all_records()))
         first = shards[0].manifest
         manifest = first.model_copy(
             update={
                 "count": int(merged.ntotal),
                 "recall": None,  # not re-measured: the shards' vectors are not all recoverable (PQ)
-                "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
-                "build_seconds": round(time.perf_counter() - started, 3),
                 "sources": [f"merged:{s.path}" for s in shards],
             }
         )
-        write_manifest(staging, manifest)
-        publish_directory(staging, out)
-        return manifest
+        with staged_directory(out) as staging:
+            faiss.write_index(merged, str(staging / FAISS_FILE))
+            if (shards[0].path / TRAINED_FILE).is_file():
+                shutil.copyfile(shards[0].path / TRAINED_FILE, staging / TRAINED_FILE)
+            write_gallery(staging / SQLITE_FILE, (r for s in shards for r in s.table.all_records()))
+            return write_manifest(staging, manifest, started)
     finally:
         for shard in shards:
             shard.close()

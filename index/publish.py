@@ -7,6 +7,8 @@ import ctypes.util
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 _RENAME_EXCHANGE = 2  # linux/fs.h
@@ -66,3 +68,18 @@ def publish_directory(staging: Path, target: Path) -> None:
     target.rename(retired)
     staging.rename(target)
     shutil.rmtree(retired)
+
+
+@contextmanager
+def staged_directory(target: Path) -> Iterator[Path]:
+    """A fresh temporary sibling of `target` to write a new index into; published as `target` when the
+    block completes, deleted when it raises (a failed build or merge leaves nothing behind)."""
+    staging = target.parent / f".{target.name}.new-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        yield staging
+        publish_directory(staging, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise

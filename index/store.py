@@ -11,8 +11,10 @@ import json
 import math
 import sqlite3
 import threading
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -65,8 +67,17 @@ class Manifest(BaseModel):
     sources: list[str]
 
 
-def write_manifest(directory: Path, manifest: Manifest) -> None:
+def write_manifest(directory: Path, manifest: Manifest, started: float) -> Manifest:
+    """Write the manifest (the last file of a new index), stamped with the end time and the seconds since
+    `started` (a time.perf_counter value); returns the stamped manifest."""
+    manifest = manifest.model_copy(
+        update={
+            "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
+            "build_seconds": round(time.perf_counter() - started, 3),
+        }
+    )
     (directory / MANIFEST_FILE).write_text(manifest.model_dump_json(indent=2) + "\n")
+    return manifest
 
 
 def read_manifest(directory: Path) -> Manifest:
@@ -256,26 +267,55 @@ class GalleryTable:
     def ids_near(self, lat: float, lon: float, radius_m: float) -> list[int]:
         """Ids whose footprint (or position) comes within radius_m of (lat, lon).
 
-        The R*Tree gives candidates whose bounding box meets the circle's bounding box; the exact test is
-        the great-circle distance from the point to the nearest point of each box (vectorised).
+        The R*Tree gives candidates whose bounding box meets the circle's bounding box (split in two where
+        it crosses the antimeridian, every longitude where it holds a pole); the exact test is the
+        great-circle distance from the point to the nearest point of each box (vectorised).
         """
-        dlat = math.degrees(radius_m / EARTH_RADIUS_M)
-        dlon = dlat / max(math.cos(math.radians(lat)), 1e-6)
-        rows = self._query(
-            "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
-            "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?",
-            (lon - dlon, lon + dlon, lat - dlat, lat + dlat),
-        )
+        rows = []
+        for min_lon, max_lon, min_lat, max_lat in circle_boxes(lat, lon, radius_m):
+            rows += self._query(
+                "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
+                "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?",
+                (min_lon, max_lon, min_lat, max_lat),
+            )
         if not rows:
             return []
         box = np.asarray(rows, dtype=np.float64)
-        nearest_lon = np.clip(lon, box[:, 1], box[:, 2])
+        nearest_lon = _nearest_longitude(lon, box[:, 1], box[:, 2])
         nearest_lat = np.clip(lat, box[:, 3], box[:, 4])
         inside = haversine_m(lat, lon, nearest_lat, nearest_lon) <= radius_m
-        return sorted(int(i) for i in box[inside, 0])
+        return sorted({int(i) for i in box[inside, 0]})
 
     def close(self) -> None:
         self._db.close()
+
+
+def circle_boxes(lat: float, lon: float, radius_m: float) -> list[tuple[float, float, float, float]]:
+    """(min_lon, max_lon, min_lat, max_lat) boxes, within [-180, 180] x [-90, 90], that together cover
+    the spherical cap of radius_m around (lat, lon)."""
+    angle = radius_m / EARTH_RADIUS_M
+    dlat = math.degrees(angle)
+    south, north = lat - dlat, lat + dlat
+    if north >= 90 or south <= -90 or angle >= math.pi / 2:  # the cap holds a pole: every longitude
+        return [(-180.0, 180.0, max(south, -90.0), min(north, 90.0))]
+    # the cap's widest longitude half-width (at the tangent point, not at lat itself)
+    dlon = math.degrees(math.asin(min(1.0, math.sin(angle) / math.cos(math.radians(lat)))))
+    west, east = lon - dlon, lon + dlon
+    if west < -180:
+        return [(west + 360, 180.0, south, north), (-180.0, east, south, north)]
+    if east > 180:
+        return [(west, 180.0, south, north), (-180.0, east - 360, south, north)]
+    return [(west, east, south, north)]
+
+
+def _nearest_longitude(lon: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The longitude in each box [lo, hi] nearest to lon, measured around the circle (mod 360)."""
+    inside = np.mod(lon - lo, 360.0) <= hi - lo
+
+    def gap(edge: np.ndarray) -> np.ndarray:
+        return np.abs(np.mod(lon - edge + 180.0, 360.0) - 180.0)
+
+    return np.where(inside, lon, np.where(gap(lo) <= gap(hi), lo, hi))
 
 
 def haversine_m(

@@ -82,7 +82,7 @@ def open_checked(settings: ServiceSettings, embedder: Embedder) -> tuple[Gallery
             opened.append(None)
             continue
         try:
-            index = GalleryIndex.open(path, embedder.checkpoint_sha256)
+            index = GalleryIndex.open(path, embedder.checkpoint_sha256, mmap=settings.index_mmap)
         except USER_ERRORS as exc:
             raise StartupError(f"{view} index: {exc}") from exc
         if index.manifest.view != view:

@@ -37,6 +37,9 @@ class ServiceSettings(BaseModel):
     )
     torch_threads: int = Field(0, ge=0, description="torch intra-op threads (0: the CPU count)")
     faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
+    index_mmap: bool = Field(
+        True, description="memory-map the indexes' vectors (workers share one copy); false: read into RAM"
+    )
     decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")
     thumbnail_max: int = Field(1024, ge=16, description="largest tile thumbnail side (pixels)")
     api_keys: str = Field(

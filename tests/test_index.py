@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,14 +17,16 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+from PIL import Image
 
 from index.build import BuildOptions, build_index, plan_hash, work_directory
 from index.cli import main as index_main
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
 from index.merge import merge_indexes
+from index.records import GalleryRecord
 from index.sources import Sources, load_item_image
-from index.store import MANIFEST_FILE, IndexFormatError, haversine_m
+from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
 from model.checkpoint import DEMO_CHECKPOINT
 from model.synth.writer import SynthConfig, generate
 from tests.test_train import free_port
@@ -153,6 +156,22 @@ def test_merge_of_two_shards_equals_one_build(synth, tmp_path):
     assert len(merged) == 24 and merged.manifest.view == "drone"
 
 
+def test_failed_merge_keeps_the_old_index_and_no_staging(synth, satellite_index, tmp_path, monkeypatch):
+    build(tmp_path / "shard", gallery_sources(synth), view="satellite")
+    out = tmp_path / "merged"
+    subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
+    import index.merge as merge_module
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(merge_module, "write_gallery", fail)
+    with pytest.raises(OSError, match="disk full"):
+        merge_indexes(out, [satellite_index, tmp_path / "shard"])
+    assert len(GalleryIndex.open(out)) == len(GalleryIndex.open(satellite_index))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
 def test_merge_refuses_different_views(satellite_index, synth, tmp_path):
     build(tmp_path / "drone", gallery_sources(synth, "drone"), view="drone")
     with pytest.raises(IndexFormatError, match="view differs"):
@@ -268,6 +287,27 @@ def test_resume_skips_finished_partitions(synth, tmp_path, monkeypatch):
     build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
     vectors = vectors_of(tmp_path / "out")
     assert np.all(vectors[:4] == 7.0) and not np.any(vectors[4:] == 7.0)
+
+
+def test_resume_re_embeds_a_file_rewritten_under_its_old_name(synth, tmp_path):
+    copy = tmp_path / "synth"
+    shutil.copytree(synth, copy)
+    sources = gallery_sources(copy, "drone")
+    options = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
+    embedder = Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    records = sources.records()
+    work = work_directory((tmp_path / "out").resolve(), plan_hash(records, embedder, options))
+    work.mkdir(parents=True)
+    marker = np.full((4, 1536), 7.0, dtype=np.float32)  # partition 0, embedded from the old file
+    np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))
+    rewritten = Path(records[0].path)
+    Image.open(rewritten).rotate(90).save(rewritten, format="JPEG")  # same name, new pixels
+    os.utime(rewritten, ns=(1, 1))  # a distinct mtime even on a coarse-timestamp filesystem
+    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    vectors = vectors_of(tmp_path / "out")
+    assert not np.any(vectors == 7.0)
+    build_index(tmp_path / "fresh", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    np.testing.assert_allclose(vectors, vectors_of(tmp_path / "fresh"), atol=1e-6)
 
 
 def ddp_build(rank: int, world_size: int, port: int, synth: str, out: str) -> None:
@@ -485,3 +525,46 @@ def test_query_with_a_file_that_is_not_an_image(satellite_index, tmp_path, capsy
     assert index_main(["query", str(satellite_index), str(text)]) == 2
     err = capsys.readouterr().err
     assert "not a readable image" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("factory", ["Flat", "HNSW8,Flat", "IVF8,Flat", "IVF4,SQ8"])
+def test_memory_mapped_index_searches_like_one_read_into_memory(synth, tmp_path, embedder, factory):
+    out = tmp_path / "index"
+    build(out, gallery_sources(synth, "drone"), view="drone", factory=factory)
+    read, mapped = GalleryIndex.open(out, mmap=False), GalleryIndex.open(out)
+    maps = Path("/proc/self/maps")
+    if maps.exists():  # Linux: the file backs the mapped index's memory, not a copy
+        assert str((out / "index.faiss").resolve()) in maps.read_text()
+    records = list(read.table.all_records())
+    queries = embedder.describe_images([load_item_image(r, embedder.config.img_size) for r in records[:4]])
+    centre = next(r for r in records if r.has_position)
+    for near in (None, Near(centre.lat, centre.lon, 300.0)):
+        expected, got = read.search(queries, k=5, near=near), mapped.search(queries, k=5, near=near)
+        assert [[(h.id, h.distance) for h in row] for row in got] == [
+            [(h.id, h.distance) for h in row] for row in expected
+        ]
+    with pytest.raises(RuntimeError):  # views of the file are read-only: an add fails, it cannot corrupt
+        mapped.index.add(queries)
+
+
+def random_points(rng: np.random.Generator, n: int) -> list[tuple[float, float]]:
+    """(lat, lon) pairs uniform in degrees: many near the poles, some near the antimeridian."""
+    lat, lon = rng.uniform(-90, 90, n), rng.uniform(-180, 180, n)
+    return [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)]
+
+
+def test_near_crosses_the_antimeridian_and_covers_the_poles(tmp_path):
+    rng = np.random.default_rng(5)
+    fixed = [(10.0, 179.999), (10.0, -179.999), (10.0, 170.0), (89.9995, 0.0), (89.9995, 180.0), (89.0, 90.0)]
+    points = fixed + random_points(rng, 300)
+    records = [GalleryRecord(f"p{i}", "images", f"/{i}.jpg", lat=a, lon=b) for i, (a, b) in enumerate(points)]
+    write_gallery(tmp_path / "g.sqlite", records)
+    table = GalleryTable(tmp_path / "g.sqlite")
+    assert table.ids_near(10.0, -179.9995, 500) == [0, 1]  # 164 m and 55 m away across the antimeridian
+    assert table.ids_near(89.9995, 90.0, 500) == [3, 4]  # 79 m each, on opposite sides of the pole
+    lat, lon = np.array(points).T
+    queries = [(10.0, 179.9, 3e4), (-45.0, -179.5, 2e5), (88.0, 10.0, 5e5), (-89.5, 0.0, 1e5)]
+    queries += [(0.0, 0.0, 6e6)] + [(a, b, 1e6) for a, b in random_points(rng, 20)]
+    for q_lat, q_lon, radius in queries:  # against brute force over every point
+        expected = np.flatnonzero(haversine_m(q_lat, q_lon, lat, lon) <= radius).tolist()
+        assert table.ids_near(q_lat, q_lon, radius) == expected, (q_lat, q_lon, radius)

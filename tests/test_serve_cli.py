@@ -42,6 +42,15 @@ def test_command_line_beats_environment(region):  # noqa: F811
     assert settings.max_batch_size == 4 and settings.checkpoint == DEMO_CHECKPOINT
 
 
+def test_index_mmap_is_on_by_default_and_can_be_switched_off(region):  # noqa: F811
+    environ = {"ASA_SATELLITE_INDEX": str(region / "satellite")}
+    assert settings_from(build_parser().parse_args([]), environ).index_mmap is True
+    off = settings_from(build_parser().parse_args(["--index-mmap", "false"]), environ)
+    assert off.index_mmap is False
+    from_environment = settings_from(build_parser().parse_args([]), {**environ, "ASA_INDEX_MMAP": "0"})
+    assert from_environment.index_mmap is False
+
+
 def test_every_setting_has_a_documented_variable():
     names = [row[0] for row in env_reference()]
     assert "ASA_SATELLITE_INDEX" in names and "ASA_MAX_WAIT_MS" in names
