@@ -247,7 +247,7 @@ def hnsw_estimate(previous: list[dict[str, Any]], n: int) -> float | None:
 
 def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]], save: Callable) -> dict:
     data = Data(n, args.dim, args.queries, args.cluster_size, args.sigma, args.seed)
-    nlist = nlist_for(n)
+    nlist = args.nlist or nlist_for(n)
     size: dict[str, Any] = {
         "n": n,
         "clusters": data.clusters,
@@ -393,6 +393,7 @@ def main() -> None:
     parser.add_argument("--sigma", type=float, default=0.8)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--nlist", type=int, default=0, help="IVF lists (default 0: nlist_for(N))")
     parser.add_argument("--skip-hnsw-above", type=int, default=100_000)
     parser.add_argument(
         "--repeats", type=int, default=3, help="timing passes (best kept) while within --budget"
