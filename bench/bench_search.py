@@ -18,8 +18,8 @@ The descriptor dimension is 1536 both for the committed demo model and for the p
 IVF: nlist is `index.faiss_index.nlist_for` (4 * sqrt(N) rounded to a power of two, the rule `asa-index build
 --auto` uses, so the recommended row is an index the product builds), trained on the first
 min(N, max(39 * nlist, 10000)) gallery vectors (the gallery is an i.i.d. draw, so its first vectors are a
-uniform sample). Bytes/vector: size of
-`faiss.write_index` output (streamed to a counting writer, not held in memory) / N.
+uniform sample). Bytes/vector: size of `faiss.write_index` output (streamed to a counting writer, not held
+in memory) / N.
 
 Timings: QPS@64 = queries / fastest pass over all queries in batches of 64; QPS@1 = best rate of a loop
 over single queries (up to 200, or --budget seconds); both with --threads OpenMP threads. Build time =

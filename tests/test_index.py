@@ -276,15 +276,22 @@ def test_killed_build_keeps_old_index_and_resumes(synth, satellite_index, tmp_pa
     assert names_of(out) == names_of(fresh)
 
 
-def test_resume_skips_finished_partitions(synth, tmp_path, monkeypatch):
-    sources = gallery_sources(synth, "drone")
-    options = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
+RESUME_OPTIONS = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
+
+
+def plant_finished_partition(out: Path, sources: Sources) -> None:
+    """A "finished" partition 0 (vectors all 7.0, recognisable) in the work folder of building `out`."""
     embedder = Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
-    work = work_directory((tmp_path / "out").resolve(), plan_hash(sources.records(), embedder, options))
+    work = work_directory(out.resolve(), plan_hash(sources.records(), embedder, RESUME_OPTIONS))
     work.mkdir(parents=True)
-    marker = np.full((4, 1536), 7.0, dtype=np.float32)  # a "finished" partition 0 with recognisable vectors
+    marker = np.full((4, 1536), 7.0, dtype=np.float32)
     np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))
-    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+
+
+def test_resume_skips_finished_partitions(synth, tmp_path):
+    sources = gallery_sources(synth, "drone")
+    plant_finished_partition(tmp_path / "out", sources)
+    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, RESUME_OPTIONS, device="cpu", progress=False)
     vectors = vectors_of(tmp_path / "out")
     assert np.all(vectors[:4] == 7.0) and not np.any(vectors[4:] == 7.0)
 
@@ -293,20 +300,14 @@ def test_resume_re_embeds_a_file_rewritten_under_its_old_name(synth, tmp_path):
     copy = tmp_path / "synth"
     shutil.copytree(synth, copy)
     sources = gallery_sources(copy, "drone")
-    options = BuildOptions(view="drone", workers=0, batch_size=2, partition_size=4)
-    embedder = Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
-    records = sources.records()
-    work = work_directory((tmp_path / "out").resolve(), plan_hash(records, embedder, options))
-    work.mkdir(parents=True)
-    marker = np.full((4, 1536), 7.0, dtype=np.float32)  # partition 0, embedded from the old file
-    np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))
-    rewritten = Path(records[0].path)
+    plant_finished_partition(tmp_path / "out", sources)  # as if embedded from the old file
+    rewritten = Path(sources.records()[0].path)
     Image.open(rewritten).rotate(90).save(rewritten, format="JPEG")  # same name, new pixels
     os.utime(rewritten, ns=(1, 1))  # a distinct mtime even on a coarse-timestamp filesystem
-    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, RESUME_OPTIONS, device="cpu", progress=False)
     vectors = vectors_of(tmp_path / "out")
     assert not np.any(vectors == 7.0)
-    build_index(tmp_path / "fresh", sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    build_index(tmp_path / "fresh", sources, DEMO_CHECKPOINT, RESUME_OPTIONS, device="cpu", progress=False)
     np.testing.assert_allclose(vectors, vectors_of(tmp_path / "fresh"), atol=1e-6)
 
 
