@@ -17,9 +17,9 @@ The descriptor dimension is 1536 both for the committed demo model and for the p
 
 IVF: nlist is `index.faiss_index.nlist_for` (4 * sqrt(N) rounded to a power of two, the rule `asa-index build
 --auto` uses, so the recommended row is an index the product builds), trained on the first
-min(N, max(39 * nlist, 10000)) gallery vectors (the gallery is an i.i.d. draw, so its first vectors are a
-uniform sample). Bytes/vector: size of `faiss.write_index` output (streamed to a counting writer, not held
-in memory) / N.
+min(N, max(256 * nlist, 10000)) gallery vectors (asa-index's rule, `ivf_training_size`; --train-size
+overrides it; the gallery is an i.i.d. draw, so its first vectors are a uniform sample).
+Bytes/vector: size of `faiss.write_index` output (streamed to a counting writer, not held in memory) / N.
 
 Timings: QPS@64 = queries / fastest pass over all queries in batches of 64; QPS@1 = best rate of a loop
 over single queries (up to 200, or --budget seconds); both with --threads OpenMP threads. Build time =
@@ -31,7 +31,8 @@ On a machine whose cores are busy with other work, run with `nice -n 19` and `--
 OpenMP threads at low priority every barrier waits for a descheduled thread (PQ training ran > 25x slower).
 
 Usage: python bench/bench_search.py [--sizes 10000,100000,1000000] [--dim 1536] [--queries 1000]
-       [--configs flat,ivf,ivfsq,ivfpq,hnsw[,ivfpqr]] [--pq-m 96] [--threads 2] [--skip-hnsw-above 100000]
+       [--configs flat,ivf,ivfsq,ivfpq,hnsw[,ivfpqr]] [--nlist N] [--train-size N] [--pq-m 96]
+       [--threads 2] [--skip-hnsw-above 100000]
        [--out bench/results/search.json]
 """
 
@@ -51,7 +52,7 @@ import faiss
 import numpy as np
 from common import machine, report
 
-from index.faiss_index import MIN_TRAIN_PER_LIST, new_index, nlist_for
+from index.faiss_index import ivf_training_size, new_index, nlist_for
 
 CHUNK = 50_000  # gallery vectors generated / added at a time (307 MB at 1536 dims)
 K = 10
@@ -59,8 +60,9 @@ BATCH = 64
 CONFIGS = ("flat", "ivf", "ivfsq", "ivfpq", "hnsw", "ivfpqr")
 
 
-def train_size(n: int, nlist: int) -> int:
-    return min(n, max(MIN_TRAIN_PER_LIST * nlist, 10_000))
+def train_size(n: int, nlist: int, override: int = 0) -> int:
+    """Gallery vectors the IVF k-means sees: asa-index's rule (256 per list, >= 10k), or --train-size."""
+    return min(n, override or ivf_training_size(nlist))
 
 
 class Data:
@@ -123,7 +125,12 @@ def serialized_bytes(index: faiss.Index) -> int:
 
 
 def build(
-    factory: str, data: Data, nlist: int, coarse: dict[str, Any] | None, refine: bool = False
+    factory: str,
+    data: Data,
+    nlist: int,
+    coarse: dict[str, Any] | None,
+    refine: bool = False,
+    train_override: int = 0,
 ) -> tuple[faiss.Index, faiss.Index, dict[str, float]]:
     """Train on a gallery sample and add the gallery in chunks; returns (index searched, base index, times).
 
@@ -139,7 +146,7 @@ def build(
         reused = coarse["train_s"]
     start = time.perf_counter()
     if not index.is_trained:
-        index.train(data.head(train_size(data.n, nlist)))
+        index.train(data.head(train_size(data.n, nlist, train_override)))
     trained = time.perf_counter()
     target = faiss.IndexRefineFlat(index) if refine else index
     generate = 0.0
@@ -252,7 +259,7 @@ def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]],
         "n": n,
         "clusters": data.clusters,
         "nlist": nlist,
-        "ivf_train_vectors": train_size(n, nlist),
+        "ivf_train_vectors": train_size(n, nlist, args.train_size),
         "intra_cluster_cosine": data.intra_cluster_cosine(),
         "rows": [],
         "skipped": [],
@@ -277,7 +284,7 @@ def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]],
         factory, rows = sweeps(name, nlist, args.pq_m)
         refine = name == "ivfpq" and "ivfpqr" in args.configs
         print(f"build {factory}{' (+ RFlat)' if refine else ''} ...", flush=True)
-        index, base, times = build(factory, data, nlist, coarse, refine)
+        index, base, times = build(factory, data, nlist, coarse, refine, args.train_size)
         if name == "ivf":
             ivf = faiss.extract_index_ivf(index)
             coarse = {"centroids": ivf.quantizer.reconstruct_n(0, ivf.nlist), "train_s": times["train_s"]}
@@ -394,6 +401,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--nlist", type=int, default=0, help="IVF lists (default 0: nlist_for(N))")
+    parser.add_argument(
+        "--train-size", type=int, default=0, help="IVF training vectors (default 0: asa-index's rule)"
+    )
     parser.add_argument("--skip-hnsw-above", type=int, default=100_000)
     parser.add_argument(
         "--repeats", type=int, default=3, help="timing passes (best kept) while within --budget"
@@ -426,7 +436,7 @@ def main() -> None:
             "k": K,
             "batch": BATCH,
             "nlist_rule": "2 ** round(log2(4 * sqrt(N))) (index.faiss_index.nlist_for)",
-            "ivf_train_rule": "first min(N, max(39 * nlist, 10000)) gallery vectors",
+            "ivf_train_rule": "first min(N, --train-size or max(256 * nlist, 10000)) gallery vectors",
             "bytes_per_vector": "len(faiss.write_index output) / N",
         },
         "sizes": sizes,

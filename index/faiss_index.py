@@ -19,6 +19,8 @@ from index.store import Recall
 RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
 RECALL_TARGET = 0.95  # recall@10 the build tunes nprobe / efSearch to reach
 MIN_TRAIN_PER_LIST = 39  # FAISS warns below 39 training points per centroid
+TRAIN_PER_LIST = 256  # FAISS's own k-means cap (max_points_per_centroid): it subsamples anything beyond
+MIN_TRAIN = 10_000  # for PQ / SQ code books and tiny IVF
 HNSW_DEFAULT_EF = 64
 IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
@@ -110,9 +112,19 @@ def new_index(factory: str, dim: int) -> faiss.Index:
 
 
 def training_size(index: faiss.Index) -> int:
-    """Vectors to train on: 39 per inverted list (or 10k for PQ/other trained indexes), at least 10k."""
+    """Vectors to train on: 256 per inverted list (at least 10k), or 10k for other trained types.
+
+    FAISS asks for 30..256 per list, "more is better"; the top of that range matters when the gallery's
+    neighbourhoods are small. Clusters of 20 descriptors at 100k x 1536-d (bench_search data) reach recall@10
+    0.83 at nprobe 1 trained on 16k vectors, 0.98 on 40k and 1.00 on all 100k: a cluster with few training
+    members is split between lists by k-means.
+    """
     ivf = _ivf(index)
-    return max(10_000, MIN_TRAIN_PER_LIST * ivf.nlist) if ivf is not None else 10_000
+    return ivf_training_size(ivf.nlist) if ivf is not None else MIN_TRAIN
+
+
+def ivf_training_size(nlist: int) -> int:
+    return max(MIN_TRAIN, TRAIN_PER_LIST * nlist)
 
 
 def _ivf(index: faiss.Index) -> faiss.IndexIVF | None:
@@ -182,12 +194,15 @@ class Trained:
     sample_size: int
 
 
-def train_index(factory: str, vectors: np.ndarray, seed: int = 0) -> Trained:
-    """An empty index of `factory`, trained on a seeded sample of `vectors` when the type needs training."""
+def train_index(factory: str, vectors: np.ndarray, seed: int = 0, sample_size: int | None = None) -> Trained:
+    """An empty index of `factory`, trained on a seeded sample of `vectors` when the type needs training.
+
+    `sample_size` overrides `training_size` (fewer vectors train faster; k-means time is linear in them).
+    """
     index = new_index(factory, vectors.shape[1])
     if index.is_trained:
         return Trained(index, 0)
-    need = training_size(index)
+    need = sample_size or training_size(index)
     rng = np.random.default_rng(seed)
     sample = (
         vectors if len(vectors) <= need else vectors[np.sort(rng.choice(len(vectors), need, replace=False))]
