@@ -29,6 +29,7 @@ from index.embed import Embedder
 from index.faiss_index import (
     RecallSample,
     auto_factory,
+    check_sample_size,
     measure_recall,
     new_index,
     train_index,
@@ -61,6 +62,7 @@ class BuildOptions:
     workers: int = 2
     partition_size: int = PARTITION_SIZE
     trained_from: Path | None = None  # reuse this index's trained (empty) quantizer: shards that merge
+    train_size: int | None = None  # training sample for IVF / PQ (None: faiss_index.training_size)
 
 
 class ItemImages(Dataset):
@@ -217,7 +219,7 @@ def assemble_index(
     started: float,
 ) -> Manifest:
     """Train (if needed), fill, measure and write the index into a temporary sibling, then publish it."""
-    index, trained_bytes = _filled_index(vectors, options)
+    index, trained_bytes, train_vectors = _filled_index(vectors, options)
     params, recall = tune_search_params(index, vectors)
     if recall is None and options.factory != "Flat":
         recall = measure_recall(index, RecallSample.draw(vectors), params)
@@ -233,6 +235,7 @@ def assemble_index(
         trained_sha256=hashlib.sha256(trained_bytes.tobytes()).hexdigest()
         if trained_bytes is not None
         else None,
+        train_vectors=train_vectors,
         recall=recall,
         built_at="",  # stamped by write_manifest
         build_seconds=0.0,
@@ -246,19 +249,22 @@ def assemble_index(
         return write_manifest(staging, manifest, started)
 
 
-def _filled_index(vectors: np.ndarray, options: BuildOptions) -> tuple[faiss.Index, np.ndarray | None]:
-    """The index holding `vectors`, and for trained types the serialized trained (empty) index."""
+def _filled_index(
+    vectors: np.ndarray, options: BuildOptions
+) -> tuple[faiss.Index, np.ndarray | None, int | None]:
+    """The index holding `vectors`, for trained types the serialized trained (empty) index, and the number
+    of vectors that index was trained on."""
     if options.trained_from is not None:
         trained = faiss.read_index(str(options.trained_from / TRAINED_FILE))
-        trained_size = 0
+        train_vectors = read_manifest(options.trained_from).train_vectors
     else:
-        result = train_index(options.factory, vectors)
-        trained, trained_size = result.index, result.sample_size
-    needs_training = trained_size > 0 or options.trained_from is not None
+        result = train_index(options.factory, vectors, sample_size=options.train_size)
+        trained, train_vectors = result.index, result.sample_size or None
+    needs_training = train_vectors is not None or options.trained_from is not None
     trained_bytes = faiss.serialize_index(trained) if needs_training else None
     index = faiss.deserialize_index(trained_bytes) if trained_bytes is not None else trained
     index.add(np.ascontiguousarray(vectors, dtype=np.float32))
-    return index, trained_bytes
+    return index, trained_bytes, train_vectors
 
 
 def build_index(
@@ -307,7 +313,8 @@ def _build(
     records = sources.records()
     if options.factory == "auto":
         options = replace(options, factory=auto_factory(len(records), embedder.dim, options.memory_budget))
-    new_index(options.factory, embedder.dim)  # an unusable factory string fails before any embedding
+    # an unusable factory string or training sample fails before any embedding
+    check_sample_size(new_index(options.factory, embedder.dim), options.train_size)
     plan = plan_hash(records, embedder, options)
     work = work_directory(out, plan)
     work.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, description="Build, inspect, query and merge gallery indexes."
@@ -91,6 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
     build.add_argument("--auto", action="store_true", help="pick the index type by gallery size and budget")
     build.add_argument("--memory-budget", default="4G", help="for --auto: index memory budget (e.g. 4G)")
     build.add_argument("--trained-from", type=Path, help="reuse this index's trained quantizer (for merging)")
+    build.add_argument(
+        "--train-size",
+        type=_positive_int,
+        help="gallery vectors to train IVF / PQ on (default: 256 per IVF list, at least 10000)",
+    )
     build.add_argument("--batch-size", type=int, default=32)
     build.add_argument(
         "--partition-size",
@@ -158,6 +173,7 @@ def run_build(args: argparse.Namespace) -> int:
         workers=args.workers,
         partition_size=args.partition_size,
         trained_from=args.trained_from,
+        train_size=args.train_size,
     )
     manifest = build_index(args.out, sources, args.checkpoint, options, args.device, not args.no_progress)
     if manifest is not None:
@@ -179,7 +195,8 @@ def format_info(manifest: dict, path: Path) -> str:
         f"index      {path}",
         f"view       {manifest['view']}  ({manifest['count']} vectors, {manifest['dim']}-d, "
         f"{manifest['metric']})",
-        f"factory    {manifest['factory']}  search params {manifest['search_params'] or '-'}",
+        f"factory    {manifest['factory']}  search params {manifest['search_params'] or '-'}"
+        + (f"  trained on {manifest['train_vectors']}" if manifest.get("train_vectors") else ""),
         f"recall     {recall_text}",
         f"checkpoint {manifest['checkpoint_sha256']}  ({model['backbone']}, {model['img_size']} px, "
         f"K={model['num_parts']})",

@@ -127,6 +127,16 @@ def ivf_training_size(nlist: int) -> int:
     return max(MIN_TRAIN, TRAIN_PER_LIST * nlist)
 
 
+def check_sample_size(index: faiss.Index, sample_size: int | None) -> None:
+    """A requested training sample must hold at least one vector per inverted list."""
+    ivf = _ivf(index)
+    if sample_size is not None and ivf is not None and sample_size < ivf.nlist:
+        raise IndexConfigError(
+            f"a training sample of {sample_size} vectors cannot train {ivf.nlist} inverted lists; "
+            f"give --train-size >= {ivf.nlist} ({ivf_training_size(ivf.nlist)} by default)"
+        )
+
+
 def _ivf(index: faiss.Index) -> faiss.IndexIVF | None:
     try:
         return faiss.extract_index_ivf(index)
@@ -202,6 +212,7 @@ def train_index(factory: str, vectors: np.ndarray, seed: int = 0, sample_size: i
     index = new_index(factory, vectors.shape[1])
     if index.is_trained:
         return Trained(index, 0)
+    check_sample_size(index, sample_size)
     need = sample_size or training_size(index)
     rng = np.random.default_rng(seed)
     sample = (

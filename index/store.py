@@ -61,6 +61,7 @@ class Manifest(BaseModel):
     search_params: dict[str, int]
     count: int
     trained_sha256: str | None = None
+    train_vectors: int | None = None  # gallery vectors the trained types learnt their quantizer from
     recall: Recall | None = None
     built_at: str
     build_seconds: float

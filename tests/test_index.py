@@ -182,6 +182,7 @@ def test_ivf_index_records_tuned_recall(synth, tmp_path):
     build(tmp_path / "ivf", gallery_sources(synth, "drone"), view="drone", factory="IVF2,Flat")
     manifest = GalleryIndex.open(tmp_path / "ivf").manifest
     assert manifest.factory == "IVF2,Flat" and manifest.trained_sha256 is not None
+    assert manifest.train_vectors == manifest.count  # a small gallery trains on all of itself
     assert manifest.recall is not None and manifest.recall.at_10 >= 0.95
     assert set(manifest.search_params) == {"nprobe"}
     # the same vectors as the exact index, whatever the inverted lists
@@ -447,6 +448,8 @@ def test_trained_shards_merge_only_with_the_same_quantizer(synth, tmp_path):
         trained_from=tmp_path / "shard-a",
     )
     build(tmp_path / "own", Sources(images=[(halves[1], table)]), view="drone", factory="IVF4,Flat")
+    shard_a, shard_b = (GalleryIndex.open(tmp_path / s).manifest for s in ("shard-a", "shard-b"))
+    assert shard_b.train_vectors == shard_a.train_vectors == shard_a.count  # trained once, on shard a
     with pytest.raises(IndexFormatError, match="trained_sha256 differs"):
         merge_indexes(tmp_path / "bad", [tmp_path / "shard-a", tmp_path / "own"])
     merge_indexes(tmp_path / "merged", [tmp_path / "shard-a", tmp_path / "shard-b"])
@@ -518,6 +521,25 @@ def test_unusable_builds_fail_with_one_line_before_or_instead_of_a_traceback(syn
     argv = build_argv(tmp_path / "y", broken, table)
     assert index_main(argv) == 2
     assert "none of the 1 gallery items could be read" in capsys.readouterr().err
+
+
+def test_train_size_option_is_used_recorded_and_checked(synth, tmp_path, capsys):
+    gallery, table = synth / "test" / "gallery_drone", synth / "geotags.csv"
+    argv = build_argv(tmp_path / "ivf", gallery, table, "--index-key", "IVF2,Flat", "--train-size", "10")
+    assert index_main(argv) == 0
+    manifest = GalleryIndex.open(tmp_path / "ivf").manifest
+    assert manifest.train_vectors == 10 < manifest.count
+    capsys.readouterr()
+    assert index_main(["info", str(tmp_path / "ivf")]) == 0
+    assert "trained on 10" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:  # argparse: usage line and message, exit status 2
+        index_main(build_argv(tmp_path / "zero", gallery, table, "--train-size", "0"))
+    assert exit_info.value.code == 2
+    assert "--train-size: must be a positive integer" in capsys.readouterr().err
+    argv = build_argv(tmp_path / "few", gallery, table, "--index-key", "IVF8,Flat", "--train-size", "4")
+    assert index_main(argv) == 2
+    assert "a training sample of 4 vectors cannot train 8 inverted lists" in capsys.readouterr().err
+    assert not (tmp_path / "few").exists()
 
 
 def test_query_with_a_file_that_is_not_an_image(satellite_index, tmp_path, capsys):

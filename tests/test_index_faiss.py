@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from index.faiss_index import (
+    MIN_TRAIN_PER_LIST,
     IndexConfigError,
     RecallSample,
     auto_factory,
@@ -69,6 +70,30 @@ def test_inverted_lists_come_from_spherical_k_means():
     np.testing.assert_allclose(np.linalg.norm(centroids, axis=1), 1.0, atol=1e-5)  # on the unit sphere
     index.add(vectors)
     assert ivf.invlists.imbalance_factor() < 1.5
+
+
+def test_training_sample_is_256_per_list_at_most_the_gallery_or_as_asked():
+    vectors = clustered(20_000, dim=32)
+    assert train_index("IVF64,Flat", vectors).sample_size == 256 * 64
+    assert train_index("IVF16,Flat", vectors).sample_size == 10_000  # at least 10k
+    assert train_index("IVF64,Flat", vectors[:5000]).sample_size == 5000  # all of a small gallery
+    assert train_index("IVF64,Flat", vectors, sample_size=3000).sample_size == 3000
+    assert train_index("Flat", vectors).sample_size == 0  # nothing to train
+
+
+def test_small_neighbourhoods_need_the_larger_training_sample():
+    """Clusters of ~20 vectors: with 39 per list (2.5 members of each cluster) k-means splits clusters
+    between lists, with 256 per list (here: the whole gallery) each stays in one list."""
+    vectors = clustered(10_000, dim=128)
+    sample = RecallSample.draw(vectors)
+
+    def recall_at_nprobe_1(sample_size: int | None) -> float:
+        index = train_index("IVF64,Flat", vectors, sample_size=sample_size).index
+        index.add(vectors)
+        return measure_recall(index, sample, {"nprobe": 1}).at_10
+
+    default, minimal = recall_at_nprobe_1(None), recall_at_nprobe_1(MIN_TRAIN_PER_LIST * 64)
+    assert default >= 0.95 and default - minimal >= 0.05
 
 
 def test_search_parameters_are_per_call_and_checked():
