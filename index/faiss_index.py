@@ -70,8 +70,9 @@ def pq_subquantizers(dim: int, bytes_available: float) -> int:
 def auto_factory(count: int, dim: int, memory_budget: int) -> str:
     """Index type by gallery size and memory budget, after FAISS's guidelines (notes §6).
 
-    Up to 1e5 vectors: exact Flat. 1e5..1e6: HNSW32 if it fits, else IVF(4√N),Flat, else IVF,PQ.
-    1e6..1e7: IVF65536_HNSW32 with Flat, SQ8 or PQ by budget. Beyond: OPQ + IVF + PQ.
+    Up to 1e5 vectors: exact Flat. 1e5..1e6: IVF(4√N) with Flat, SQ8 or PQ by budget (the notes allow
+    HNSW32 too; bench_search measured IVF faster at equal recall at 100k and 1M, and HNSW32 at 1M short of
+    recall@10 0.95 at any efSearch). 1e6..1e7: IVF65536_HNSW32 with Flat, SQ8 or PQ. Beyond: OPQ + IVF + PQ.
     """
     per_vector = memory_budget / max(count, 1)
 
@@ -82,7 +83,7 @@ def auto_factory(count: int, dim: int, memory_budget: int) -> str:
         return "Flat"
     if count <= 1_000_000:
         ivf = f"IVF{nlist_for(count)}"
-        for factory in ("HNSW32,Flat", f"{ivf},Flat", f"{ivf},SQ8"):
+        for factory in (f"{ivf},Flat", f"{ivf},SQ8"):
             if fits(factory):
                 return factory
         return f"{ivf},PQ{pq_subquantizers(dim, per_vector)}"

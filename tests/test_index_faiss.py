@@ -41,8 +41,9 @@ def test_parse_memory():
     "count, budget, expected",
     [
         (50_000, "4G", "Flat"),
-        (500_000, "8G", "HNSW32,Flat"),  # 6.4 KB/vector fits
-        (500_000, "2.9G", f"IVF{nlist_for(500_000)},Flat"),  # HNSW links no longer fit, IVF,Flat does
+        (500_000, "8G", f"IVF{nlist_for(500_000)},Flat"),
+        (500_000, "2.9G", f"IVF{nlist_for(500_000)},Flat"),  # 6.2 KB/vector fits
+        (500_000, "2.8G", f"IVF{nlist_for(500_000)},SQ8"),
         (500_000, "1G", f"IVF{nlist_for(500_000)},SQ8"),
         (500_000, "100M", f"IVF{nlist_for(500_000)},PQ192"),
         (5_000_000, "4G", "IVF65536_HNSW32,PQ192"),  # the largest code that fits
