@@ -18,7 +18,6 @@ from index.store import Recall
 
 RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
 RECALL_TARGET = 0.95  # recall@10 the build tunes nprobe / efSearch to reach
-MIN_TRAIN_PER_LIST = 39  # FAISS warns below 39 training points per centroid
 TRAIN_PER_LIST = 256  # FAISS's own k-means cap (max_points_per_centroid): it subsamples anything beyond
 MIN_TRAIN = 10_000  # for PQ / SQ code books and tiny IVF
 HNSW_DEFAULT_EF = 64

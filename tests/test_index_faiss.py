@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from index.faiss_index import (
-    MIN_TRAIN_PER_LIST,
     IndexConfigError,
     RecallSample,
     auto_factory,
@@ -93,7 +92,7 @@ def test_small_neighbourhoods_need_the_larger_training_sample():
         index.add(vectors)
         return measure_recall(index, sample, {"nprobe": 1}).at_10
 
-    default, minimal = recall_at_nprobe_1(None), recall_at_nprobe_1(MIN_TRAIN_PER_LIST * 64)
+    default, minimal = recall_at_nprobe_1(None), recall_at_nprobe_1(39 * 64)  # FAISS's warning floor
     assert default >= 0.95 and default - minimal >= 0.05
 
 
