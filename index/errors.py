@@ -9,10 +9,12 @@ from index.geotiff import GeoTiffError
 from index.sources import SourceError
 from index.store import IndexFormatError
 from model.checkpoint import CheckpointError
+from model.geotags import GeotagError
 
 USER_ERRORS: tuple[type[Exception], ...] = (
     CheckpointError,
     FlightRecordError,
+    GeotagError,
     GeoTiffError,
     IndexConfigError,
     IndexFormatError,

@@ -4,8 +4,6 @@ one function that loads an item's pixels (used by the build and by the service's
 from __future__ import annotations
 
 import contextlib
-import csv
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,6 +13,7 @@ from typing import BinaryIO
 from PIL import Image, ImageOps
 
 from index.records import GalleryRecord
+from model.geotags import Geotag, read_geotag_table
 from model.transforms import to_rgb
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp"})
@@ -30,62 +29,6 @@ DECODE_ERRORS: tuple[type[Exception], ...] = (
 
 class SourceError(ValueError):
     """A gallery source that cannot be read; the message names the file and the problem."""
-
-
-@dataclass(frozen=True)
-class Location:
-    lat: float
-    lon: float
-    footprint: dict | None
-
-
-def read_location_table(path: str | Path) -> dict[str, Location]:
-    """A geotag table: an `id` (or `path`) column, `lat`, `lon` and an optional GeoJSON `footprint`.
-
-    `asa-synth`'s geotags.csv is one. Keys are matched against an image's relative path, file name, stem
-    and parent folder name (University-1652 layout: the folder is the location id).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise SourceError(f"geotag table not found: {path}")
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        columns = set(reader.fieldnames or ())
-        key = "id" if "id" in columns else "path" if "path" in columns else None
-        if key is None or not {"lat", "lon"} <= columns:
-            raise SourceError(f"{path}: needs columns id (or path), lat, lon; header is {reader.fieldnames}")
-        table = {}
-        for line, row in enumerate(reader, start=2):
-            table[row[key].strip()] = _location(row, path, line)
-    return table
-
-
-def _location(row: dict[str, str], path: Path, line: int) -> Location:
-    try:
-        lat, lon = float(row["lat"]), float(row["lon"])
-        footprint = json.loads(row["footprint"]) if row.get("footprint") else None
-    except (TypeError, ValueError) as exc:
-        raise SourceError(f"{path}:{line}: {exc}") from exc
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise SourceError(f"{path}:{line}: lat/lon out of range ({lat}, {lon})")
-    if footprint is not None and not is_polygon(footprint):
-        raise SourceError(f"{path}:{line}: footprint must be a GeoJSON Polygon of [lon, lat] positions")
-    return Location(lat, lon, footprint)
-
-
-def is_polygon(geometry: object) -> bool:
-    """A GeoJSON Polygon whose outer ring is a closed list of >= 4 in-range [lon, lat] positions."""
-    if not isinstance(geometry, dict) or geometry.get("type") != "Polygon":
-        return False
-    rings = geometry.get("coordinates")
-    if not isinstance(rings, list) or not rings or not isinstance(rings[0], list) or len(rings[0]) < 4:
-        return False
-    ring = rings[0]
-    try:
-        valid = all(-180 <= float(p[0]) <= 180 and -90 <= float(p[1]) <= 90 for p in ring)
-    except (TypeError, ValueError, IndexError):
-        return False
-    return valid and list(ring[0]) == list(ring[-1])
 
 
 def image_files(directory: Path) -> list[Path]:
@@ -105,8 +48,10 @@ def image_files(directory: Path) -> list[Path]:
 def image_folder_records(
     directory: str | Path, geotags: str | Path, source_name: str = "images"
 ) -> list[GalleryRecord]:
-    """One record per image under `directory`, positioned by the geotag table; unmatched images are kept
-    with no position (extra['location'] is None).
+    """One record per image under `directory`, positioned by the geotag table (`read_geotag_table`: keys
+    are matched against an image's relative path, file name, stem and parent folder name; University-1652
+    layout: the folder is the location id); unmatched images are kept with no position
+    (extra['location'] is None).
 
     `name` is the matched location id when that location has a single image (a satellite gallery), else
     the image's relative path (a drone gallery, many views per location).
@@ -114,7 +59,7 @@ def image_folder_records(
     directory = Path(directory).resolve()
     if not directory.is_dir():
         raise SourceError(f"image folder not found: {directory}")
-    table = read_location_table(geotags)
+    table = read_geotag_table(geotags)
     files = image_files(directory)
     if not files:
         raise SourceError(f"{directory}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
@@ -141,7 +86,7 @@ def image_folder_records(
     return records
 
 
-def _match(relative: Path, table: dict[str, Location]) -> str | None:
+def _match(relative: Path, table: dict[str, Geotag]) -> str | None:
     candidates = [relative.as_posix(), relative.name, relative.stem]
     if len(relative.parts) > 1:
         candidates.append(relative.parts[-2])

@@ -1,4 +1,5 @@
-"""Real sources through the whole build: GeoTIFF orthophotos and UAV flight records from ../shared/data."""
+"""Real sources through the whole build: GeoTIFF orthophotos and UAV flight records from ../shared/data;
+image folders matched against their geotag table."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ import pytest
 from PIL import Image
 
 from index.build import BuildOptions, build_index
+from index.cli import main as index_main
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile
-from index.sources import GeoTiffOptions, Sources, decode_image
+from index.sources import GeoTiffOptions, Sources, decode_image, image_folder_records
 from model.checkpoint import DEMO_CHECKPOINT
 from tests.shared_data import shared_path
 
@@ -74,3 +76,38 @@ def test_flight_records_index_with_and_without_positions(tmp_path, embedder):
     assert not records[2].has_position  # kept, with a null position
     query = embedder.describe_images([decode_image(flight / "IMG_2314.JPG")])
     assert index.search(query, k=1)[0][0].record.name == "IMG_2314.JPG"
+
+
+def image_folder(root: Path, names: list[str]) -> Path:
+    for name in names:
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        Image.new("RGB", (8, 8), (60, 120, 180)).save(root / name)
+    return root
+
+
+def test_image_folder_keys_match_path_name_stem_or_folder(tmp_path):
+    folder = image_folder(
+        tmp_path / "gallery", ["north-gate.png", "b/x.jpg", "c/tower/y.bmp", "d/z.webp", "e.tif"]
+    )
+    table = tmp_path / "positions.csv"
+    rows = ["path,lat,lon", "north-gate,1,1", "b/x.jpg,2,2", "tower,3,3", "z.webp,4,4"]
+    table.write_text("\n".join(rows) + "\n")
+    records = {r.extra["relative_path"]: r for r in image_folder_records(folder, table)}
+    assert {k: (r.lat, r.extra["location"]) for k, r in records.items()} == {
+        "b/x.jpg": (2.0, "b/x.jpg"),
+        "c/tower/y.bmp": (3.0, "tower"),
+        "d/z.webp": (4.0, "z.webp"),
+        "e.tif": (None, None),
+        "north-gate.png": (1.0, "north-gate"),
+    }
+
+
+def test_bad_geotag_table_is_a_one_line_error(tmp_path, capsys):
+    folder = image_folder(tmp_path / "gallery", ["0001/a.png"])
+    table = tmp_path / "geotags.csv"
+    table.write_text('id,lat,lon,footprint\n0001,1,1,"{""type"": ""Point"", ""coordinates"": [1, 1]}"\n')
+    argv = ["build", "--out", str(tmp_path / "x"), "--view", "satellite", "--images", str(folder)]
+    assert index_main([*argv, "--geotags", str(table), "--workers", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert f"{table}:2: footprint must be a GeoJSON Polygon" in err
