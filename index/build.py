@@ -37,7 +37,7 @@ from index.faiss_index import (
 )
 from index.publish import check_replaceable, staged_directory
 from index.records import GalleryRecord
-from index.sources import DECODE_ERRORS, SourceError, Sources, load_item_image
+from index.sources import SourceError, Sources, load_item_image
 from index.store import (
     FAISS_FILE,
     SQLITE_FILE,
@@ -48,6 +48,7 @@ from index.store import (
     write_gallery,
     write_manifest,
 )
+from model.images import DECODE_ERRORS
 from model.train import Processes, start_processes
 
 PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)

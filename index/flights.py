@@ -1,9 +1,10 @@
 """UAV flight records: the photos of one flight folder, positioned from EXIF GPS and an optional pose table.
 
 Rules:
-- Images: the folder's files (not sub-folders) ending in .jpg/.jpeg/.png/.tif/.tiff/.webp in any case,
-  sorted by file name; names starting with "." (macOS "._*" side files) are ignored. Only headers are
-  read, never pixels; a PNG whose EXIF chunk comes after its pixel data counts as having no EXIF.
+- Images: the folder's files (not sub-folders) with an image suffix of `model.images` (.jpg/.jpeg/.png/
+  .tif/.tiff/.webp/.bmp) in any case, sorted by file name; names starting with "." (macOS "._*" side
+  files) are ignored. Only headers are read, never pixels; a PNG whose EXIF chunk comes after its pixel
+  data counts as having no EXIF.
 - Unreadable files (not an image, or a header Pillow cannot parse) are skipped and named in one
   `FlightRecordWarning`. A file whose header parses but whose pixel data is truncated is kept: that only
   shows when the embedder decodes it.
@@ -39,10 +40,9 @@ from typing import Any
 from PIL import Image
 
 from index.records import GalleryRecord
+from model.images import PIL_FORMATS, is_image_name
 
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp"})
 POSE_TABLE_SUFFIXES = frozenset({".txt", ".csv"})
-_PIL_FORMATS = ("JPEG", "PNG", "TIFF", "WEBP")  # JPEG also opens multi-picture (MPO) files
 
 _GPS_IFD, _EXIF_IFD = 0x8825, 0x8769
 _DATETIME, _DATETIME_ORIGINAL = 0x0132, 0x9003
@@ -86,7 +86,7 @@ def read_flight(directory: str | os.PathLike[str]) -> list[GalleryRecord]:
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     poses = _read_pose_tables([p for p in files if p.suffix.lower() in POSE_TABLE_SUFFIXES])
     records, skipped = [], []
-    for path in (p for p in files if p.suffix.lower() in IMAGE_SUFFIXES):
+    for path in (p for p in files if is_image_name(p.name)):
         try:
             found = _read_exif(path)
         except Exception as e:  # whatever a broken file makes Pillow raise, one file must not stop a build
@@ -140,7 +140,7 @@ def _record(folder: Path, path: Path, exif: _Position, pose: dict[str, Any] | No
 
 def _read_exif(path: Path) -> _Position:
     """GPS position, heading and capture time from the header (Image.open is lazy: no pixels decoded)."""
-    with Image.open(path, formats=_PIL_FORMATS) as image:
+    with Image.open(path, formats=PIL_FORMATS) as image:
         found = _Position(extra={"width": image.width, "height": image.height})
         if image.format == "PNG" and "exif" not in image.info:
             return found  # Pillow would decode the pixels to look for a late eXIf chunk

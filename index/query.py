@@ -8,7 +8,8 @@ import numpy as np
 
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near, SearchHit
-from index.sources import DECODE_ERRORS, SourceError, decode_image
+from index.sources import SourceError
+from model.images import DECODE_ERRORS, open_rgb
 
 
 def describe_files(embedder: Embedder, paths: list[str]) -> np.ndarray:
@@ -17,7 +18,7 @@ def describe_files(embedder: Embedder, paths: list[str]) -> np.ndarray:
     images = []
     for path in paths:
         try:
-            images.append(decode_image(path, size))
+            images.append(open_rgb(path, size))
         except DECODE_ERRORS as exc:
             raise SourceError(f"{path}: not a readable image ({exc})") from exc
     return embedder.describe_images(images)

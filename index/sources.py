@@ -3,28 +3,16 @@ one function that loads an item's pixels (used by the build and by the service's
 
 from __future__ import annotations
 
-import contextlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
 
-from PIL import Image, ImageOps
+from PIL import Image
 
 from index.records import GalleryRecord
 from model.geotags import Geotag, read_geotag_table
-from model.transforms import to_rgb
-
-IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".webp", ".bmp"})
-# What Pillow (and rasterio) raise for files that are not, or no longer, readable images.
-DECODE_ERRORS: tuple[type[Exception], ...] = (
-    OSError,
-    ValueError,
-    SyntaxError,
-    EOFError,
-    Image.DecompressionBombError,
-)
+from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
 
 
 class SourceError(ValueError):
@@ -37,11 +25,7 @@ def image_files(directory: Path) -> list[Path]:
     found = []
     for folder, subfolders, names in os.walk(directory, followlinks=True):
         subfolders[:] = [d for d in subfolders if not d.startswith(".")]
-        found += [
-            Path(folder, n)
-            for n in names
-            if not n.startswith(".") and Path(n).suffix.lower() in IMAGE_SUFFIXES
-        ]
+        found += [Path(folder, n) for n in names if is_image_name(n)]
     return sorted(found, key=lambda p: p.relative_to(directory).as_posix())
 
 
@@ -140,36 +124,9 @@ class Sources:
 
 
 def load_item_image(record: GalleryRecord, size: int | None = None) -> Image.Image:
-    """The item's pixels as RGB; with `size`, resized to size x size (see `decode_image`)."""
+    """The item's pixels as RGB; with `size`, resized to size x size (see `model.images.open_rgb`)."""
     if record.source == "geotiff":
         from index import geotiff
 
         return geotiff.read_tile(record.path, record.window, size)
-    return decode_image(record.path, size)
-
-
-# JPEG draft decoding (at 1/2, 1/4 or 1/8 scale) only when the photo is this many times the target size:
-# a 16-megapixel flight photo then decodes ~8x faster, while ordinary tiles decode exactly as asa-eval does.
-DRAFT_FACTOR = 8
-
-
-def decode_image(source: str | Path | BinaryIO, size: int | None = None) -> Image.Image:
-    """Open, apply EXIF orientation, convert to RGB and (with `size`) bicubic-resize to size x size."""
-    with Image.open(source) as image:
-        use_draft(image, size)
-        return finish_image(image, size)
-
-
-def use_draft(image: Image.Image, size: int | None) -> None:
-    """Ask a large JPEG to decode at 1/2..1/8 scale (still >= DRAFT_FACTOR/2 x size); a no-op otherwise."""
-    if size is not None and image.format == "JPEG" and min(image.size) >= DRAFT_FACTOR * size:
-        image.draft("RGB", (DRAFT_FACTOR // 2 * size, DRAFT_FACTOR // 2 * size))
-
-
-def finish_image(image: Image.Image, size: int | None) -> Image.Image:
-    """Upright (EXIF orientation), RGB (any mode), optionally resized: the query and gallery preprocessing."""
-    with contextlib.suppress(ValueError, TypeError, SyntaxError):  # a malformed orientation tag: as stored
-        image = ImageOps.exif_transpose(image)
-    rgb = to_rgb(image)
-    rgb.load()  # pixels read now, while the source is open
-    return rgb if size is None else rgb.resize((size, size), Image.Resampling.BICUBIC)
+    return open_rgb(record.path, size)

@@ -18,9 +18,9 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
-from model.transforms import EvalTransform, TrainTransform, load_rgb
+from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
+from model.transforms import EvalTransform, TrainTransform
 
-IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".webp", ".tif", ".tiff"})
 TEST_SPLITS = ("query_drone", "gallery_satellite", "query_satellite", "gallery_drone")
 
 TrainImageTransform = Callable[[Image.Image, torch.Generator], torch.Tensor]
@@ -45,16 +45,9 @@ class TrainSample:
 
 
 def _list_images(folder: Path) -> list[Path]:
-    """Image files in ``folder`` (by extension, any case), sorted by name."""
-    # Dot-files are skipped: macOS "._x.jpg" resource forks are not images.
-    return sorted(
-        (
-            p
-            for p in folder.iterdir()
-            if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".") and p.is_file()
-        ),
-        key=lambda p: p.name,
-    )
+    """Image files in ``folder`` (by extension, any case; no dot-files), sorted by name."""
+    images = (p for p in folder.iterdir() if is_image_name(p.name) and p.is_file())
+    return sorted(images, key=lambda p: p.name)
 
 
 def _class_folders(folder: Path) -> list[Path]:
@@ -93,7 +86,7 @@ def _satellite_image(folder: Path) -> Path:
         found = ", ".join(p.name for p in images) or "none"
         raise DatasetError(
             f"{folder}: expected exactly one satellite image "
-            f"({'/'.join(sorted(IMAGE_EXTENSIONS))}), found {found}"
+            f"({'/'.join(sorted(IMAGE_SUFFIXES))}), found {found}"
         )
     return images[0]
 
@@ -178,8 +171,8 @@ class University1652Train(Dataset):
         generator = torch.Generator().manual_seed(key.seed)
         drones = self.drone_paths[key.index]
         drone_path = drones[int(torch.randint(len(drones), (), generator=generator))]
-        satellite = self.satellite_transform(load_rgb(self.satellite_paths[key.index]), generator)
-        drone = self.drone_transform(load_rgb(drone_path), generator)
+        satellite = self.satellite_transform(open_rgb(self.satellite_paths[key.index]), generator)
+        drone = self.drone_transform(open_rgb(drone_path), generator)
         return satellite, drone, key.index
 
 
@@ -319,4 +312,4 @@ class University1652Test(Dataset):
         return len(self.paths)
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
-        return self.transform(load_rgb(self.paths[index])), self.labels[index]
+        return self.transform(open_rgb(self.paths[index])), self.labels[index]

@@ -8,12 +8,13 @@ global Python/NumPy/torch RNG state.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-from PIL import Image, ImageEnhance, ImageOps
+from PIL import Image, ImageEnhance
+
+from model.images import resize_square
 
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
@@ -28,36 +29,6 @@ _STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 _ENHANCERS = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
 
 
-def to_rgb(image: Image.Image) -> Image.Image:
-    """Any Pillow mode as 8-bit RGB. 16-bit integer images are scaled by 1/257 and float or 32-bit images
-    min-max stretched (a plain convert would clip them to white); alpha is dropped."""
-    if image.mode == "RGB":
-        return image
-    if image.mode in ("I", "F") or image.mode.startswith("I;16"):
-        values = np.asarray(image, dtype=np.float64)
-        if image.mode.startswith("I;16"):
-            scaled = values / 257.0
-        else:
-            low, high = float(values.min()), float(values.max())
-            scaled = (values - low) * (255.0 / (high - low)) if high > low else np.zeros_like(values)
-        return Image.fromarray(np.clip(scaled + 0.5, 0, 255).astype(np.uint8), "L").convert("RGB")
-    if image.mode == "P" and "transparency" in image.info:
-        image = image.convert("RGBA")  # palette transparency is applied through RGBA, as Pillow advises
-    return image.convert("RGB")
-
-
-def load_rgb(path: str | Path) -> Image.Image:
-    """Open an image, apply its EXIF orientation and return an RGB copy.
-
-    The file is closed before returning, so no handle outlives the call
-    (important with DataLoader workers and many open files).
-    """
-    with Image.open(path) as image:
-        rgb = to_rgb(ImageOps.exif_transpose(image))
-        rgb.load()  # while the file is open
-        return rgb
-
-
 def to_normalized_tensor(image: Image.Image) -> torch.Tensor:
     """Convert to a float32 CHW tensor in [0, 1], then ImageNet-normalise."""
     if image.mode != "RGB":
@@ -65,11 +36,6 @@ def to_normalized_tensor(image: Image.Image) -> torch.Tensor:
     array = np.asarray(image, dtype=np.float32) / 255.0
     tensor = torch.from_numpy(array).permute(2, 0, 1).contiguous()
     return (tensor - _MEAN) / _STD
-
-
-def resize_square(image: Image.Image, size: int) -> Image.Image:
-    """Resize (aspect ratio not kept) to ``size`` x ``size`` with bicubic."""
-    return image.resize((size, size), Image.Resampling.BICUBIC)
 
 
 def _uniform(generator: torch.Generator, low: float, high: float) -> float:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from PIL import Image, UnidentifiedImageError
 
-from index.sources import finish_image, use_draft
+from model.images import upright_rgb, use_draft
 from service.problems import Problem
 
 FORMATS = ("JPEG", "PNG", "WEBP", "TIFF")
@@ -46,7 +46,7 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
         check_dimensions(image, limits)
         try:
             use_draft(image, size)
-            return finish_image(image, size)  # the first frame of a multi-frame image
+            return upright_rgb(image, size)  # the first frame of a multi-frame image
         except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
             raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
 

@@ -7,7 +7,7 @@ import io
 from PIL import Image
 
 from index.records import GalleryRecord
-from index.sources import finish_image, use_draft
+from model.images import upright_rgb, use_draft
 
 
 def thumbnail_jpeg(record: GalleryRecord, size: int) -> bytes:
@@ -20,7 +20,7 @@ def thumbnail_jpeg(record: GalleryRecord, size: int) -> bytes:
     else:
         with Image.open(record.path) as opened:
             use_draft(opened, size // 2)  # draft keeps >= 4x this: enough for the thumbnail
-            image = finish_image(opened, None)
+            image = upright_rgb(opened)
         image.thumbnail((size, size), Image.Resampling.LANCZOS)
     buffer = io.BytesIO()
     image.save(buffer, "JPEG", quality=85)

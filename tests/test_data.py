@@ -417,3 +417,11 @@ def test_repeated_copies_are_augmented_differently(train_root: Path) -> None:
     samples = list(SatelliteRepeatSampler(dataset.num_classes, repeats=3, seed=0))[:3]
     satellites = [dataset[s][0] for s in samples]
     assert len({t.numpy().tobytes() for t in satellites}) == 3
+
+
+def test_bmp_images_are_read(train_root: Path) -> None:
+    # .bmp joined the one table of image suffixes (model.images), which gallery folders already accepted.
+    folder = train_root / "train" / "drone" / TRAIN_IDS[0]
+    _write(folder / "image-04.bmp", (1, 2, 3))
+    dataset = University1652Train(train_root, size=SIZE)
+    assert [p.name for p in dataset.drone_paths[0]][-1] == "image-04.bmp"

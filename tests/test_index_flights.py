@@ -224,3 +224,12 @@ def test_bad_folders_and_tables_are_refused(tmp_path):
     table.write_text("fileName\tlatitude\tlongitude\na.jpg\t1\t4\nA.JPG\t2\t4\n")
     with pytest.raises(FlightRecordError, match="also in"):
         read_flight(folder)
+
+
+def test_a_bmp_in_a_flight_folder_is_a_record_without_position(tmp_path, no_pixel_decoding):
+    # .bmp joined the one table of image suffixes (model.images), which image folders already accepted.
+    folder = tmp_path / "bmp"
+    folder.mkdir()
+    Image.new("RGB", (8, 8)).save(folder / "frame.BMP")
+    records = read_flight(folder)
+    assert [r.name for r in records] == ["frame.BMP"] and not records[0].has_position

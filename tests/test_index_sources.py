@@ -14,8 +14,9 @@ from index.cli import main as index_main
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile
-from index.sources import GeoTiffOptions, Sources, decode_image, image_folder_records
+from index.sources import GeoTiffOptions, Sources, image_folder_records
 from model.checkpoint import DEMO_CHECKPOINT
+from model.images import open_rgb
 from tests.shared_data import shared_path
 
 
@@ -74,7 +75,7 @@ def test_flight_records_index_with_and_without_positions(tmp_path, embedder):
     assert [r.name for r in records] == ["IMG_2312.JPG", "IMG_2314.JPG", "IMG_9999.JPG"]
     assert all(r.has_position and r.timestamp and r.flight == "flight" for r in records[:2])
     assert not records[2].has_position  # kept, with a null position
-    query = embedder.describe_images([decode_image(flight / "IMG_2314.JPG")])
+    query = embedder.describe_images([open_rgb(flight / "IMG_2314.JPG")])
     assert index.search(query, k=1)[0][0].record.name == "IMG_2314.JPG"
 
 
@@ -95,7 +96,7 @@ def test_image_folder_keys_match_path_name_stem_or_folder(tmp_path):
     records = {r.extra["relative_path"]: r for r in image_folder_records(folder, table)}
     assert {k: (r.lat, r.extra["location"]) for k, r in records.items()} == {
         "b/x.jpg": (2.0, "b/x.jpg"),
-        "c/tower/y.bmp": (3.0, "tower"),
+        "c/tower/y.bmp": (3.0, "tower"),  # .bmp: in the one table of image suffixes
         "d/z.webp": (4.0, "z.webp"),
         "e.tif": (None, None),
         "north-gate.png": (1.0, "north-gate"),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +14,6 @@ from model.transforms import (
     IMAGENET_STD,
     EvalTransform,
     TrainTransform,
-    load_rgb,
     to_normalized_tensor,
 )
 
@@ -216,29 +214,3 @@ def test_transforms_are_picklable() -> None:
     image = _noise()
     assert torch.equal(train(image, _gen(5)), TrainTransform(SIZE, "satellite", pad=2)(image, _gen(5)))
     assert pickle.loads(pickle.dumps(EvalTransform(SIZE))).size == SIZE
-
-
-def test_load_rgb_converts_mode(tmp_path: Path) -> None:
-    path = tmp_path / "rgba.png"
-    Image.new("RGBA", (6, 4), (1, 2, 3, 100)).save(path)
-    image = load_rgb(path)
-    assert image.mode == "RGB"
-    assert image.size == (6, 4)
-    assert image.getpixel((0, 0)) == (1, 2, 3)
-
-
-def test_load_rgb_applies_exif_orientation(tmp_path: Path) -> None:
-    path = tmp_path / "rotated.jpg"
-    exif = Image.Exif()
-    exif[0x0112] = 6  # Orientation: rotate 90 degrees clockwise to display.
-    Image.new("RGB", (20, 10), (200, 10, 10)).save(path, exif=exif)
-    assert load_rgb(path).size == (10, 20)
-
-
-def test_load_rgb_closes_the_file(tmp_path: Path) -> None:
-    path = tmp_path / "x.png"
-    Image.new("RGB", (3, 3), (5, 5, 5)).save(path)
-    image = load_rgb(path)
-    path.unlink()  # pixels must already be in memory
-    assert image.getpixel((1, 1)) == (5, 5, 5)
-    assert getattr(image, "fp", None) is None
