@@ -50,6 +50,7 @@ from index.store import (
 )
 from model.images import DECODE_ERRORS
 from model.train import Processes, start_processes
+from model.transforms import EvalTransform
 
 PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)
 
@@ -69,10 +70,8 @@ class BuildOptions:
 class ItemImages(Dataset):
     """(normalised image tensor, record position, ok). An unreadable item yields ok=False, not a crash."""
 
-    def __init__(self, records: list[GalleryRecord], embedder_size: int) -> None:
-        from model.transforms import to_normalized_tensor
-
-        self.records, self.size, self._to_tensor = records, embedder_size, to_normalized_tensor
+    def __init__(self, records: list[GalleryRecord], transform: EvalTransform) -> None:
+        self.records, self.size, self.transform = records, transform.size, transform  # the model's input
 
     def __len__(self) -> int:
         return len(self.records)
@@ -80,7 +79,7 @@ class ItemImages(Dataset):
     def __getitem__(self, position: int) -> tuple[torch.Tensor, int, bool]:
         try:
             image = load_item_image(self.records[position], self.size)
-            return self._to_tensor(image), position, True
+            return self.transform(image), position, True
         except DECODE_ERRORS as exc:  # corrupt file, unreadable window: reported, not indexed
             print(f"asa-index: skipping {self.records[position].path}: {exc}", file=sys.stderr)
             return torch.zeros(3, self.size, self.size), position, False
@@ -166,7 +165,7 @@ def embed_partitions(
         return
     sampler = PartitionBatches(partitions, count, options.partition_size, options.batch_size)
     loader = DataLoader(
-        ItemImages(records, embedder.config.img_size),
+        ItemImages(records, embedder.transform),
         batch_sampler=sampler,
         num_workers=options.workers,
         persistent_workers=False,

@@ -1,6 +1,7 @@
 """Turning images into gallery/query descriptors with a checkpoint: the one place the index and the service
-call the model. Preprocessing is the evaluation transform of the model core (resize to the model's input
-size, ImageNet normalisation); the descriptor is `ASANet.describe` (unit norm, flip-summed by default)."""
+call the model. Preprocessing is the evaluation transform of the model core as the checkpoint records it
+(resize to its input size, its mean / std); the descriptor is `ASANet.describe` (unit norm, flip-summed by
+default)."""
 
 from __future__ import annotations
 
@@ -42,7 +43,13 @@ class Embedder:
 
     @property
     def transform(self) -> EvalTransform:
-        return EvalTransform(self.config.img_size)
+        """The model's input preprocessing (picklable: DataLoader workers use it)."""
+        return EvalTransform.for_model(self.config)
+
+    def preprocess(self, image: Image.Image) -> torch.Tensor:
+        """One RGB image (any size) as a [3, S, S] model input: resized and normalised as the model was
+        trained. An image already decoded at S x S (`model.images.open_rgb(..., size)`) is not resampled."""
+        return self.transform(image)
 
     def describe_tensors(self, batch: torch.Tensor) -> np.ndarray:
         """[B, 3, S, S] normalised images -> [B, dim] float32 descriptors."""

@@ -7,11 +7,14 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.asa import Strategy
+from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Triple
 from model.vit import PRESETS
 
 
 class ModelConfig(BaseModel):
-    """The two-branch ASA network. Defaults are the paper's (ViT-S of FSRA, 256 px, K = 2, soft ASA)."""
+    """The two-branch ASA network and the input it was trained on. Defaults are the paper's (ViT-S of FSRA,
+    256 px, K = 2, soft ASA, ImageNet normalisation). Like timm's per-model configs, the preprocessing
+    travels with the checkpoint; a checkpoint saved before it was recorded reads back the defaults."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -26,6 +29,11 @@ class ModelConfig(BaseModel):
     bottleneck_dim: int = Field(512, ge=1)
     dropout: float = Field(0.5, ge=0, lt=1)
     drop_path: float | None = Field(None, ge=0, lt=1, description="None: the preset's rate")
+    mean: Triple = Field(IMAGENET_MEAN, description="per-channel (RGB) input mean, pixels scaled to [0, 1]")
+    std: Triple = Field(IMAGENET_STD, description="per-channel (RGB) input standard deviation")
+    resize: Literal["squash-bicubic"] = Field(
+        "squash-bicubic", description="img_size x img_size, aspect ratio not kept, bicubic (the one rule)"
+    )
 
     @field_validator("backbone")
     @classmethod
@@ -33,6 +41,13 @@ class ModelConfig(BaseModel):
         if name not in PRESETS:
             raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(PRESETS)}")
         return name
+
+    @field_validator("std")
+    @classmethod
+    def _positive_std(cls, std: Triple) -> Triple:
+        if min(std) <= 0:
+            raise ValueError(f"std must be > 0 per channel, got {std}")
+        return std
 
     @model_validator(mode="after")
     def _check_geometry(self) -> ModelConfig:

@@ -12,6 +12,7 @@ import operator
 import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -19,7 +20,7 @@ from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
 from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
-from model.transforms import EvalTransform, TrainTransform
+from model.transforms import IMAGENET_MEAN, IMAGENET_STD, EvalTransform, TrainTransform, Triple
 
 TEST_SPLITS = ("query_drone", "gallery_satellite", "query_satellite", "gallery_drone")
 
@@ -134,6 +135,8 @@ class University1652Train(Dataset):
         drone_transform: TrainImageTransform | None = None,
         pad: int = 0,
         color_jitter: float = 0.0,
+        mean: Triple = IMAGENET_MEAN,
+        std: Triple = IMAGENET_STD,
     ) -> None:
         self.root = Path(root)
         train = _train_folder(self.root)
@@ -149,12 +152,9 @@ class University1652Train(Dataset):
         )
         self.classes, self.satellite_paths, self.drone_paths = _pair_views(satellite_root, drone_root)
         self.num_classes = len(self.classes)
-        if satellite_transform is None:
-            satellite_transform = TrainTransform(size, "satellite", pad=pad, color_jitter=color_jitter)
-        if drone_transform is None:
-            drone_transform = TrainTransform(size, "drone", pad=pad, color_jitter=color_jitter)
-        self.satellite_transform = satellite_transform
-        self.drone_transform = drone_transform
+        augment = partial(TrainTransform, size, pad=pad, color_jitter=color_jitter, mean=mean, std=std)
+        self.satellite_transform = satellite_transform or augment("satellite")
+        self.drone_transform = drone_transform or augment("drone")
 
     def __len__(self) -> int:
         return self.num_classes

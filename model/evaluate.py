@@ -239,11 +239,12 @@ def evaluate_model(
     """Both retrieval directions of a model on a University-1652-layout test root; with geotags, the
     drone->satellite direction also gets metre-level errors."""
     from model.data import University1652Test
+    from model.transforms import EvalTransform
 
     device = next(model.parameters()).device
-    size = model.config.img_size
+    transform = EvalTransform.for_model(model.config)  # the input the checkpoint was trained on
     splits = {
-        split: University1652Test(data_root, split, size=size)
+        split: University1652Test(data_root, split, transform=transform)
         for pair in DIRECTIONS.values()
         for split in pair
     }  # opened up front: a missing split fails before any inference

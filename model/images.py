@@ -68,7 +68,8 @@ def upright_rgb(image: Image.Image, size: int | None = None) -> Image.Image:
 
 
 def resize_square(image: Image.Image, size: int) -> Image.Image:
-    """Resize (aspect ratio not kept) to ``size`` x ``size`` with bicubic: the model input's resize rule."""
+    """Resize (aspect ratio not kept) to ``size`` x ``size`` with bicubic: the model input's resize rule
+    (`ModelConfig.resize`, "squash-bicubic")."""
     return image.resize((size, size), Image.Resampling.BICUBIC)
 
 

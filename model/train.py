@@ -302,7 +302,12 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
     if data.root is None:
         raise ConfigError("no training data: set data.root in the config or pass --data ROOT")
     dataset = University1652Train(
-        data.root, size=config.model.img_size, pad=data.pad, color_jitter=data.color_jitter
+        data.root,
+        size=config.model.img_size,
+        pad=data.pad,
+        color_jitter=data.color_jitter,
+        mean=config.model.mean,  # the normalisation the checkpoint will record
+        std=config.model.std,
     )
     config = config.model_copy(
         update={"model": config.model.model_copy(update={"num_classes": dataset.num_classes})}

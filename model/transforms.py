@@ -8,7 +8,7 @@ global Python/NumPy/torch RNG state.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -16,26 +16,31 @@ from PIL import Image, ImageEnhance
 
 from model.images import resize_square
 
-IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
-IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+if TYPE_CHECKING:
+    from model.config import ModelConfig
+
+Triple = tuple[float, float, float]
+# The default input normalisation (a model records its own: ModelConfig.mean / std).
+IMAGENET_MEAN: Triple = (0.485, 0.456, 0.406)
+IMAGENET_STD: Triple = (0.229, 0.224, 0.225)
 
 View = Literal["satellite", "drone"]
 
 # Satellite tiles are north-up but the drone circles the building, so only the
 # satellite branch gets large rotations by default (as in the paper).
 _DEFAULT_ROTATION: dict[str, float] = {"satellite": 90.0, "drone": 0.0}
-_MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-_STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 _ENHANCERS = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
 
 
-def to_normalized_tensor(image: Image.Image) -> torch.Tensor:
-    """Convert to a float32 CHW tensor in [0, 1], then ImageNet-normalise."""
+def to_normalized_tensor(
+    image: Image.Image, mean: Triple = IMAGENET_MEAN, std: Triple = IMAGENET_STD
+) -> torch.Tensor:
+    """Convert to a float32 CHW tensor in [0, 1], then normalise per channel (default: ImageNet's)."""
     if image.mode != "RGB":
         image = image.convert("RGB")
     array = np.asarray(image, dtype=np.float32) / 255.0
     tensor = torch.from_numpy(array).permute(2, 0, 1).contiguous()
-    return (tensor - _MEAN) / _STD
+    return (tensor - torch.tensor(mean).view(3, 1, 1)) / torch.tensor(std).view(3, 1, 1)
 
 
 def _uniform(generator: torch.Generator, low: float, high: float) -> float:
@@ -74,7 +79,7 @@ class TrainTransform:
 
     Order: bicubic resize -> rotation (satellite default +-90 deg) -> random
     horizontal flip -> optional edge pad + random crop -> optional colour
-    jitter -> normalised tensor.
+    jitter -> normalised tensor (the model's mean / std: `ModelConfig`).
     """
 
     def __init__(
@@ -85,6 +90,8 @@ class TrainTransform:
         hflip: bool = True,
         pad: int = 0,
         color_jitter: float = 0.0,
+        mean: Triple = IMAGENET_MEAN,
+        std: Triple = IMAGENET_STD,
     ) -> None:
         if view not in _DEFAULT_ROTATION:
             raise ValueError(f"view must be 'satellite' or 'drone', got {view!r}")
@@ -101,6 +108,7 @@ class TrainTransform:
         self.hflip = hflip
         self.pad = pad
         self.color_jitter = color_jitter
+        self.mean, self.std = mean, std
 
     def __call__(self, image: Image.Image, generator: torch.Generator) -> torch.Tensor:
         image = resize_square(image.convert("RGB"), self.size)
@@ -113,26 +121,32 @@ class TrainTransform:
             image = _pad_and_crop(image, self.pad, generator)
         if self.color_jitter > 0:
             image = _color_jitter(image, self.color_jitter, generator)
-        return to_normalized_tensor(image)
+        return to_normalized_tensor(image, self.mean, self.std)
 
     def __repr__(self) -> str:
         return (
             f"TrainTransform(size={self.size}, view={self.view!r}, "
             f"rotate_degrees={self.rotate_degrees}, hflip={self.hflip}, "
-            f"pad={self.pad}, color_jitter={self.color_jitter})"
+            f"pad={self.pad}, color_jitter={self.color_jitter}, mean={self.mean}, std={self.std})"
         )
 
 
 class EvalTransform:
-    """Deterministic evaluation transform: bicubic resize + normalisation."""
+    """Deterministic evaluation transform: the model's input preprocessing (resize + normalisation)."""
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, mean: Triple = IMAGENET_MEAN, std: Triple = IMAGENET_STD) -> None:
         if size <= 0:
             raise ValueError(f"size must be > 0, got {size}")
         self.size = size
+        self.mean, self.std = mean, std
+
+    @classmethod
+    def for_model(cls, config: ModelConfig) -> EvalTransform:
+        """The preprocessing a model was trained with, as its config records it."""
+        return cls(config.img_size, config.mean, config.std)
 
     def __call__(self, image: Image.Image) -> torch.Tensor:
-        return to_normalized_tensor(resize_square(image.convert("RGB"), self.size))
+        return to_normalized_tensor(resize_square(image.convert("RGB"), self.size), self.mean, self.std)
 
     def __repr__(self) -> str:
-        return f"EvalTransform(size={self.size})"
+        return f"EvalTransform(size={self.size}, mean={self.mean}, std={self.std})"

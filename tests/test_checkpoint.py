@@ -4,11 +4,20 @@ import json
 
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import save_file
 
-from model.checkpoint import CheckpointError, file_sha256, load_checkpoint, read_metadata, save_checkpoint
+from model.checkpoint import (
+    DEMO_CHECKPOINT,
+    CheckpointError,
+    file_sha256,
+    load_checkpoint,
+    read_metadata,
+    save_checkpoint,
+)
 from model.config import ModelConfig
 from model.network import ASANet
+from model.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 CONFIG = ModelConfig(backbone="vit_micro", img_size=32, num_parts=3, strategy="kmeans-hard", num_classes=4)
 
@@ -65,3 +74,29 @@ def test_rejects_weights_that_do_not_match_the_config(tmp_path):
     save_file(state, str(tmp_path / "future.safetensors"), metadata=metadata)
     with pytest.raises(CheckpointError, match="version"):
         load_checkpoint(tmp_path / "future.safetensors")
+
+
+def test_input_normalisation_travels_with_the_checkpoint(tmp_path):
+    config = CONFIG.model_copy(update={"mean": (0.5, 0.4, 0.3), "std": (0.2, 0.3, 0.4)})
+    path = save_checkpoint(tmp_path / "custom.safetensors", ASANet(config))
+    read, _ = read_metadata(path)
+    assert (read.mean, read.std, read.resize) == ((0.5, 0.4, 0.3), (0.2, 0.3, 0.4), "squash-bicubic")
+    assert load_checkpoint(path).config == config
+    with safe_open(str(path), framework="pt") as f:
+        assert json.loads(f.metadata()["model_config"])["mean"] == [0.5, 0.4, 0.3]
+
+
+def test_checkpoint_saved_before_normalisation_was_recorded_reads_todays_values(tmp_path):
+    model = trained_like_model()
+    older = {
+        k: v for k, v in json.loads(CONFIG.model_dump_json()).items() if k not in ("mean", "std", "resize")
+    }
+    metadata = {"format": "asa-geoloc-checkpoint", "format_version": "1", "model_config": json.dumps(older)}
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(tmp_path / "older.safetensors"), metadata=metadata)
+    config, _ = read_metadata(tmp_path / "older.safetensors")
+    assert (config.mean, config.std) == (IMAGENET_MEAN, IMAGENET_STD) and config.resize == "squash-bicubic"
+    with safe_open(str(DEMO_CHECKPOINT), framework="pt") as f:  # the committed model is such a checkpoint
+        assert "mean" not in json.loads(f.metadata()["model_config"])
+    demo, _ = read_metadata(DEMO_CHECKPOINT)
+    assert (demo.mean, demo.std) == (IMAGENET_MEAN, IMAGENET_STD)

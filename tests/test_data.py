@@ -425,3 +425,14 @@ def test_bmp_images_are_read(train_root: Path) -> None:
     _write(folder / "image-04.bmp", (1, 2, 3))
     dataset = University1652Train(train_root, size=SIZE)
     assert [p.name for p in dataset.drone_paths[0]][-1] == "image-04.bmp"
+
+
+def test_train_transforms_use_the_given_normalisation(train_root: Path) -> None:
+    mean, std = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
+    dataset = University1652Train(train_root, size=SIZE, mean=mean, std=std)
+    for transform in (dataset.satellite_transform, dataset.drone_transform):
+        assert (transform.mean, transform.std) == (mean, std)
+    satellite, _, _ = dataset[TrainSample(0, 0)]
+    default, _, _ = University1652Train(train_root, size=SIZE)[TrainSample(0, 0)]
+    pixels = default * torch.tensor(IMAGENET_STD).view(3, 1, 1) + torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    assert torch.allclose(satellite, (pixels - 0.5) / 0.5, atol=1e-5)  # same draw, other normalisation

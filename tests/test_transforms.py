@@ -9,6 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
+from model.config import ModelConfig
 from model.transforms import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -214,3 +215,26 @@ def test_transforms_are_picklable() -> None:
     image = _noise()
     assert torch.equal(train(image, _gen(5)), TrainTransform(SIZE, "satellite", pad=2)(image, _gen(5)))
     assert pickle.loads(pickle.dumps(EvalTransform(SIZE))).size == SIZE
+
+
+def test_transforms_normalise_with_the_given_mean_and_std() -> None:
+    mean, std = (0.5, 0.5, 0.5), (0.25, 0.5, 1.0)
+    image = _solid((255, 0, 128))
+    expected = torch.tensor([(c / 255.0 - m) / s for c, m, s in zip((255, 0, 128), mean, std, strict=True)])
+    evaluated = EvalTransform(SIZE, mean, std)(image)
+    assert torch.allclose(evaluated[:, 0, 0], expected, atol=1e-6)
+    assert not torch.allclose(evaluated, EvalTransform(SIZE)(image))
+    trained = TrainTransform(SIZE, "drone", hflip=False, mean=mean, std=std)(image, _gen(0))
+    assert torch.equal(trained, evaluated)
+    assert torch.equal(to_normalized_tensor(image, mean, std), evaluated)
+
+
+def test_eval_transform_for_model_reads_the_config() -> None:
+    config = ModelConfig(backbone="vit_micro", img_size=32, mean=(0.1, 0.2, 0.3), std=(0.3, 0.2, 0.1))
+    transform = EvalTransform.for_model(config)
+    assert (transform.size, transform.mean, transform.std) == (32, config.mean, config.std)
+    default = EvalTransform.for_model(ModelConfig(backbone="vit_micro", img_size=32))
+    assert (default.mean, default.std) == (IMAGENET_MEAN, IMAGENET_STD)
+    image = _noise()
+    assert not torch.equal(transform(image), default(image))
+    assert torch.equal(default(image), EvalTransform(32)(image))
