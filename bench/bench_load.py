@@ -38,7 +38,7 @@ from index.sources import Sources  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT, save_checkpoint  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.network import ASANet  # noqa: E402
-from model.synth.writer import SynthConfig, generate  # noqa: E402
+from synth.writer import SynthConfig, generate  # noqa: E402
 
 MODES = {
     "batched": ["--max-batch-size", "16", "--max-wait-ms", "5"],

@@ -23,6 +23,7 @@ COPY pyproject.toml README.md ./
 COPY model/ model/
 COPY index/ index/
 COPY service/ service/
+COPY synth/ synth/
 COPY weights/ weights/
 COPY configs/ configs/
 RUN pip install . && mkdir -p /indexes /data && chown asa:asa /indexes /data

@@ -25,7 +25,7 @@ def run(*args: str) -> None:
 def test_demo_localizes_held_out_views(tmp_path):
     region = tmp_path / "region"
     run(
-        "model.synth.cli",
+        "synth.cli",
         "--out",
         str(region),
         "--seed",

@@ -4,8 +4,8 @@ import json
 from pathlib import Path
 
 from model.evaluate import main as eval_main
-from model.synth.cli import main as synth_main
 from model.train import main as train_main
+from synth.cli import main as synth_main
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,9 +12,9 @@ import pytest
 
 from index.cli import build_parser as index_parser
 from model.evaluate import build_parser as eval_parser
-from model.synth.cli import build_parser as synth_parser
 from model.train import build_parser as train_parser
 from service.cli import build_parser as serve_parser
+from synth.cli import build_parser as synth_parser
 
 REPO = Path(__file__).resolve().parents[1]
 PARSERS = {

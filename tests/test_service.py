@@ -18,9 +18,9 @@ from PIL import Image
 from index.build import BuildOptions, build_index
 from index.sources import Sources
 from model.checkpoint import DEMO_CHECKPOINT
-from model.synth.writer import SynthConfig, generate
 from service.app import create_app
 from service.settings import ServiceSettings
+from synth.writer import SynthConfig, generate
 
 PROBLEM = "application/problem+json"
 

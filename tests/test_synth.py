@@ -15,8 +15,8 @@ from PIL import Image
 from pyproj import Geod, Transformer
 
 from model.data import TEST_SPLITS, University1652Test, University1652Train
-from model.synth import TILE_FOOTPRINT_M, SynthConfig, drone_views, load_world, render_view, satellite_view
-from model.synth.cli import main
+from synth import TILE_FOOTPRINT_M, SynthConfig, drone_views, load_world, render_view, satellite_view
+from synth.cli import main
 
 GEOTIFF = Path(__file__).resolve().parents[2] / "shared" / "data" / "geotiff"
 LAUSANNE = GEOTIFF / "lausanne_1091-322_00.tif"
@@ -298,7 +298,7 @@ def test_geotiff_tiles_show_the_raster(tmp_path):
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "model.synth.cli", *args]
+    cmd = [sys.executable, "-m", "synth.cli", *args]
     return subprocess.run(
         cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=120
     )

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.synth import scene as S
-from model.synth.scene import Flat, PrismBuilder
+from synth import scene as S
+from synth.scene import Flat, PrismBuilder
 
 WHITE, YELLOW = (235, 235, 230), (230, 190, 60)
 FLAT_ROOFS = (

@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
-from model.synth import scene as S
-from model.synth.camera import HAZE_M, Camera, Look
+from synth import scene as S
+from synth.camera import HAZE_M, Camera, Look
 
 if TYPE_CHECKING:
-    from model.synth.world import World
+    from synth.world import World
 
 NEAR_M = 1.0
 FAR_M = 800.0  # beyond the farthest ground a drone view sees

@@ -11,8 +11,8 @@ import math
 import numpy as np
 from PIL import Image, ImageChops, ImageDraw, ImageFilter
 
-from model.synth import scene as S
-from model.synth.city import CityPlan
+from synth import scene as S
+from synth.city import CityPlan
 
 STRIP = 512
 NOISE, GRAIN = 201, 202

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.synth.scene import Location
+from synth.scene import Location
 
 # Drone rings (altitude, horizontal distance to the target) in metres, highest first as in University-1652.
 RINGS = ((150.0, 150.0), (105.0, 95.0), (70.0, 55.0))

@@ -6,12 +6,12 @@ exact WGS-84 geotags. Modules: ``world`` / ``city`` / ``blocks`` / ``paint`` bui
 ``raster`` wraps GeoTIFFs, ``camera`` / ``render`` / ``extrude`` draw views, ``writer`` / ``cli`` write sets.
 """
 
-from model.synth.camera import Camera, Look, View, drone_views, look_at, satellite_camera, satellite_view
-from model.synth.geo import LocalFrame, footprint_geojson
-from model.synth.render import render_view
-from model.synth.scene import TILE_FOOTPRINT_M, GroundPatch, Location, SynthError
-from model.synth.world import World, build_world
-from model.synth.writer import SynthConfig, generate, load_world, location_files
+from synth.camera import Camera, Look, View, drone_views, look_at, satellite_camera, satellite_view
+from synth.geo import LocalFrame, footprint_geojson
+from synth.render import render_view
+from synth.scene import TILE_FOOTPRINT_M, GroundPatch, Location, SynthError
+from synth.world import World, build_world
+from synth.writer import SynthConfig, generate, load_world, location_files
 
 __all__ = [
     "TILE_FOOTPRINT_M",

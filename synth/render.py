@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageChops, ImageEnhance, ImageFilter
 
-from model.synth.camera import HAZE_M, Camera, Look, View
-from model.synth.extrude import draw_objects
-from model.synth.scene import GroundPatch
+from synth.camera import HAZE_M, Camera, Look, View
+from synth.extrude import draw_objects
+from synth.scene import GroundPatch
 
 if TYPE_CHECKING:
-    from model.synth.world import World
+    from synth.world import World
 
 SUPERSAMPLE = 2
 BLEND = 0.25  # half-width, in pyramid levels, of the soft switch between two levels

@@ -1,6 +1,6 @@
 """A world: its geo frame, 3-D content, ground raster and the locations of the benchmark.
 
-``build_world`` makes a procedural city from a seed; ``model.synth.raster.raster_world`` wraps a real
+``build_world`` makes a procedural city from a seed; ``synth.raster.raster_world`` wraps a real
 GeoTIFF (flat ground, no buildings). Both give a :class:`World` that the renderer and the writer use alike.
 """
 
@@ -12,11 +12,11 @@ from typing import Any
 
 import numpy as np
 
-from model.synth import scene as S
-from model.synth.city import plan_city
-from model.synth.geo import LocalFrame
-from model.synth.paint import paint_ground
-from model.synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
+from synth import scene as S
+from synth.city import plan_city
+from synth.geo import LocalFrame
+from synth.paint import paint_ground
+from synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
 
 MAX_ID = 10_000  # ids are 4-digit strings
 IDS, ORIGIN = 401, 402

@@ -21,12 +21,12 @@ from PIL import Image
 from tqdm import tqdm
 
 from model.geotags import COLUMNS as GEOTAG_COLUMNS
-from model.synth import scene as S
-from model.synth.camera import RINGS, drone_views, satellite_view
-from model.synth.geo import footprint_geojson
-from model.synth.render import SUPERSAMPLE, render_view
-from model.synth.scene import Location, SynthError
-from model.synth.world import World, build_world
+from synth import scene as S
+from synth.camera import RINGS, drone_views, satellite_view
+from synth.geo import footprint_geojson
+from synth.render import SUPERSAMPLE, render_view
+from synth.scene import Location, SynthError
+from synth.world import World, build_world
 
 VERSION = 1
 JPEG_QUALITY = 90
@@ -74,7 +74,7 @@ def load_world(config: SynthConfig) -> World:
     counts = (config.train_locations, config.test_locations, config.distractors)
     if config.world is None:
         return build_world(config.seed, *counts)
-    from model.synth.raster import raster_world  # rasterio only when asked for
+    from synth.raster import raster_world  # rasterio only when asked for
 
     return raster_world(config.world, config.seed, *counts)
 

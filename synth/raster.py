@@ -20,10 +20,10 @@ from rasterio.transform import Affine
 from rasterio.warp import reproject, transform_bounds
 from rasterio.windows import Window, from_bounds
 
-from model.synth import scene as S
-from model.synth.geo import WGS84, LocalFrame, transformer
-from model.synth.scene import GroundPatch, Location, SynthError
-from model.synth.world import World, assign_ids
+from synth import scene as S
+from synth.geo import WGS84, LocalFrame, transformer
+from synth.scene import GroundPatch, Location, SynthError
+from synth.world import World, assign_ids
 
 SITES = 501
 MASK_SIDE = 1024  # the validity mask is read decimated to at most this many pixels a side

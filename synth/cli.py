@@ -10,8 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.synth.scene import SynthError
-from model.synth.writer import SynthConfig, default_workers, generate
+from synth.scene import SynthError
+from synth.writer import SynthConfig, default_workers, generate
 
 
 class _Parser(argparse.ArgumentParser):

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.synth import blocks as B
-from model.synth import scene as S
-from model.synth.scene import Flat, Prisms, Trees
+from synth import blocks as B
+from synth import scene as S
+from synth.scene import Flat, Prisms, Trees
 
 PITCH_M = (150.0, 185.0)  # road spacing; minus twice the jitter it stays >= one tile footprint
 JITTER_M = 4.0
