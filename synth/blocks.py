@@ -1,12 +1,15 @@
 """Street-block contents: building footprints, parks, parking lots, sports grounds, campuses.
 
-Generators work in block-local metres (x along the block's long side after ``Block.turned``) and write
-world-coordinate geometry into a :class:`Ctx`.
+Generators take one :class:`BlockContext` (the block's random stream, its geometry, the city draft and the
+boxes already taken), work in block-local metres (x along the block's long side after
+``BlockContext.lengthwise``) and write world-coordinate geometry into the :class:`CityDraft`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +17,8 @@ import numpy as np
 from synth import scene as S
 from synth.scene import Flat, PrismBuilder
 
+RGB = tuple[int, int, int]
+Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in block-local metres
 WHITE, YELLOW = (235, 235, 230), (230, 190, 60)
 FLAT_ROOFS = (
     (165, 165, 160), (200, 198, 190), (120, 120, 118), (90, 92, 96), (175, 160, 135),
@@ -47,6 +52,11 @@ class Block:
     def turned(self) -> Block:
         """The same block with its axes turned 90° (so generators can assume x is the long side)."""
         return Block(self.centre, self.ey, -self.ex, self.b, self.a, self.quad)
+
+    @property
+    def heading(self) -> float:
+        """Direction of the block's x axis (radians counter-clockwise from east)."""
+        return math.atan2(self.ex[1], self.ex[0])
 
 
 # --------------------------------------------------------------------------- shapes (local metres)
@@ -109,11 +119,12 @@ def fit_turned(w: float, h: float, angle: float, box_w: float, box_h: float) -> 
     return min(1.0, box_w / (w * c + h * s), box_h / (w * s + h * c))
 
 
-# --------------------------------------------------------------------------- block context
+# --------------------------------------------------------------------------- what generators write into
 
 
-class Ctx:
-    """What block generators write into, with the block-local to world conversion done here."""
+class CityDraft:
+    """The city's contents while it is generated, in world metres: building parts, flat things to paint,
+    tree crowns and cars. One draft collects every block and every road of a world."""
 
     def __init__(self, vegetation: np.ndarray) -> None:
         self.prisms = PrismBuilder()
@@ -121,20 +132,6 @@ class Ctx:
         self.trees: list[tuple[float, float, float, float, tuple]] = []
         self.cars: list[tuple] = []
         self.vegetation = vegetation
-
-    def area(self, blk: Block, material: int, local: np.ndarray) -> None:
-        self.flat.areas.append((material, blk.world(local)))
-
-    def stroke(self, blk: Block, material: int, local: np.ndarray, width: float) -> None:
-        self.flat.strokes.append((material, blk.world(local), width))
-
-    def line(self, blk: Block, rgb: tuple, local: np.ndarray, width: float) -> None:
-        """One polyline (m, 2) or a batch of k polylines (k, m, 2) of the same colour and width."""
-        local = np.asarray(local, dtype=np.float64)
-        self.flat.lines.append((rgb, blk.world(local if local.ndim == 3 else local[None]), width))
-
-    def shape(self, blk: Block, rgb: tuple, local: np.ndarray) -> None:
-        self.flat.shapes.append((rgb, blk.world(local)))
 
     def car(self, rng: np.random.Generator, xy: np.ndarray, heading: float, truck: bool = False) -> None:
         """A car (or truck) seen from above, in world coordinates; built in one batch by ``pack_cars``."""
@@ -173,7 +170,7 @@ class Ctx:
         self.flat.car_colours = np.concatenate([p[3] for p in pieces])[keep][order]
         self.flat.car_bodies = polys[0]
 
-    def tree(self, xy: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> None:
+    def tree(self, rng: np.random.Generator, xy: np.ndarray, scale: float = 1.0) -> None:
         radius = rng.uniform(1.8, 4.5) * scale
         top = radius * 2 + rng.uniform(2.0, 7.0) * scale
         base = np.array([62, 98, 48]) * self.vegetation * rng.uniform(0.8, 1.15, 3)
@@ -182,23 +179,21 @@ class Ctx:
     def building(
         self,
         rng: np.random.Generator,
-        blk: Block,
         parts: list[np.ndarray],
         storeys: int,
         pitched: bool = False,
         units: bool = True,
     ) -> tuple[int, float]:
-        """Add a building from block-local parts; returns (group, roof height)."""
+        """Add a building from world-coordinate parts; returns (group, roof height)."""
         palette = PITCHED_ROOFS if pitched else FLAT_ROOFS
         roof = _jitter(rng, palette[int(rng.integers(len(palette)))])
         wall = _jitter(rng, WALLS[int(rng.integers(len(WALLS)))])
         height = storeys * S.STOREY_M + (0.0 if pitched else 0.6)
-        world_parts = [blk.world(p) for p in parts]
-        for p in world_parts:
+        for p in parts:
             self.flat.areas.append((S.FOOTPRINT, p))
-        group = self.prisms.add_building(world_parts, height, roof, wall, ridge=pitched and len(parts) == 1)
+        group = self.prisms.add_building(parts, height, roof, wall, ridge=pitched and len(parts) == 1)
         if units and not pitched:
-            self._roof_units(rng, world_parts[0], group, height)
+            self._roof_units(rng, parts[0], group, height)
         return group, height
 
     def _roof_units(self, rng: np.random.Generator, poly: np.ndarray, group: int, height: float) -> None:
@@ -220,7 +215,7 @@ def span(rng: np.random.Generator, low: float, high: float) -> float:
     return float(rng.uniform(low, max(low, high)))
 
 
-def _jitter(rng: np.random.Generator, rgb: tuple) -> tuple[int, int, int]:
+def _jitter(rng: np.random.Generator, rgb: tuple[int, int, int]) -> RGB:
     return tuple(int(v) for v in np.clip(np.asarray(rgb) + rng.integers(-10, 11, 3), 0, 255))
 
 
@@ -228,15 +223,15 @@ class Occupancy:
     """Axis-aligned boxes taken in block-local coordinates (rejection sampling of placements)."""
 
     def __init__(self) -> None:
-        self.boxes: list[tuple[float, float, float, float]] = []
+        self.boxes: list[Box] = []
 
-    def free(self, box: tuple[float, float, float, float], pad: float = 2.0) -> bool:
+    def free(self, box: Box, pad: float = 2.0) -> bool:
         x0, y0, x1, y1 = box
         return all(
             x0 >= b[2] + pad or x1 <= b[0] - pad or y0 >= b[3] + pad or y1 <= b[1] - pad for b in self.boxes
         )
 
-    def take(self, box: tuple[float, float, float, float]) -> None:
+    def take(self, box: Box) -> None:
         self.boxes.append(box)
 
     def free_points(self, pts: np.ndarray, pad: float) -> np.ndarray:
@@ -251,38 +246,80 @@ class Occupancy:
         return ok
 
 
-def scatter_trees(
-    rng: np.random.Generator,
-    blk: Block,
-    ctx: Ctx,
-    occ: Occupancy,
-    count: int,
-    region: tuple[float, float, float, float] | None = None,
-    scale: float = 1.0,
-) -> None:
+@dataclass(frozen=True)
+class BlockContext:
+    """One street block being filled: everything a block generator works with, passed as one argument.
+
+    ``rng`` is the block's own random stream (seeded by the world seed and the block's grid cell, so a
+    block's contents do not depend on the order blocks are filled in); ``block`` is its geometry, whose
+    block-local metres the drawing methods below turn into world metres; ``draft`` is the world-wide
+    :class:`CityDraft` everything is written into; ``occupied`` holds the block-local boxes already taken
+    (a :meth:`lengthwise` context shares it).
+    """
+
+    rng: np.random.Generator
+    block: Block
+    draft: CityDraft
+    occupied: Occupancy
+
+    def lengthwise(self) -> BlockContext:
+        """The same context with the block turned, when needed, so that x runs along its long side."""
+        return dataclasses.replace(self, block=self.block.turned()) if self.block.b > self.block.a else self
+
+    def area(self, material: int, local: np.ndarray) -> None:
+        self.draft.flat.areas.append((material, self.block.world(local)))
+
+    def stroke(self, material: int, local: np.ndarray, width: float) -> None:
+        self.draft.flat.strokes.append((material, self.block.world(local), width))
+
+    def line(self, rgb: RGB, local: np.ndarray, width: float) -> None:
+        """One polyline (m, 2) or a batch of k polylines (k, m, 2) of the same colour and width."""
+        local = np.asarray(local, dtype=np.float64)
+        batch = local if local.ndim == 3 else local[None]
+        self.draft.flat.lines.append((rgb, self.block.world(batch), width))
+
+    def shape(self, rgb: RGB, local: np.ndarray) -> None:
+        self.draft.flat.shapes.append((rgb, self.block.world(local)))
+
+    def tree(self, local: np.ndarray, scale: float = 1.0) -> None:
+        self.draft.tree(self.rng, self.block.world(local), scale)
+
+    def car(self, local: np.ndarray, heading: float, truck: bool = False) -> None:
+        self.draft.car(self.rng, self.block.world(local), heading, truck)
+
+    def building(
+        self, parts: list[np.ndarray], storeys: int, pitched: bool = False, units: bool = True
+    ) -> tuple[int, float]:
+        """Add a building from block-local parts; returns (group, roof height)."""
+        world_parts = [self.block.world(p) for p in parts]
+        return self.draft.building(self.rng, world_parts, storeys, pitched=pitched, units=units)
+
+    def add_part(self, local: np.ndarray, group: int, z0: float, z1: float, roof: RGB, wall: RGB) -> None:
+        """A box standing on a building of ``group`` at ``z0`` (a tower on its podium)."""
+        self.draft.prisms.add_part(self.block.world(local), group, z0, z1, roof, wall)
+
+
+# --------------------------------------------------------------------------- placement
+
+
+def scatter_trees(ctx: BlockContext, count: int, region: Box | None = None, scale: float = 1.0) -> None:
     """Up to ``count`` trees at free random points of ``region`` (x0, y0, x1, y1; default the block)."""
+    blk, rng = ctx.block, ctx.rng
     x0, y0, x1, y1 = region or (-blk.a + 2, -blk.b + 2, blk.a - 2, blk.b - 2)
     if count <= 0 or x1 <= x0 or y1 <= y0:
         return
     pts = np.stack([rng.uniform(x0, x1, count), rng.uniform(y0, y1, count)], axis=1)
-    for p in pts[occ.free_points(pts, 3.0)]:
-        ctx.tree(blk.world(p), rng, scale)
+    for p in pts[ctx.occupied.free_points(pts, 3.0)]:
+        ctx.tree(p, scale)
 
 
-def axis_angle(blk: Block) -> float:
-    return math.atan2(blk.ex[1], blk.ex[0])
-
-
-def bbox(poly: np.ndarray) -> tuple[float, float, float, float]:
+def bbox(poly: np.ndarray) -> Box:
     lo, hi = poly.min(axis=0), poly.max(axis=0)
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 def place_building(
-    rng: np.random.Generator,
-    blk: Block,
-    ctx: Ctx,
-    occ: Occupancy,
+    ctx: BlockContext,
     centre: tuple[float, float],
     size: tuple[float, float],
     storeys: int,
@@ -291,21 +328,23 @@ def place_building(
     pitched: bool = False,
 ) -> bool:
     """Add a building at a block-local spot if that spot is free; ``False`` when it is not."""
-    parts = [rotate(p, angle) + centre for p in footprint(rng, size[0], size[1], style)]
+    blk = ctx.block
+    parts = [rotate(p, angle) + centre for p in footprint(ctx.rng, size[0], size[1], style)]
     box = bbox(np.concatenate(parts))
     inside = box[0] > -blk.a and box[1] > -blk.b and box[2] < blk.a and box[3] < blk.b
-    if not (inside and occ.free(box)):
+    if not (inside and ctx.occupied.free(box)):
         return False
-    occ.take(box)
-    ctx.building(rng, blk, parts, storeys, pitched=pitched)
+    ctx.occupied.take(box)
+    ctx.building(parts, storeys, pitched=pitched)
     return True
 
 
-def parking_lot(rng: np.random.Generator, blk: Block, ctx: Ctx, box: tuple, fill: float) -> None:
+def parking_lot(ctx: BlockContext, box: Box, fill: float) -> None:
     """Asphalt with rows of 2.6 x 5 m stalls along x, stripes, and cars in a ``fill`` share of them."""
+    rng = ctx.rng
     x0, y0, x1, y1 = box
-    ctx.area(blk, S.PARKING, rect((x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0))
-    turn = axis_angle(blk)
+    ctx.area(S.PARKING, rect((x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0))
+    turn = ctx.block.heading
     y = y0 + 0.5
     facing = 1.0
     while y + 5.0 <= y1 - 0.5:
@@ -313,32 +352,35 @@ def parking_lot(rng: np.random.Generator, blk: Block, ctx: Ctx, box: tuple, fill
         stripes = np.stack(
             [np.stack([xs, np.full_like(xs, y)], 1), np.stack([xs, np.full_like(xs, y + 5)], 1)], 1
         )
-        ctx.line(blk, WHITE, stripes, 0.15)
+        ctx.line(WHITE, stripes, 0.15)
         for x in xs[:-1]:
             if rng.random() < fill:
-                centre = blk.world(np.array([x + 1.3, y + 2.5 + rng.uniform(-0.2, 0.2)]))
-                ctx.car(rng, centre, turn + math.pi / 2 + rng.uniform(-0.05, 0.05))
+                centre = np.array([x + 1.3, y + 2.5 + rng.uniform(-0.2, 0.2)])
+                ctx.car(centre, turn + math.pi / 2 + rng.uniform(-0.05, 0.05))
         y += 5.0 + (6.5 if facing > 0 else 0.3)
         facing = -facing
 
 
-def houses(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+# --------------------------------------------------------------------------- block kinds
+
+
+def houses(ctx: BlockContext) -> None:
     """Two rows of detached houses facing the long streets, with drives, pools and garden trees."""
-    blk = blk.turned() if blk.b > blk.a else blk
-    ctx.area(blk, S.LAWN, rect(0, 0, 2 * blk.a, 2 * blk.b))
-    occ = Occupancy()
+    ctx = ctx.lengthwise()
+    blk, rng = ctx.block, ctx.rng
+    ctx.area(S.LAWN, rect(0, 0, 2 * blk.a, 2 * blk.b))
     for side in (-1.0, 1.0):
         x = -blk.a
         while x < blk.a - 10:
             width = min(rng.uniform(14, 22), blk.a - x)
             if width >= 10:
-                _house(rng, blk, ctx, occ, x, x + width, side)
+                _house(ctx, x, x + width, side)
             x += width
-    scatter_trees(rng, blk, ctx, occ, int(rng.integers(6, 24)))
-    return occ
+    scatter_trees(ctx, int(rng.integers(6, 24)))
 
 
-def _house(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy, x0: float, x1: float, side: float):
+def _house(ctx: BlockContext, x0: float, x1: float, side: float) -> None:
+    blk, rng = ctx.block, ctx.rng
     w = span(rng, 8, min(14, x1 - x0 - 3))
     d = span(rng, 8, min(13, blk.b - 12))
     setback = rng.uniform(3, 7)
@@ -346,36 +388,37 @@ def _house(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy, x0: f
     cy = side * (blk.b - setback - d / 2)
     style = "L" if rng.random() < 0.25 else "rect"
     storeys = int(rng.choice([1, 2, 3], p=[0.5, 0.35, 0.15]))
-    place_building(rng, blk, ctx, occ, (cx, cy), (w, d), storeys, style, pitched=style == "rect")
+    place_building(ctx, (cx, cy), (w, d), storeys, style, pitched=style == "rect")
     drive_x = cx + (w / 2 + 2.0) * (1 if rng.random() < 0.5 else -1)
     if x0 + 1.5 < drive_x < x1 - 1.5:
-        ctx.area(blk, S.PAVING, rect(drive_x, side * (blk.b - setback / 2 - 1), 3.0, setback + 2))
+        ctx.area(S.PAVING, rect(drive_x, side * (blk.b - setback / 2 - 1), 3.0, setback + 2))
     if rng.random() < 0.15:
         py = side * (blk.b - setback - d - 5)
         if abs(py) > 4:
-            ctx.shape(blk, (70, 160, 200), rect(cx, py, 6.0, 3.5))
-            occ.take((cx - 3, py - 2, cx + 3, py + 2))
+            ctx.shape((70, 160, 200), rect(cx, py, 6.0, 3.5))
+            ctx.occupied.take((cx - 3, py - 2, cx + 3, py + 2))
 
 
-def perimeter(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def perimeter(ctx: BlockContext) -> None:
     """A closed perimeter block: rows of 3-9 storey buildings around a courtyard."""
-    a, b = blk.a, blk.b
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
     t = rng.uniform(10, 16)
-    ctx.area(blk, S.PAVING, rect(0, 0, 2 * a, 2 * b))
-    ctx.area(blk, S.LAWN if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * (a - t), 2 * (b - t)))
+    ctx.area(S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    ctx.area(S.LAWN if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * (a - t), 2 * (b - t)))
     base = int(rng.integers(3, 9))
-    occ = Occupancy()
     for side in (-1.0, 1.0):
-        _row(rng, blk, ctx, occ, base, along_x=True, fixed=side * (b - t / 2), span=(-a, a), depth=t)
-        _row(rng, blk, ctx, occ, base, along_x=False, fixed=side * (a - t / 2), span=(-b + t, b - t), depth=t)
-    scatter_trees(
-        rng, blk, ctx, occ, int(rng.integers(2, 10)), (-a + t + 3, -b + t + 3, a - t - 3, b - t - 3)
-    )
-    return occ
+        _row(ctx, base, along_x=True, fixed=side * (b - t / 2), extent=(-a, a), depth=t)
+        _row(ctx, base, along_x=False, fixed=side * (a - t / 2), extent=(-b + t, b - t), depth=t)
+    scatter_trees(ctx, int(rng.integers(2, 10)), (-a + t + 3, -b + t + 3, a - t - 3, b - t - 3))
 
 
-def _row(rng, blk: Block, ctx: Ctx, occ: Occupancy, base: int, along_x: bool, fixed, span, depth) -> None:
-    pos, end = span
+def _row(
+    ctx: BlockContext, base: int, along_x: bool, fixed: float, extent: tuple[float, float], depth: float
+) -> None:
+    """Buildings of 15-40 m side by side along one edge (``fixed`` across it) from ``extent[0]`` on."""
+    rng = ctx.rng
+    pos, end = extent
     while end - pos > 8:
         length = rng.uniform(15, 40)
         length = end - pos if end - pos - length < 15 else length
@@ -383,84 +426,83 @@ def _row(rng, blk: Block, ctx: Ctx, occ: Occupancy, base: int, along_x: bool, fi
             mid = pos + length / 2
             centre, size = ((mid, fixed), (length, depth)) if along_x else ((fixed, mid), (depth, length))
             storeys = int(np.clip(base + rng.integers(-1, 2), 1, 15))
-            occ.take(bbox(rect(centre[0], centre[1], size[0], size[1])))
-            ctx.building(rng, blk, [rect(centre[0], centre[1], size[0] - 0.4, size[1])], storeys)
+            ctx.occupied.take(bbox(rect(centre[0], centre[1], size[0], size[1])))
+            ctx.building([rect(centre[0], centre[1], size[0] - 0.4, size[1])], storeys)
         pos += length
 
 
-def towers(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def towers(ctx: BlockContext) -> None:
     """1-4 towers of 8-15 storeys, some on podiums, on a paved plaza with lawns."""
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.PAVING, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.PAVING, rect(0, 0, 2 * a, 2 * b))
     spots = [(sx * a / 2, sy * b / 2) for sx in (-1, 1) for sy in (-1, 1)]
     for k in rng.permutation(4)[: int(rng.integers(1, 5))]:
         cx, cy = spots[k]
         w, h = span(rng, 16, min(34, a - 6)), span(rng, 16, min(34, b - 6))
         storeys = int(rng.integers(8, 16))
         if rng.random() < 0.35 and a > 40 and b > 40:
-            _tower_on_podium(rng, blk, ctx, occ, (cx, cy), (w, h), storeys)
+            _tower_on_podium(ctx, (cx, cy), (w, h), storeys)
         else:
-            place_building(rng, blk, ctx, occ, (cx, cy), (w, h), storeys, str(rng.choice(["rect", "L"])))
+            place_building(ctx, (cx, cy), (w, h), storeys, str(rng.choice(["rect", "L"])))
     for _ in range(int(rng.integers(1, 4))):
         c = rng.uniform(-0.7, 0.7, 2) * (a, b)
-        ctx.area(blk, S.LAWN, rect(c[0], c[1], rng.uniform(8, 25), rng.uniform(8, 25)))
-    scatter_trees(rng, blk, ctx, occ, int(rng.integers(4, 16)))
-    return occ
+        ctx.area(S.LAWN, rect(c[0], c[1], rng.uniform(8, 25), rng.uniform(8, 25)))
+    scatter_trees(ctx, int(rng.integers(4, 16)))
 
 
-def _tower_on_podium(rng, blk: Block, ctx: Ctx, occ: Occupancy, centre, size, storeys: int) -> None:
-    pw, ph = min(size[0] + 12, 2 * blk.a - 4), min(size[1] + 12, 2 * blk.b - 4)
+def _tower_on_podium(
+    ctx: BlockContext, centre: tuple[float, float], size: tuple[float, float], storeys: int
+) -> None:
+    rng = ctx.rng
+    pw, ph = min(size[0] + 12, 2 * ctx.block.a - 4), min(size[1] + 12, 2 * ctx.block.b - 4)
     podium = rect(centre[0], centre[1], pw, ph)
     box = bbox(podium)
-    if not occ.free(box):
+    if not ctx.occupied.free(box):
         return
-    occ.take(box)
-    group, z = ctx.building(rng, blk, [podium], int(rng.integers(1, 3)), units=False)
+    ctx.occupied.take(box)
+    group, z = ctx.building([podium], int(rng.integers(1, 3)), units=False)
     wall = _jitter(rng, WALLS[int(rng.integers(len(WALLS)))])
     roof = _jitter(rng, FLAT_ROOFS[int(rng.integers(len(FLAT_ROOFS)))])
-    tower = blk.world(rect(centre[0], centre[1], size[0], size[1]))
-    ctx.prisms.add_part(tower, group, z, z + storeys * S.STOREY_M, roof, wall)
+    ctx.add_part(rect(centre[0], centre[1], size[0], size[1]), group, z, z + storeys * S.STOREY_M, roof, wall)
 
 
-def industrial(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def industrial(ctx: BlockContext) -> None:
     """Large low halls with rooftop units, a yard and trucks."""
-    blk = blk.turned() if blk.b > blk.a else blk
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.GRAVEL if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
+    ctx = ctx.lengthwise()
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.GRAVEL if rng.random() < 0.5 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
     for _ in range(int(rng.integers(1, 4))):
         w, h = span(rng, 30, max(31, min(90, 2 * a - 12))), span(rng, 20, max(21, min(60, 2 * b - 12)))
         c = (span(rng, -a + w / 2 + 2, a - w / 2 - 2), span(rng, -b + h / 2 + 2, b - h / 2 - 2))
-        place_building(rng, blk, ctx, occ, c, (w, h), int(rng.integers(1, 4)))
+        place_building(ctx, c, (w, h), int(rng.integers(1, 4)))
     for _ in range(int(rng.integers(1, 6))):
         p = rng.uniform(-0.85, 0.85, 2) * (a, b)
-        if occ.free_points(p[None], 8.0)[0]:
-            ctx.car(rng, blk.world(p), axis_angle(blk) + rng.choice([0, math.pi / 2]), truck=True)
-    scatter_trees(rng, blk, ctx, occ, int(rng.integers(0, 8)))
-    return occ
+        if ctx.occupied.free_points(p[None], 8.0)[0]:
+            ctx.car(p, ctx.block.heading + rng.choice([0, math.pi / 2]), truck=True)
+    scatter_trees(ctx, int(rng.integers(0, 8)))
 
 
-def park(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def park(ctx: BlockContext) -> None:
     """Grass, a pond, winding paths and clusters of trees."""
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.GRASS, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.GRASS, rect(0, 0, 2 * a, 2 * b))
     if rng.random() < 0.55:
         c = rng.uniform(-0.35, 0.35, 2) * (a, b)
         rx, ry = span(rng, 12, max(13, min(40, a / 2))), span(rng, 10, max(11, min(35, b / 2)))
         wobble = 1 + 0.12 * np.sin(np.linspace(0, 2 * math.pi, 24, endpoint=False) * 3 + rng.uniform(0, 6))
-        ctx.area(blk, S.WATER, ellipse(c[0], c[1], rx, ry, 24, wobble))
-        occ.take((c[0] - rx, c[1] - ry, c[0] + rx, c[1] + ry))
+        ctx.area(S.WATER, ellipse(c[0], c[1], rx, ry, 24, wobble))
+        ctx.occupied.take((c[0] - rx, c[1] - ry, c[0] + rx, c[1] + ry))
     for _ in range(int(rng.integers(1, 4))):
-        ctx.stroke(blk, S.GRAVEL, _path(rng, a, b), 2.5)
+        ctx.stroke(S.GRAVEL, _path(rng, a, b), 2.5)
     centres = rng.uniform(-0.8, 0.8, (int(rng.integers(3, 7)), 2)) * (a, b)
     pts = (centres[rng.integers(len(centres), size=60)] + rng.normal(0, 12, (60, 2))).clip((-a, -b), (a, b))
-    for p in pts[occ.free_points(pts, 3.0)]:
-        ctx.tree(blk.world(p), rng)
+    for p in pts[ctx.occupied.free_points(pts, 3.0)]:
+        ctx.tree(p)
     if rng.random() < 0.3:
-        place_building(rng, blk, ctx, occ, tuple(rng.uniform(-0.5, 0.5, 2) * (a, b)), (8, 8), 1)
-    return occ
+        place_building(ctx, tuple(rng.uniform(-0.5, 0.5, 2) * (a, b)), (8, 8), 1)
 
 
 def _path(rng: np.random.Generator, a: float, b: float) -> np.ndarray:
@@ -472,29 +514,28 @@ def _path(rng: np.random.Generator, a: float, b: float) -> np.ndarray:
     return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t**2 * p2
 
 
-def parking(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def parking(ctx: BlockContext) -> None:
     """A big parking lot, often with a big-box store at one end."""
-    blk = blk.turned() if blk.b > blk.a else blk
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.PARKING, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
+    ctx = ctx.lengthwise()
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.PARKING, rect(0, 0, 2 * a, 2 * b))
     x_lot = -a
     if rng.random() < 0.5:
         w = span(rng, 35, min(60, a))
-        place_building(rng, blk, ctx, occ, (a - w / 2 - 3, 0.0), (w, span(rng, 30, 2 * b - 10)), 1)
+        place_building(ctx, (a - w / 2 - 3, 0.0), (w, span(rng, 30, 2 * b - 10)), 1)
         lot_end = a - w - 8
     else:
         lot_end = a - 2
-    parking_lot(rng, blk, ctx, (x_lot + 2, -b + 2, lot_end, b - 2), rng.uniform(0.3, 0.9))
-    return occ
+    parking_lot(ctx, (x_lot + 2, -b + 2, lot_end, b - 2), rng.uniform(0.3, 0.9))
 
 
-def sports(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
+def sports(ctx: BlockContext) -> None:
     """A football pitch with its lines, often inside a running track, and a stand."""
-    blk = blk.turned() if blk.b > blk.a else blk
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.LAWN, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
+    ctx = ctx.lengthwise()
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.LAWN, rect(0, 0, 2 * a, 2 * b))
     track = rng.random() < 0.6
     h = min(64.0, 2 * b - 34)
     w = min(100.0, 2 * a - 34 - (h + 19 if track else 0))
@@ -503,15 +544,14 @@ def sports(rng: np.random.Generator, blk: Block, ctx: Ctx) -> Occupancy:
         oval = np.concatenate([ends[ends[:, 0] >= 0] + (w / 2, 0), ends[ends[:, 0] < 0] - (w / 2, 0)])
         ang = np.arctan2(oval[:, 1], oval[:, 0])
         oval = oval[np.argsort(ang)]
-        ctx.stroke(blk, S.TRACK, np.concatenate([oval, oval[:1]]), 7.0)
-    ctx.area(blk, S.PITCH, rect(0, 0, w, h))
+        ctx.stroke(S.TRACK, np.concatenate([oval, oval[:1]]), 7.0)
+    ctx.area(S.PITCH, rect(0, 0, w, h))
     for line in _pitch_lines(w, h):
-        ctx.line(blk, WHITE, line, 0.15)
+        ctx.line(WHITE, line, 0.15)
     reach = (w / 2 + h / 2 + 10, h / 2 + 10) if track else (w / 2 + 4, h / 2 + 4)
-    occ.take((-reach[0], -reach[1], reach[0], reach[1]))
-    place_building(rng, blk, ctx, occ, (0.0, b - 5), (min(50.0, w), 6.0), 1)
-    scatter_trees(rng, blk, ctx, occ, int(rng.integers(4, 20)))
-    return occ
+    ctx.occupied.take((-reach[0], -reach[1], reach[0], reach[1]))
+    place_building(ctx, (0.0, b - 5), (min(50.0, w), 6.0), 1)
+    scatter_trees(ctx, int(rng.integers(4, 20)))
 
 
 def _pitch_lines(w: float, h: float) -> list[np.ndarray]:
@@ -522,30 +562,32 @@ def _pitch_lines(w: float, h: float) -> list[np.ndarray]:
     return [*closed, np.array([[0.0, -h / 2], [0.0, h / 2]])]
 
 
-def campus(rng: np.random.Generator, blk: Block, ctx: Ctx) -> tuple[Occupancy, float]:
+def campus(ctx: BlockContext) -> float:
     """A location block: a distinctive target building at the centre with mixed surroundings.
 
-    Returns the occupancy and the target's roof height (the drone cameras aim at it).
+    Returns the target's roof height (the drone cameras aim at it).
     """
-    a, b = blk.a, blk.b
-    ctx.area(blk, S.LAWN if rng.random() < 0.6 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
-    occ = Occupancy()
-    height = _target(rng, blk, ctx, occ)
+    rng = ctx.rng
+    a, b = ctx.block.a, ctx.block.b
+    ctx.area(S.LAWN if rng.random() < 0.6 else S.PAVING, rect(0, 0, 2 * a, 2 * b))
+    height = _target(ctx)
     if rng.random() < 0.6:
-        ctx.area(blk, S.PAVING, rect(0, rng.choice([-1, 1]) * (b - 6), rng.uniform(12, 30), 12))
+        ctx.area(S.PAVING, rect(0, rng.choice([-1, 1]) * (b - 6), rng.uniform(12, 30), 12))
     for _ in range(int(rng.integers(1, 3))):
-        ctx.stroke(blk, S.PAVING, _path(rng, a, b), 3.0)
+        ctx.stroke(S.PAVING, _path(rng, a, b), 3.0)
     for _ in range(int(rng.integers(0, 6))):
         c = (rng.uniform(-a + 12, a - 12), rng.uniform(-b + 12, b - 12))
         size = (rng.uniform(10, 28), rng.uniform(10, 24))
-        place_building(rng, blk, ctx, occ, c, size, int(rng.integers(1, 7)), str(rng.choice(["rect", "L"])))
+        place_building(ctx, c, size, int(rng.integers(1, 7)), str(rng.choice(["rect", "L"])))
     if rng.random() < 0.5:
-        _corner_lot(rng, blk, ctx, occ)
-    scatter_trees(rng, blk, ctx, occ, int(rng.integers(10, 45)))
-    return occ, height
+        _corner_lot(ctx)
+    scatter_trees(ctx, int(rng.integers(10, 45)))
+    return height
 
 
-def _target(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> float:
+def _target(ctx: BlockContext) -> float:
+    """The location's target building at the block centre; returns its roof height."""
+    rng, blk = ctx.rng, ctx.block
     style = str(rng.choice(["rect", "L", "court", "U", "tower"], p=[0.25, 0.25, 0.2, 0.15, 0.15]))
     w, h = span(rng, 32, max(33, min(72, 1.2 * blk.a))), span(rng, 26, max(27, min(58, 1.2 * blk.b)))
     angle = 0.0 if rng.random() < 0.55 else rng.uniform(-0.6, 0.6)
@@ -553,42 +595,43 @@ def _target(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> f
     storeys = int(rng.choice(np.arange(2, 14), p=np.linspace(2, 1, 12) / np.linspace(2, 1, 12).sum()))
     if style == "tower":
         podium = rotate(rect(0, 0, w * s, h * s), angle)
-        occ.take(bbox(podium))
-        group, z = ctx.building(rng, blk, [podium], 2, units=False)
+        ctx.occupied.take(bbox(podium))
+        group, z = ctx.building([podium], 2, units=False)
         top = z + min(storeys + 2, 13) * S.STOREY_M
         roof = _jitter(rng, FLAT_ROOFS[int(rng.integers(len(FLAT_ROOFS)))])
-        tower = blk.world(rotate(rect(0, 0, w * s * 0.5, h * s * 0.55), angle))
-        ctx.prisms.add_part(tower, group, z, top, roof, _jitter(rng, WALLS[int(rng.integers(len(WALLS)))]))
+        tower = rotate(rect(0, 0, w * s * 0.5, h * s * 0.55), angle)
+        ctx.add_part(tower, group, z, top, roof, _jitter(rng, WALLS[int(rng.integers(len(WALLS)))]))
         return top
     parts = [rotate(p, angle) for p in footprint(rng, w * s, h * s, style)]
-    occ.take(bbox(np.concatenate(parts)))
-    return ctx.building(rng, blk, parts, storeys)[1]
+    ctx.occupied.take(bbox(np.concatenate(parts)))
+    return ctx.building(parts, storeys)[1]
 
 
-def _corner_lot(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> None:
+def _corner_lot(ctx: BlockContext) -> None:
+    rng, blk = ctx.rng, ctx.block
     w, h = rng.uniform(26, 42), rng.uniform(18, 28)
     sx, sy = rng.choice([-1, 1], 2)
     x0, y0 = (blk.a - 2 - w if sx > 0 else -blk.a + 2), (blk.b - 2 - h if sy > 0 else -blk.b + 2)
     box = (x0, y0, x0 + w, y0 + h)
-    if occ.free(box):
-        occ.take(box)
-        parking_lot(rng, blk, ctx, box, rng.uniform(0.3, 0.9))
+    if ctx.occupied.free(box):
+        ctx.occupied.take(box)
+        parking_lot(ctx, box, rng.uniform(0.3, 0.9))
 
 
-def street_trees(rng: np.random.Generator, blk: Block, ctx: Ctx, occ: Occupancy) -> None:
+def street_trees(ctx: BlockContext) -> None:
     """A row of trees just inside the block edge, skipping spots taken by buildings."""
-    step = rng.uniform(9, 14)
-    a, b = blk.a - 1.5, blk.b - 1.5
+    step = ctx.rng.uniform(9, 14)
+    a, b = ctx.block.a - 1.5, ctx.block.b - 1.5
     xs, ys = np.arange(-a, a, step), np.arange(-b, b, step)
     edge = np.concatenate(
         [np.stack([xs, np.full_like(xs, s * b)], 1) for s in (-1, 1)]
         + [np.stack([np.full_like(ys, s * a), ys], 1) for s in (-1, 1)]
     )
-    for p in edge[occ.free_points(edge, 2.5)]:
-        ctx.tree(blk.world(p), rng, 0.9)
+    for p in edge[ctx.occupied.free_points(edge, 2.5)]:
+        ctx.tree(p, 0.9)
 
 
-KINDS = (  # (weight, generator) of ordinary blocks
+KINDS: tuple[tuple[float, Callable[[BlockContext], None]], ...] = (  # (weight, generator) of ordinary blocks
     (0.25, houses),
     (0.2, perimeter),
     (0.1, towers),

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from synth import blocks as B
 from synth import scene as S
@@ -24,6 +25,7 @@ ROADS = (  # (probability, width range in m, kind)
     (0.3, (11.0, 14.0), "avenue"),
     (0.5, (7.0, 9.5), "street"),
 )
+Extent = tuple[float, float, float, float]  # west, south, east, north (world metres)
 # Seed-sequence purposes, so that no two random streams coincide.
 WORLD, BLOCK, ROAD = 101, 102, 103
 
@@ -34,7 +36,7 @@ class CityPlan:
     trees: Trees
     flat: Flat
     sites: list[tuple[float, float, float]]  # (east, north, target top) per location, in location order
-    extent: tuple[float, float, float, float]  # west, south, east, north of the painted raster
+    extent: Extent  # of the painted raster
     sun: tuple[float, float]  # azimuth (deg clockwise from north), elevation (deg)
     vegetation: tuple[float, float, float]  # per-world tint of grass and trees
 
@@ -67,17 +69,17 @@ def plan_city(seed: int, n_locations: int, height_scale: float = 1.0) -> CityPla
     edge = half + S.TILE_FOOTPRINT_M / 2 + MARGIN_M
     extent = (-edge, -edge, edge, edge)
 
-    ctx = B.Ctx(vegetation)
-    sites = _blocks(seed, grid, wet, chosen, extent, ctx)
+    draft = B.CityDraft(vegetation)
+    sites = _blocks(seed, grid, wet, chosen, extent, draft)
     if river is not None:
-        ctx.flat.strokes.append((S.GRASS, river[0], river[1] + 14))
-        ctx.flat.strokes.append((S.WATER, river[0], river[1]))
-    _roads(np.random.default_rng([seed, ROAD]), grid, extent, ctx)
-    ctx.pack_cars()
-    trees = _pack_trees(ctx.trees, river)
-    prisms = ctx.prisms.build().with_height_scale(height_scale)
+        draft.flat.strokes.append((S.GRASS, river[0], river[1] + 14))
+        draft.flat.strokes.append((S.WATER, river[0], river[1]))
+    _roads(np.random.default_rng([seed, ROAD]), grid, extent, draft)
+    draft.pack_cars()
+    trees = _pack_trees(draft.trees, river)
+    prisms = draft.prisms.build().with_height_scale(height_scale)
     sites = [(e, n, top * height_scale) for e, n, top in sites]
-    return CityPlan(prisms, trees, ctx.flat, sites, extent, sun, tuple(float(v) for v in vegetation))
+    return CityPlan(prisms, trees, draft.flat, sites, extent, sun, tuple(float(v) for v in vegetation))
 
 
 # --------------------------------------------------------------------------- grid and river
@@ -162,7 +164,7 @@ def _block(grid: Grid, i: int, j: int) -> B.Block:
 
 
 def _blocks(
-    seed: int, grid: Grid, wet: np.ndarray, chosen, extent, ctx: B.Ctx
+    seed: int, grid: Grid, wet: np.ndarray, chosen: list[tuple[int, int]], extent: Extent, draft: B.CityDraft
 ) -> list[tuple[float, float, float]]:
     """Fill every block touching the raster; location blocks get a target building at their centre."""
     targets: dict[tuple[int, int], float] = {}
@@ -174,17 +176,19 @@ def _blocks(
             lo, hi = blk.quad.min(axis=0), blk.quad.max(axis=0)
             if hi[0] < west or lo[0] > east or hi[1] < south or lo[1] > north:
                 continue
-            rng = np.random.default_rng([seed, BLOCK, i, j])
-            ctx.flat.areas.append((S.SIDEWALK, blk.quad))
+            ctx = B.BlockContext(np.random.default_rng([seed, BLOCK, i, j]), blk, draft, B.Occupancy())
+            draft.flat.areas.append((S.SIDEWALK, blk.quad))
             if (i, j) in is_site:
-                occ, targets[(i, j)] = B.campus(rng, blk, ctx)
+                targets[(i, j)] = B.campus(ctx)
             elif wet[i, j]:
-                occ = B.park(rng, blk, ctx)
+                B.park(ctx)
             else:
                 weights = np.array([k[0] for k in B.KINDS])
-                occ = B.KINDS[int(rng.choice(len(B.KINDS), p=weights / weights.sum()))][1](rng, blk, ctx)
-            if rng.random() < 0.45:
-                B.street_trees(rng, blk, ctx, occ)
+                B.KINDS[int(ctx.rng.choice(len(B.KINDS), p=weights / weights.sum()))][1](ctx)
+            if ctx.rng.random() < 0.45:
+                # with the unturned block, even where the generator took boxes in a turned one: kept so
+                # that every seed still gives the same world
+                B.street_trees(ctx)
     return [(*map(float, _block(grid, i, j).centre), targets[(i, j)]) for i, j in chosen]
 
 
@@ -202,13 +206,13 @@ def _pack_trees(trees: list, river: tuple[np.ndarray, float] | None) -> Trees:
 # --------------------------------------------------------------------------- roads
 
 
-def _roads(rng: np.random.Generator, grid: Grid, extent, ctx: B.Ctx) -> None:
+def _roads(rng: np.random.Generator, grid: Grid, extent: Extent, draft: B.CityDraft) -> None:
     """Asphalt strokes for every grid line, then markings, crossings and traffic near the raster."""
     nu, nv = grid.nodes.shape[:2]
     lines = [(grid.nodes[i], grid.width_u[i], grid.kind_u[i], grid.width_v) for i in range(nu)]
     lines += [(grid.nodes[:, j], grid.width_v[j], grid.kind_v[j], grid.width_u) for j in range(nv)]
     for poly, width, _, _ in lines:
-        ctx.flat.strokes.append((S.ASPHALT, poly, width))
+        draft.flat.strokes.append((S.ASPHALT, poly, width))
     west, south, east, north = extent
     for poly, width, kind, cross in lines:
         for k in range(len(poly) - 1):
@@ -216,27 +220,60 @@ def _roads(rng: np.random.Generator, grid: Grid, extent, ctx: B.Ctx) -> None:
             mid = (p + q) / 2
             if west - 50 < mid[0] < east + 50 and south - 50 < mid[1] < north + 50:
                 clear = (cross[k] / 2 + 1.5, cross[k + 1] / 2 + 1.5)
-                _segment(rng, ctx, p, q, width, kind, clear)
+                _segment(rng, draft, p, q, width, kind, clear)
 
 
-def _segment(rng, ctx: B.Ctx, p: np.ndarray, q: np.ndarray, width: float, kind: str, clear) -> None:
+@dataclass(frozen=True)
+class RoadSegment:
+    """A straight piece of road between two grid nodes, in world metres: positions ``t`` along it are
+    measured from ``start`` in the unit ``direction``, offsets ``off`` to the left along the unit ``left``."""
+
+    start: np.ndarray
+    direction: np.ndarray
+    left: np.ndarray
+
+    @property
+    def heading(self) -> float:
+        return math.atan2(self.direction[1], self.direction[0])
+
+    def at(self, t: float, off: float) -> np.ndarray:
+        return self.start + t * self.direction + off * self.left
+
+    def pieces(self, t0: ArrayLike, t1: ArrayLike, off: ArrayLike) -> np.ndarray:
+        """Pieces (k, 2, 2) from ``t0`` to ``t1`` along the road, ``off`` left of its centre line."""
+        t0, t1, off = np.broadcast_arrays(np.atleast_1d(t0), np.atleast_1d(t1), np.atleast_1d(off))
+        first = self.start + t0[:, None] * self.direction + off[:, None] * self.left
+        return np.stack([first, first + (t1 - t0)[:, None] * self.direction], axis=1)
+
+
+def _segment(
+    rng: np.random.Generator,
+    draft: B.CityDraft,
+    p: np.ndarray,
+    q: np.ndarray,
+    width: float,
+    kind: str,
+    clear: tuple[float, float],
+) -> None:
+    """Markings, maybe a crosswalk, and traffic on the road from ``p`` to ``q``, ``clear`` metres short of
+    the crossing roads at either end."""
     length = float(np.linalg.norm(q - p))
     d = (q - p) / length
-    n = np.array([-d[1], d[0]])
+    road = RoadSegment(p, d, np.array([-d[1], d[0]]))
     t0, t1 = clear[0], length - clear[1]
     if t1 - t0 < 5:
         return
     if kind == "arterial":
         for off in (-0.25, 0.25):
-            _solid(ctx, p, d, n, off, t0, t1, B.YELLOW)
+            _solid(draft, road, off, t0, t1, B.YELLOW)
         for off in (-width / 4, width / 4):
-            _dashes(ctx, p, d, n, off, t0, t1, 3.0, 9.0)
+            _dashes(draft, road, off, t0, t1, 3.0, 9.0)
         for off in (-width / 2 + 0.6, width / 2 - 0.6):
-            _solid(ctx, p, d, n, off, t0, t1, B.WHITE)
+            _solid(draft, road, off, t0, t1, B.WHITE)
     else:
-        _dashes(ctx, p, d, n, 0.0, t0, t1, 3.0, 6.0)
+        _dashes(draft, road, 0.0, t0, t1, 3.0, 6.0)
     if rng.random() < 0.5:
-        _crosswalk(ctx, p, d, n, width, t0 + 1.0)
+        _crosswalk(draft, road, width, t0 + 1.0)
     lanes = (
         (-3 * width / 8, -width / 8, width / 8, 3 * width / 8)
         if kind == "arterial"
@@ -245,27 +282,22 @@ def _segment(rng, ctx: B.Ctx, p: np.ndarray, q: np.ndarray, width: float, kind: 
     for off in lanes:
         t = t0 + 4 + rng.exponential(30.0)
         while t < t1 - 4:
-            ctx.car(rng, p + t * d + off * n, math.atan2(d[1], d[0]))
+            draft.car(rng, road.at(t, off), road.heading)
             t += 7 + rng.exponential(30.0)
 
 
-def _along(p, d, n, t0: np.ndarray, t1: np.ndarray, off: np.ndarray) -> np.ndarray:
-    """Segments (k, 2, 2) from ``t0`` to ``t1`` along direction ``d``, ``off`` to its left."""
-    t0, t1, off = np.broadcast_arrays(np.atleast_1d(t0), np.atleast_1d(t1), np.atleast_1d(off))
-    start = p + t0[:, None] * d + off[:, None] * n
-    return np.stack([start, start + (t1 - t0)[:, None] * d], axis=1)
+def _solid(draft: B.CityDraft, road: RoadSegment, off: float, t0: float, t1: float, rgb: B.RGB) -> None:
+    draft.flat.lines.append((rgb, road.pieces(t0, t1, off), 0.15))
 
 
-def _solid(ctx: B.Ctx, p, d, n, off: float, t0: float, t1: float, rgb) -> None:
-    ctx.flat.lines.append((rgb, _along(p, d, n, t0, t1, off), 0.15))
-
-
-def _dashes(ctx: B.Ctx, p, d, n, off: float, t0: float, t1: float, dash: float, period: float) -> None:
+def _dashes(
+    draft: B.CityDraft, road: RoadSegment, off: float, t0: float, t1: float, dash: float, period: float
+) -> None:
     t = np.arange(t0, t1 - dash, period)
     if len(t):
-        ctx.flat.lines.append((B.WHITE, _along(p, d, n, t, t + dash, off), 0.15))
+        draft.flat.lines.append((B.WHITE, road.pieces(t, t + dash, off), 0.15))
 
 
-def _crosswalk(ctx: B.Ctx, p, d, n, width: float, t: float) -> None:
+def _crosswalk(draft: B.CityDraft, road: RoadSegment, width: float, t: float) -> None:
     off = np.arange(-width / 2 + 0.8, width / 2 - 0.5, 1.1)
-    ctx.flat.lines.append((B.WHITE, _along(p, d, n, t, t + 3.0, off), 0.5))
+    draft.flat.lines.append((B.WHITE, road.pieces(t, t + 3.0, off), 0.5))
