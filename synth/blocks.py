@@ -15,10 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from synth import scene as S
-from synth.scene import Flat, PrismBuilder
+from synth.scene import RGB, Flat, PrismBuilder
 
-RGB = tuple[int, int, int]
 Box = tuple[float, float, float, float]  # x0, y0, x1, y1 in block-local metres
+TreeRow = tuple[float, float, float, float, RGB]  # x, y, crown radius, top, colour
+CarRow = tuple[float, float, float, float, bool, int]  # x, y, heading, length, truck, colour index
 WHITE, YELLOW = (235, 235, 230), (230, 190, 60)
 FLAT_ROOFS = (
     (165, 165, 160), (200, 198, 190), (120, 120, 118), (90, 92, 96), (175, 160, 135),
@@ -129,8 +130,8 @@ class CityDraft:
     def __init__(self, vegetation: np.ndarray) -> None:
         self.prisms = PrismBuilder()
         self.flat = Flat()
-        self.trees: list[tuple[float, float, float, float, tuple]] = []
-        self.cars: list[tuple] = []
+        self.trees: list[TreeRow] = []
+        self.cars: list[CarRow] = []
         self.vegetation = vegetation
 
     def car(self, rng: np.random.Generator, xy: np.ndarray, heading: float, truck: bool = False) -> None:
@@ -215,7 +216,7 @@ def span(rng: np.random.Generator, low: float, high: float) -> float:
     return float(rng.uniform(low, max(low, high)))
 
 
-def _jitter(rng: np.random.Generator, rgb: tuple[int, int, int]) -> RGB:
+def _jitter(rng: np.random.Generator, rgb: RGB) -> RGB:
     return tuple(int(v) for v in np.clip(np.asarray(rgb) + rng.integers(-10, 11, 3), 0, 255))
 
 

@@ -192,7 +192,7 @@ def _blocks(
     return [(*map(float, _block(grid, i, j).centre), targets[(i, j)]) for i, j in chosen]
 
 
-def _pack_trees(trees: list, river: tuple[np.ndarray, float] | None) -> Trees:
+def _pack_trees(trees: list[B.TreeRow], river: tuple[np.ndarray, float] | None) -> Trees:
     if not trees:
         return S.empty_trees()
     x, y, r, top, colour = zip(*trees, strict=True)

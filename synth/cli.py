@@ -9,13 +9,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from synth.scene import SynthError
 from synth.writer import SynthConfig, default_workers, generate
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, no usage block: scripts grep for it
+    def error(self, message: str) -> NoReturn:  # one line, no usage block: scripts grep for it
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

@@ -9,6 +9,7 @@ are shaded by their orientation to the sun; storeys get window bands when they a
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -17,6 +18,7 @@ from PIL import Image, ImageDraw
 
 from synth import scene as S
 from synth.camera import HAZE_M, Camera, Look
+from synth.scene import RGB
 
 if TYPE_CHECKING:
     from synth.world import World
@@ -24,6 +26,10 @@ if TYPE_CHECKING:
 NEAR_M = 1.0
 FAR_M = 800.0  # beyond the farthest ground a drone view sees
 GLASS = np.array([38, 48, 64], np.float32)
+# One draw call: a flat xy list (polygon, or an ellipse's bounding box) and its colour.
+DrawCall = tuple[list[float], RGB]
+# One wall: its quad, its colour, the window quads on it and their glass colour.
+WallCall = tuple[list[float], RGB, list[list[float]], RGB]
 
 
 @dataclass
@@ -81,12 +87,12 @@ class _Painter:
         self.draw = ImageDraw.Draw(image)
         self.cover = ImageDraw.Draw(cover) if cover is not None else None
 
-    def polygon(self, xy: list[float], fill: tuple[int, int, int], solid: bool = True) -> None:
+    def polygon(self, xy: list[float], fill: RGB, solid: bool = True) -> None:
         self.draw.polygon(xy, fill=fill)
         if self.cover is not None and solid:
             self.cover.polygon(xy, fill=255)
 
-    def disc(self, box: list[float], fill: tuple[int, int, int]) -> None:
+    def disc(self, box: list[float], fill: RGB) -> None:
         self.draw.ellipse(box, fill=fill)
         if self.cover is not None:
             self.cover.ellipse(box, fill=0)  # crowns hide the buildings behind them
@@ -111,7 +117,7 @@ class _Shading:
         dot = normals @ self.sun[: normals.shape[1]]
         return (0.6 + 0.5 * np.maximum(dot, 0.0)) / self.flat
 
-    def colours(self, rgb: np.ndarray, shade: np.ndarray, fog: np.ndarray) -> list[tuple[int, int, int]]:
+    def colours(self, rgb: np.ndarray, shade: np.ndarray, fog: np.ndarray) -> list[RGB]:
         c = rgb * (shade * (1 - fog))[:, None] + self.haze * fog[:, None]
         return [tuple(v) for v in np.clip(c, 0, 255).astype(int).tolist()]
 
@@ -150,7 +156,10 @@ def draw_objects(
                 painter.disc(box, colour)
 
 
-def _visible_parts(prisms: S.Prisms, camera: Camera, base, top, depth) -> np.ndarray:
+def _visible_parts(
+    prisms: S.Prisms, camera: Camera, base: np.ndarray, top: np.ndarray, depth: np.ndarray
+) -> np.ndarray:
+    """Parts whose projection (``base`` and ``top`` pixels of every vertex) overlaps the view."""
     if not len(prisms):
         return np.zeros(0, np.int64)
     starts = prisms.start[:-1]
@@ -168,7 +177,8 @@ def _visible_parts(prisms: S.Prisms, camera: Camera, base, top, depth) -> np.nda
     return np.flatnonzero(ok)
 
 
-def _visible_trees(trees: S.Trees, camera: Camera):
+def _visible_trees(trees: S.Trees, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trees whose crown is in view: their indices, crown centre pixels and radii in pixels."""
     if not len(trees):
         return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
     centre = np.column_stack([trees.xy, trees.top - trees.radius])
@@ -183,7 +193,9 @@ def _visible_trees(trees: S.Trees, camera: Camera):
     return index, uv[index], radius[index]
 
 
-def _order(prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, parts, crowns):
+def _order(
+    prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, parts: np.ndarray, crowns: np.ndarray
+) -> Iterator[tuple[int, int]]:
     """(kind, index) pairs far to near: kind 0 = building part, 1 = tree."""
     group = prisms.group[parts]
     tree_centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
@@ -203,7 +215,16 @@ def _order(prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, part
     return zip(kinds[order], np.concatenate([parts, crowns])[order], strict=True)
 
 
-def _wall_calls(prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shading, parts, base, top, fog):
+def _wall_calls(
+    prisms: S.Prisms,
+    geo: Geometry,
+    camera: Camera,
+    shading: _Shading,
+    parts: np.ndarray,
+    base: np.ndarray,
+    top: np.ndarray,
+    fog: np.ndarray,
+) -> dict[int, list[WallCall]]:
     """part -> [(wall quad, colour, window quads, glass colour)], camera-facing walls far to near."""
     C = camera.position
     visible = np.zeros(len(prisms), bool)
@@ -220,14 +241,23 @@ def _wall_calls(prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shadi
     glass = shading.colours(GLASS + 0.25 * prisms.wall[p], shade, fog[p])
     quads = (np.stack([base[v], base[w], top[w], top[v]], axis=1) - 0.5).reshape(len(v), 8).tolist()
     windows = _window_quads(prisms, camera, v, w, p, base, top)
-    calls: dict[int, list] = {}
+    calls: dict[int, list[WallCall]] = {}
     for k, part in enumerate(p.tolist()):
         calls.setdefault(part, []).append((quads[k], colours[k], windows[k], glass[k]))
     return calls
 
 
-def _window_quads(prisms: S.Prisms, camera: Camera, v, w, p, base, top) -> list[list[list[float]]]:
-    """Per wall, one glass band per storey, when a storey is at least 5 (supersampled) pixels tall."""
+def _window_quads(
+    prisms: S.Prisms,
+    camera: Camera,
+    v: np.ndarray,
+    w: np.ndarray,
+    p: np.ndarray,
+    base: np.ndarray,
+    top: np.ndarray,
+) -> list[list[list[float]]]:
+    """Per wall (from vertex ``v`` to ``w`` of part ``p``), one glass band per storey, when a storey is at
+    least 5 (supersampled) pixels tall."""
     storeys = ((prisms.z1[p] - prisms.z0[p] + 0.3) // S.STOREY_M).astype(int)
     tall = np.linalg.norm(top[v] - base[v], axis=1)
     counts = np.where((storeys >= 1) & ~prisms.ridge[p] & (tall >= 5 * storeys), storeys, 0)
@@ -250,7 +280,9 @@ def _window_quads(prisms: S.Prisms, camera: Camera, v, w, p, base, top) -> list[
     return [flat[e - n : e] for e, n in zip(ends, counts.tolist(), strict=True)]
 
 
-def _roof_calls(prisms: S.Prisms, camera: Camera, shading: _Shading, parts, top, fog) -> dict[int, list]:
+def _roof_calls(
+    prisms: S.Prisms, camera: Camera, shading: _Shading, parts: np.ndarray, top: np.ndarray, fog: np.ndarray
+) -> dict[int, list[DrawCall]]:
     """part -> [(roof polygon, colour)]: flat roofs whole, pitched-looking ones as two lit halves."""
     if not camera.ortho:
         parts = parts[camera.position[2] > prisms.z1[parts]]  # a roof above the camera is not seen
@@ -266,7 +298,7 @@ def _roof_calls(prisms: S.Prisms, camera: Camera, shading: _Shading, parts, top,
     return calls
 
 
-def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog: float) -> list:
+def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog: float) -> list[DrawCall]:
     """Two halves either side of the long axis, each lit as a 30° slope facing its side."""
     v = prisms.verts[prisms.start[p] : prisms.start[p] + 4]
     if np.linalg.norm(v[1] - v[0]) < np.linalg.norm(v[2] - v[1]):
@@ -284,7 +316,9 @@ def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog
     return list(zip((uv - 0.5).reshape(2, 8).tolist(), colours, strict=True))
 
 
-def _tree_calls(trees: S.Trees, camera: Camera, shading: _Shading, crowns, uv, radius) -> dict[int, list]:
+def _tree_calls(
+    trees: S.Trees, camera: Camera, shading: _Shading, crowns: np.ndarray, uv: np.ndarray, radius: np.ndarray
+) -> dict[int, list[DrawCall]]:
     """tree -> [(ellipse box, colour)]: the crown, and a lit cap towards the sun on crowns big enough."""
     centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
     lit_uv, _ = camera.project(centre + 0.35 * trees.radius[crowns, None] * shading.sun)

@@ -16,6 +16,7 @@ from PIL import Image
 from rasterio.crs import CRS
 from rasterio.enums import ColorInterp, Resampling
 from rasterio.errors import RasterioError
+from rasterio.io import DatasetReader
 from rasterio.transform import Affine
 from rasterio.warp import reproject, transform_bounds
 from rasterio.windows import Window, from_bounds
@@ -68,7 +69,7 @@ class RasterSource:
         image = Image.fromarray(np.clip(rgb.transpose(1, 2, 0) + 0.5, 0, 255).astype(np.uint8))
         return GroundPatch.from_image(image, west, top, self.res, self.fill)
 
-    def _read(self, ds, window: Window) -> tuple[np.ndarray, Affine]:
+    def _read(self, ds: DatasetReader, window: Window) -> tuple[np.ndarray, Affine]:
         """Bands plus a 0/255 validity band, decimated when the raster is much finer than the patch."""
         step = max(1.0, self.res / _native_res_m(ds))
         shape = (max(1, round(window.height / step)), max(1, round(window.width / step)))
@@ -81,7 +82,7 @@ class RasterSource:
 
 
 @lru_cache(maxsize=4)
-def _open(path: str):
+def _open(path: str) -> DatasetReader:
     return rasterio.open(path)
 
 
@@ -90,7 +91,7 @@ def _apply(t: Affine, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndar
     return t.a * x + t.b * y + t.c, t.d * x + t.e * y + t.f
 
 
-def _clip_window(window: Window, ds) -> Window | None:
+def _clip_window(window: Window, ds: DatasetReader) -> Window | None:
     col0, row0 = max(0, math.floor(window.col_off)), max(0, math.floor(window.row_off))
     col1 = min(ds.width, math.ceil(window.col_off + window.width))
     row1 = min(ds.height, math.ceil(window.row_off + window.height))
@@ -107,7 +108,7 @@ def _stretch(data: np.ndarray, scale: tuple[float, float] | None) -> np.ndarray:
     return np.clip((data - low) * (255 / max(high - low, 1e-9)), 0, 255)
 
 
-def _native_res_m(ds) -> float:
+def _native_res_m(ds: DatasetReader) -> float:
     """Ground size in metres of one raster pixel at the raster centre, whatever the CRS units."""
     x, y = _apply(ds.transform, np.array([ds.width / 2, ds.width / 2 + 1]), np.full(2, ds.height / 2))
     lon, lat = transformer(ds.crs.to_string(), WGS84).transform(x, y)
@@ -116,7 +117,7 @@ def _native_res_m(ds) -> float:
     return float(math.hypot(e[1] - e[0], n[1] - n[0]))
 
 
-def _rgb_bands(ds, path: str) -> tuple[int, int, int]:
+def _rgb_bands(ds: DatasetReader, path: str) -> tuple[int, int, int]:
     interp = list(ds.colorinterp)
     wanted = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
     if all(c in interp for c in wanted):
@@ -142,7 +143,7 @@ def raster_world(path: str, seed: int, n_train: int, n_test: int, n_distractors:
         ) from None
 
 
-def _raster_world(ds, path: str, seed: int, ids: list[tuple[str, str]]) -> World:
+def _raster_world(ds: DatasetReader, path: str, seed: int, ids: list[tuple[str, str]]) -> World:
     if ds.crs is None:
         raise SynthError(f"--world {path}: has no CRS (not geo-referenced)")
     bands = _rgb_bands(ds, path)
@@ -175,18 +176,18 @@ def _raster_world(ds, path: str, seed: int, ids: list[tuple[str, str]]) -> World
     )
 
 
-def _mask_shape(ds) -> tuple[int, int]:
+def _mask_shape(ds: DatasetReader) -> tuple[int, int]:
     f = max(1.0, max(ds.width, ds.height) / MASK_SIDE)
     return max(1, round(ds.height / f)), max(1, round(ds.width / f))
 
 
-def _frame(ds) -> LocalFrame:
+def _frame(ds: DatasetReader) -> LocalFrame:
     cx, cy = _apply(ds.transform, np.array(ds.width / 2), np.array(ds.height / 2))
     lon, lat = transformer(ds.crs.to_string(), WGS84).transform(cx, cy)
     return LocalFrame(round(float(lat), 6), round(float(lon), 6))
 
 
-def _candidates(ds, frame: LocalFrame, crs: str, valid: np.ndarray) -> np.ndarray:
+def _candidates(ds: DatasetReader, frame: LocalFrame, crs: str, valid: np.ndarray) -> np.ndarray:
     """Tile centres on a grid of one footprint pitch, spread over the raster, whose tiles hold data."""
     t = np.linspace(0, 1, 33)
     edge_cols = np.concatenate([t, np.ones_like(t), t[::-1], np.zeros_like(t)]) * ds.width
@@ -208,7 +209,9 @@ def _spread(lo: float, hi: float, pitch: float) -> np.ndarray:
     return np.linspace(lo + pitch / 2, hi - pitch / 2, count) if count > 1 else np.array([(lo + hi) / 2])
 
 
-def _tile_valid(ds, frame: LocalFrame, crs: str, valid: np.ndarray, centre: np.ndarray) -> bool:
+def _tile_valid(
+    ds: DatasetReader, frame: LocalFrame, crs: str, valid: np.ndarray, centre: np.ndarray
+) -> bool:
     """Centre and at least MIN_VALID of a 9 x 9 grid of points over the tile fall on data."""
     off = ((np.arange(9) + 0.5) / 9 - 0.5) * S.TILE_FOOTPRINT_M
     e, n = np.meshgrid(centre[0] + off, centre[1] + off)

@@ -95,7 +95,9 @@ def _ground_perspective(patch: GroundPatch, camera: Camera, look: Look) -> Image
     return image
 
 
-def _level_and_distance(patch: GroundPatch, camera: Camera, to_ground: np.ndarray, grid: int = 33):
+def _level_and_distance(
+    patch: GroundPatch, camera: Camera, to_ground: np.ndarray, grid: int = 33
+) -> tuple[np.ndarray, np.ndarray]:
     """Mip level (log2 of texels per pixel) and camera distance of the ground seen, on a coarse grid."""
     n = camera.size
     u, v = np.meshgrid(np.linspace(0, n, grid), np.linspace(0, n, grid))

@@ -9,7 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from PIL import Image
 
+RGB = tuple[int, int, int]
 # Ground materials of the painted raster (indices into paint.MATERIALS).
 BASE, GRASS, LAWN, DRY, PAVING, SIDEWALK, ASPHALT, PARKING, WATER, FOOTPRINT = range(10)
 SAND, TRACK, PITCH, GRAVEL, DIRT = range(10, 15)
@@ -100,8 +102,8 @@ class Flat:
 
     areas: list[tuple[int, np.ndarray]] = field(default_factory=list)
     strokes: list[tuple[int, np.ndarray, float]] = field(default_factory=list)
-    lines: list[tuple[tuple[int, int, int], np.ndarray, float]] = field(default_factory=list)  # (k, m, 2)
-    shapes: list[tuple[tuple[int, int, int], np.ndarray]] = field(default_factory=list)
+    lines: list[tuple[RGB, np.ndarray, float]] = field(default_factory=list)  # (k, m, 2) polylines
+    shapes: list[tuple[RGB, np.ndarray]] = field(default_factory=list)
     car_shapes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # bodies, glass, roofs
     car_colours: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     car_bodies: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # for their shadows
@@ -112,17 +114,18 @@ class PrismBuilder:
 
     def __init__(self) -> None:
         self.parts: list[np.ndarray] = []
-        self.meta: list[tuple[float, float, int, tuple, tuple, bool]] = []
+        self.meta: list[tuple[float, float, int, RGB, RGB, bool]] = []  # z0, z1, group, roof, wall, ridge
         self.groups = 0
 
     def add_building(
         self,
         parts: list[np.ndarray],
         height: float,
-        roof: tuple[int, int, int],
-        wall: tuple[int, int, int],
+        roof: RGB,
+        wall: RGB,
         ridge: bool = False,
     ) -> int:
+        """A building of ground-standing ``parts`` of one ``height``; returns its group."""
         group = self.groups
         self.groups += 1
         for poly in parts:
@@ -130,7 +133,7 @@ class PrismBuilder:
             self.meta.append((0.0, height, group, roof, wall, ridge))
         return group
 
-    def add_part(self, poly: np.ndarray, group: int, z0: float, z1: float, roof: tuple, wall: tuple) -> None:
+    def add_part(self, poly: np.ndarray, group: int, z0: float, z1: float, roof: RGB, wall: RGB) -> None:
         """A box standing on a roof at ``z0`` (rooftop unit, tower on a podium): drawn after its building."""
         self.parts.append(np.asarray(poly, dtype=np.float64))
         self.meta.append((z0, z1, group, roof, wall, False))
@@ -215,16 +218,24 @@ class Location:
 class GroundPatch:
     """A north-up ground raster and its pyramid: ``levels[k]`` has ``res * 2**k`` metres per pixel."""
 
-    levels: tuple
+    levels: tuple[Image.Image, ...]
     west: float
     north: float
     res: float
-    fill: tuple[int, int, int]
+    fill: RGB
 
     @classmethod
     def from_image(
-        cls, image, west: float, north: float, res: float, fill=None, depth: int = 5
+        cls,
+        image: Image.Image,
+        west: float,
+        north: float,
+        res: float,
+        fill: RGB | None = None,
+        depth: int = 5,
     ) -> GroundPatch:
+        """The patch of ``image`` (north-west corner at ``west``, ``north``; ``res`` metres per pixel), with
+        up to ``depth`` pyramid levels; ``fill`` (default: the image's mean colour) shows beyond its edge."""
         levels = [image]
         while len(levels) < depth and min(levels[-1].size) >= 8:
             levels.append(levels[-1].reduce(2))  # box filter aligned on pixel 0: level k pixel = 2**k texels

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -17,6 +17,9 @@ from synth.city import plan_city
 from synth.geo import LocalFrame
 from synth.paint import paint_ground
 from synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
+
+if TYPE_CHECKING:
+    from synth.raster import RasterSource
 
 MAX_ID = 10_000  # ids are 4-digit strings
 IDS, ORIGIN = 401, 402
@@ -52,8 +55,8 @@ class World:
     locations: list[Location]
     kind: str
     ground: GroundPatch | None = None
-    source: Any = None
-    info: dict = field(default_factory=dict)
+    source: RasterSource | None = None
+    info: dict[str, Any] = field(default_factory=dict)
 
     def patch(self, location: Location) -> GroundPatch:
         """The ground around ``location`` (at least ``VIEW_RADIUS_M`` on every side)."""
@@ -66,7 +69,8 @@ class World:
         is kept; ``build_world(height_scale=...)`` repaints them)."""
         return dataclasses.replace(self, prisms=self.prisms.with_height_scale(scale))
 
-    def metadata(self) -> dict:
+    def metadata(self) -> dict[str, Any]:
+        """The ``world`` entry of synth.json: kind, origin, CRS, sun and the builder's own facts."""
         return {
             "kind": self.kind,
             "origin_lat": self.frame.lat0,

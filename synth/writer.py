@@ -16,6 +16,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from PIL import Image
 from tqdm import tqdm
@@ -79,7 +80,7 @@ def load_world(config: SynthConfig) -> World:
     return raster_world(config.world, config.seed, *counts)
 
 
-def generate(config: SynthConfig, progress: bool = True) -> dict:
+def generate(config: SynthConfig, progress: bool = True) -> dict[str, Any]:
     """Render and write the whole set; returns the synth.json content."""
     config.validate()
     out = Path(config.out)
@@ -119,7 +120,8 @@ def _clear_out(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def metadata(world: World, config: SynthConfig) -> dict:
+def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
+    """The content of synth.json: the generator, its parameters, sizes and the world's metadata."""
     params = asdict(config)
     for key in ("out", "workers", "overwrite", "world"):
         params.pop(key)
@@ -161,7 +163,7 @@ def location_files(world: World, location: Location, config: SynthConfig) -> dic
     return files
 
 
-_STATE: dict = {}
+_STATE: dict[str, Any] = {}  # each render process's world and config (set once by _init_worker)
 
 
 def _init_worker(world: World, config: SynthConfig) -> None:
