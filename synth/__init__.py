@@ -2,8 +2,10 @@
 
 A world (a procedural city, or a real GeoTIFF as flat ground) is rendered at each location as one
 north-up satellite tile and several oblique drone views, and written in the University-1652 layout with
-exact WGS-84 geotags. Modules: ``world`` / ``city`` / ``blocks`` / ``paint`` build procedural worlds,
-``raster`` wraps GeoTIFFs, ``camera`` / ``render`` / ``extrude`` draw views, ``writer`` / ``cli`` write sets.
+exact WGS-84 geotags. Modules: ``world`` / ``city`` / ``blocks`` / ``block_kinds`` / ``paint`` build
+procedural worlds, ``raster`` wraps GeoTIFFs, ``camera`` / ``render`` / ``extrude`` draw views, ``writer`` /
+``cli`` write sets. The package depends on the rest of the project only through the geotag table's columns
+(``model.geotags``).
 """
 
 from synth.camera import Camera, Look, View, drone_views, look_at, satellite_camera, satellite_view

@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike
 
 from synth import blocks as B
 from synth import scene as S
+from synth.block_kinds import KINDS, campus, park, street_trees
 from synth.scene import Flat, Prisms, Trees
 
 PITCH_M = (150.0, 185.0)  # road spacing; minus twice the jitter it stays >= one tile footprint
@@ -179,16 +180,16 @@ def _blocks(
             ctx = B.BlockContext(np.random.default_rng([seed, BLOCK, i, j]), blk, draft, B.Occupancy())
             draft.flat.areas.append((S.SIDEWALK, blk.quad))
             if (i, j) in is_site:
-                targets[(i, j)] = B.campus(ctx)
+                targets[(i, j)] = campus(ctx)
             elif wet[i, j]:
-                B.park(ctx)
+                park(ctx)
             else:
-                weights = np.array([k[0] for k in B.KINDS])
-                B.KINDS[int(ctx.rng.choice(len(B.KINDS), p=weights / weights.sum()))][1](ctx)
+                weights = np.array([k[0] for k in KINDS])
+                KINDS[int(ctx.rng.choice(len(KINDS), p=weights / weights.sum()))][1](ctx)
             if ctx.rng.random() < 0.45:
                 # with the unturned block, even where the generator took boxes in a turned one: kept so
                 # that every seed still gives the same world
-                B.street_trees(ctx)
+                street_trees(ctx)
     return [(*map(float, _block(grid, i, j).centre), targets[(i, j)]) for i, j in chosen]
 
 
