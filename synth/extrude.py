@@ -133,17 +133,13 @@ def draw_objects(
     prisms, trees = world.prisms, world.trees
     if not len(prisms) and not len(trees):
         return
-    painter, shading, geo = _Painter(image, cover), _Shading(world, camera, look), geometry(world)
-    base, base_depth = camera.project(np.column_stack([prisms.verts, prisms.z0[geo.part_of]]))
-    top, top_depth = camera.project(np.column_stack([prisms.verts, prisms.z1[geo.part_of]]))
-    parts = _visible_parts(prisms, camera, base, top, np.minimum(base_depth, top_depth))
-    fog = np.zeros(len(prisms))
-    fog[parts] = shading.fog(geo.centre[parts])
-    walls = {} if camera.ortho else _wall_calls(prisms, geo, camera, shading, parts, base, top, fog)
-    roofs = _roof_calls(prisms, camera, shading, parts, top, fog)
+    painter, shading = _Painter(image, cover), _Shading(world, camera, look)
+    seen = _SeenPrisms.project(prisms, geometry(world), camera, shading)
+    walls = {} if camera.ortho else _wall_calls(seen)
+    roofs = _roof_calls(seen)
     crowns, crown_uv, crown_r = _visible_trees(trees, camera)
     discs = _tree_calls(trees, camera, shading, crowns, crown_uv, crown_r)
-    for kind, index in _order(prisms, trees, geo, camera, parts, crowns):
+    for kind, index in _order(prisms, trees, seen.geo, camera, seen.parts, crowns):
         if kind == 0:
             for quad, colour, windows, glass in walls.get(index, ()):
                 painter.polygon(quad, colour)
@@ -154,6 +150,31 @@ def draw_objects(
         else:
             for box, colour in discs[index]:
                 painter.disc(box, colour)
+
+
+@dataclass(frozen=True)
+class _SeenPrisms:
+    """The world's prisms as one view sees them, what its wall, window and roof calls are made from:
+    ``base`` and ``top`` are the pixels of every vertex at its part's bottom and top, ``parts`` the parts in
+    view and ``fog`` the haze of every part (0 out of view)."""
+
+    prisms: S.Prisms
+    geo: Geometry
+    camera: Camera
+    shading: _Shading
+    base: np.ndarray
+    top: np.ndarray
+    parts: np.ndarray
+    fog: np.ndarray
+
+    @classmethod
+    def project(cls, prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shading) -> _SeenPrisms:
+        base, base_depth = camera.project(np.column_stack([prisms.verts, prisms.z0[geo.part_of]]))
+        top, top_depth = camera.project(np.column_stack([prisms.verts, prisms.z1[geo.part_of]]))
+        parts = _visible_parts(prisms, camera, base, top, np.minimum(base_depth, top_depth))
+        fog = np.zeros(len(prisms))
+        fog[parts] = shading.fog(geo.centre[parts])
+        return cls(prisms, geo, camera, shading, base, top, parts, fog)
 
 
 def _visible_parts(
@@ -215,20 +236,12 @@ def _order(
     return zip(kinds[order], np.concatenate([parts, crowns])[order], strict=True)
 
 
-def _wall_calls(
-    prisms: S.Prisms,
-    geo: Geometry,
-    camera: Camera,
-    shading: _Shading,
-    parts: np.ndarray,
-    base: np.ndarray,
-    top: np.ndarray,
-    fog: np.ndarray,
-) -> dict[int, list[WallCall]]:
+def _wall_calls(seen: _SeenPrisms) -> dict[int, list[WallCall]]:
     """part -> [(wall quad, colour, window quads, glass colour)], camera-facing walls far to near."""
-    C = camera.position
+    prisms, geo, shading, base, top, fog = seen.prisms, seen.geo, seen.shading, seen.base, seen.top, seen.fog
+    C = seen.camera.position
     visible = np.zeros(len(prisms), bool)
-    visible[parts] = True
+    visible[seen.parts] = True
     v = np.flatnonzero(visible[geo.part_of])
     v = v[(((C[:2] - prisms.verts[v]) * geo.normals[v]).sum(axis=1) > 0) & ~prisms.hidden[v]]
     if not len(v):
@@ -240,24 +253,17 @@ def _wall_calls(
     colours = shading.colours(prisms.wall[p], shade, fog[p])
     glass = shading.colours(GLASS + 0.25 * prisms.wall[p], shade, fog[p])
     quads = (np.stack([base[v], base[w], top[w], top[v]], axis=1) - 0.5).reshape(len(v), 8).tolist()
-    windows = _window_quads(prisms, camera, v, w, p, base, top)
+    windows = _window_quads(seen, v, w, p)
     calls: dict[int, list[WallCall]] = {}
     for k, part in enumerate(p.tolist()):
         calls.setdefault(part, []).append((quads[k], colours[k], windows[k], glass[k]))
     return calls
 
 
-def _window_quads(
-    prisms: S.Prisms,
-    camera: Camera,
-    v: np.ndarray,
-    w: np.ndarray,
-    p: np.ndarray,
-    base: np.ndarray,
-    top: np.ndarray,
-) -> list[list[list[float]]]:
+def _window_quads(seen: _SeenPrisms, v: np.ndarray, w: np.ndarray, p: np.ndarray) -> list[list[list[float]]]:
     """Per wall (from vertex ``v`` to ``w`` of part ``p``), one glass band per storey, when a storey is at
     least 5 (supersampled) pixels tall."""
+    prisms, base, top = seen.prisms, seen.base, seen.top
     storeys = ((prisms.z1[p] - prisms.z0[p] + 0.3) // S.STOREY_M).astype(int)
     tall = np.linalg.norm(top[v] - base[v], axis=1)
     counts = np.where((storeys >= 1) & ~prisms.ridge[p] & (tall >= 5 * storeys), storeys, 0)
@@ -274,32 +280,32 @@ def _window_quads(
     for c, (t, z) in enumerate(((0.07, lo), (0.93, lo), (0.93, hi), (0.07, hi))):
         corners[:, c, :2] = p0 + t * along
         corners[:, c, 2] = z
-    uv, _ = camera.project(corners.reshape(-1, 3))
+    uv, _ = seen.camera.project(corners.reshape(-1, 3))
     flat = (uv - 0.5).reshape(total, 8).tolist()
     ends = np.cumsum(counts).tolist()
     return [flat[e - n : e] for e, n in zip(ends, counts.tolist(), strict=True)]
 
 
-def _roof_calls(
-    prisms: S.Prisms, camera: Camera, shading: _Shading, parts: np.ndarray, top: np.ndarray, fog: np.ndarray
-) -> dict[int, list[DrawCall]]:
+def _roof_calls(seen: _SeenPrisms) -> dict[int, list[DrawCall]]:
     """part -> [(roof polygon, colour)]: flat roofs whole, pitched-looking ones as two lit halves."""
+    prisms, camera, parts, fog = seen.prisms, seen.camera, seen.parts, seen.fog
     if not camera.ortho:
         parts = parts[camera.position[2] > prisms.z1[parts]]  # a roof above the camera is not seen
-    colours = shading.colours(prisms.roof[parts].astype(np.float64), np.ones(len(parts)), fog[parts])
-    xy = top - 0.5
+    colours = seen.shading.colours(prisms.roof[parts].astype(np.float64), np.ones(len(parts)), fog[parts])
+    xy = seen.top - 0.5
     calls = {}
     for part, colour in zip(parts.tolist(), colours, strict=True):
         s, e = prisms.start[part], prisms.start[part + 1]
         if prisms.ridge[part] and e - s == 4:
-            calls[part] = _ridge_roof(prisms, camera, shading, part, fog[part])
+            calls[part] = _ridge_roof(seen, part)
         else:
             calls[part] = [(xy[s:e].ravel().tolist(), colour)]
     return calls
 
 
-def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog: float) -> list[DrawCall]:
-    """Two halves either side of the long axis, each lit as a 30° slope facing its side."""
+def _ridge_roof(seen: _SeenPrisms, p: int) -> list[DrawCall]:
+    """Part ``p``'s roof as two halves either side of its long axis, each lit as a 30° slope facing out."""
+    prisms, shading, fog = seen.prisms, seen.shading, seen.fog[p]
     v = prisms.verts[prisms.start[p] : prisms.start[p] + 4]
     if np.linalg.norm(v[1] - v[0]) < np.linalg.norm(v[2] - v[1]):
         v = np.roll(v, -1, axis=0)  # v0 -> v1 is now a long side
@@ -312,7 +318,7 @@ def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog
         np.tile(prisms.roof[p].astype(np.float64), (2, 1)), shading.shade(normals), np.full(2, fog)
     )
     corners = np.concatenate([halves.reshape(8, 2), np.full((8, 1), prisms.z1[p])], axis=1)
-    uv, _ = camera.project(corners)
+    uv, _ = seen.camera.project(corners)
     return list(zip((uv - 0.5).reshape(2, 8).tolist(), colours, strict=True))
 
 
