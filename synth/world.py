@@ -1,6 +1,6 @@
 """A world: its geo frame, 3-D content, ground raster and the locations of the benchmark.
 
-``build_world`` makes a procedural city from a seed; ``model.synth.raster.raster_world`` wraps a real
+``build_world`` makes a procedural city from a seed; ``synth.raster.raster_world`` wraps a real
 GeoTIFF (flat ground, no buildings). Both give a :class:`World` that the renderer and the writer use alike.
 """
 
@@ -8,15 +8,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from model.synth import scene as S
-from model.synth.city import plan_city
-from model.synth.geo import LocalFrame
-from model.synth.paint import paint_ground
-from model.synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
+from synth import scene as S
+from synth.city import plan_city
+from synth.geo import LocalFrame
+from synth.paint import paint_ground
+from synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
+
+if TYPE_CHECKING:
+    from synth.raster import RasterSource
 
 MAX_ID = 10_000  # ids are 4-digit strings
 IDS, ORIGIN = 401, 402
@@ -52,8 +55,8 @@ class World:
     locations: list[Location]
     kind: str
     ground: GroundPatch | None = None
-    source: Any = None
-    info: dict = field(default_factory=dict)
+    source: RasterSource | None = None
+    info: dict[str, Any] = field(default_factory=dict)
 
     def patch(self, location: Location) -> GroundPatch:
         """The ground around ``location`` (at least ``VIEW_RADIUS_M`` on every side)."""
@@ -66,7 +69,8 @@ class World:
         is kept; ``build_world(height_scale=...)`` repaints them)."""
         return dataclasses.replace(self, prisms=self.prisms.with_height_scale(scale))
 
-    def metadata(self) -> dict:
+    def metadata(self) -> dict[str, Any]:
+        """The ``world`` entry of synth.json: kind, origin, CRS, sun and the builder's own facts."""
         return {
             "kind": self.kind,
             "origin_lat": self.frame.lat0,

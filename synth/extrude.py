@@ -9,21 +9,27 @@ are shaded by their orientation to the sun; storeys get window bands when they a
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image, ImageDraw
 
-from model.synth import scene as S
-from model.synth.camera import HAZE_M, Camera, Look
+from synth import scene as S
+from synth.camera import HAZE_M, Camera, Look
+from synth.scene import RGB
 
 if TYPE_CHECKING:
-    from model.synth.world import World
+    from synth.world import World
 
 NEAR_M = 1.0
 FAR_M = 800.0  # beyond the farthest ground a drone view sees
 GLASS = np.array([38, 48, 64], np.float32)
+# One draw call: a flat xy list (polygon, or an ellipse's bounding box) and its colour.
+DrawCall = tuple[list[float], RGB]
+# One wall: its quad, its colour, the window quads on it and their glass colour.
+WallCall = tuple[list[float], RGB, list[list[float]], RGB]
 
 
 @dataclass
@@ -81,12 +87,12 @@ class _Painter:
         self.draw = ImageDraw.Draw(image)
         self.cover = ImageDraw.Draw(cover) if cover is not None else None
 
-    def polygon(self, xy: list[float], fill: tuple[int, int, int], solid: bool = True) -> None:
+    def polygon(self, xy: list[float], fill: RGB, solid: bool = True) -> None:
         self.draw.polygon(xy, fill=fill)
         if self.cover is not None and solid:
             self.cover.polygon(xy, fill=255)
 
-    def disc(self, box: list[float], fill: tuple[int, int, int]) -> None:
+    def disc(self, box: list[float], fill: RGB) -> None:
         self.draw.ellipse(box, fill=fill)
         if self.cover is not None:
             self.cover.ellipse(box, fill=0)  # crowns hide the buildings behind them
@@ -111,7 +117,7 @@ class _Shading:
         dot = normals @ self.sun[: normals.shape[1]]
         return (0.6 + 0.5 * np.maximum(dot, 0.0)) / self.flat
 
-    def colours(self, rgb: np.ndarray, shade: np.ndarray, fog: np.ndarray) -> list[tuple[int, int, int]]:
+    def colours(self, rgb: np.ndarray, shade: np.ndarray, fog: np.ndarray) -> list[RGB]:
         c = rgb * (shade * (1 - fog))[:, None] + self.haze * fog[:, None]
         return [tuple(v) for v in np.clip(c, 0, 255).astype(int).tolist()]
 
@@ -127,17 +133,13 @@ def draw_objects(
     prisms, trees = world.prisms, world.trees
     if not len(prisms) and not len(trees):
         return
-    painter, shading, geo = _Painter(image, cover), _Shading(world, camera, look), geometry(world)
-    base, base_depth = camera.project(np.column_stack([prisms.verts, prisms.z0[geo.part_of]]))
-    top, top_depth = camera.project(np.column_stack([prisms.verts, prisms.z1[geo.part_of]]))
-    parts = _visible_parts(prisms, camera, base, top, np.minimum(base_depth, top_depth))
-    fog = np.zeros(len(prisms))
-    fog[parts] = shading.fog(geo.centre[parts])
-    walls = {} if camera.ortho else _wall_calls(prisms, geo, camera, shading, parts, base, top, fog)
-    roofs = _roof_calls(prisms, camera, shading, parts, top, fog)
+    painter, shading = _Painter(image, cover), _Shading(world, camera, look)
+    seen = _SeenPrisms.project(prisms, geometry(world), camera, shading)
+    walls = {} if camera.ortho else _wall_calls(seen)
+    roofs = _roof_calls(seen)
     crowns, crown_uv, crown_r = _visible_trees(trees, camera)
     discs = _tree_calls(trees, camera, shading, crowns, crown_uv, crown_r)
-    for kind, index in _order(prisms, trees, geo, camera, parts, crowns):
+    for kind, index in _order(prisms, trees, seen.geo, camera, seen.parts, crowns):
         if kind == 0:
             for quad, colour, windows, glass in walls.get(index, ()):
                 painter.polygon(quad, colour)
@@ -150,7 +152,35 @@ def draw_objects(
                 painter.disc(box, colour)
 
 
-def _visible_parts(prisms: S.Prisms, camera: Camera, base, top, depth) -> np.ndarray:
+@dataclass(frozen=True)
+class _SeenPrisms:
+    """The world's prisms as one view sees them, what its wall, window and roof calls are made from:
+    ``base`` and ``top`` are the pixels of every vertex at its part's bottom and top, ``parts`` the parts in
+    view and ``fog`` the haze of every part (0 out of view)."""
+
+    prisms: S.Prisms
+    geo: Geometry
+    camera: Camera
+    shading: _Shading
+    base: np.ndarray
+    top: np.ndarray
+    parts: np.ndarray
+    fog: np.ndarray
+
+    @classmethod
+    def project(cls, prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shading) -> _SeenPrisms:
+        base, base_depth = camera.project(np.column_stack([prisms.verts, prisms.z0[geo.part_of]]))
+        top, top_depth = camera.project(np.column_stack([prisms.verts, prisms.z1[geo.part_of]]))
+        parts = _visible_parts(prisms, camera, base, top, np.minimum(base_depth, top_depth))
+        fog = np.zeros(len(prisms))
+        fog[parts] = shading.fog(geo.centre[parts])
+        return cls(prisms, geo, camera, shading, base, top, parts, fog)
+
+
+def _visible_parts(
+    prisms: S.Prisms, camera: Camera, base: np.ndarray, top: np.ndarray, depth: np.ndarray
+) -> np.ndarray:
+    """Parts whose projection (``base`` and ``top`` pixels of every vertex) overlaps the view."""
     if not len(prisms):
         return np.zeros(0, np.int64)
     starts = prisms.start[:-1]
@@ -168,7 +198,8 @@ def _visible_parts(prisms: S.Prisms, camera: Camera, base, top, depth) -> np.nda
     return np.flatnonzero(ok)
 
 
-def _visible_trees(trees: S.Trees, camera: Camera):
+def _visible_trees(trees: S.Trees, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trees whose crown is in view: their indices, crown centre pixels and radii in pixels."""
     if not len(trees):
         return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
     centre = np.column_stack([trees.xy, trees.top - trees.radius])
@@ -183,7 +214,9 @@ def _visible_trees(trees: S.Trees, camera: Camera):
     return index, uv[index], radius[index]
 
 
-def _order(prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, parts, crowns):
+def _order(
+    prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, parts: np.ndarray, crowns: np.ndarray
+) -> Iterator[tuple[int, int]]:
     """(kind, index) pairs far to near: kind 0 = building part, 1 = tree."""
     group = prisms.group[parts]
     tree_centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
@@ -203,11 +236,12 @@ def _order(prisms: S.Prisms, trees: S.Trees, geo: Geometry, camera: Camera, part
     return zip(kinds[order], np.concatenate([parts, crowns])[order], strict=True)
 
 
-def _wall_calls(prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shading, parts, base, top, fog):
+def _wall_calls(seen: _SeenPrisms) -> dict[int, list[WallCall]]:
     """part -> [(wall quad, colour, window quads, glass colour)], camera-facing walls far to near."""
-    C = camera.position
+    prisms, geo, shading, base, top, fog = seen.prisms, seen.geo, seen.shading, seen.base, seen.top, seen.fog
+    C = seen.camera.position
     visible = np.zeros(len(prisms), bool)
-    visible[parts] = True
+    visible[seen.parts] = True
     v = np.flatnonzero(visible[geo.part_of])
     v = v[(((C[:2] - prisms.verts[v]) * geo.normals[v]).sum(axis=1) > 0) & ~prisms.hidden[v]]
     if not len(v):
@@ -219,15 +253,17 @@ def _wall_calls(prisms: S.Prisms, geo: Geometry, camera: Camera, shading: _Shadi
     colours = shading.colours(prisms.wall[p], shade, fog[p])
     glass = shading.colours(GLASS + 0.25 * prisms.wall[p], shade, fog[p])
     quads = (np.stack([base[v], base[w], top[w], top[v]], axis=1) - 0.5).reshape(len(v), 8).tolist()
-    windows = _window_quads(prisms, camera, v, w, p, base, top)
-    calls: dict[int, list] = {}
+    windows = _window_quads(seen, v, w, p)
+    calls: dict[int, list[WallCall]] = {}
     for k, part in enumerate(p.tolist()):
         calls.setdefault(part, []).append((quads[k], colours[k], windows[k], glass[k]))
     return calls
 
 
-def _window_quads(prisms: S.Prisms, camera: Camera, v, w, p, base, top) -> list[list[list[float]]]:
-    """Per wall, one glass band per storey, when a storey is at least 5 (supersampled) pixels tall."""
+def _window_quads(seen: _SeenPrisms, v: np.ndarray, w: np.ndarray, p: np.ndarray) -> list[list[list[float]]]:
+    """Per wall (from vertex ``v`` to ``w`` of part ``p``), one glass band per storey, when a storey is at
+    least 5 (supersampled) pixels tall."""
+    prisms, base, top = seen.prisms, seen.base, seen.top
     storeys = ((prisms.z1[p] - prisms.z0[p] + 0.3) // S.STOREY_M).astype(int)
     tall = np.linalg.norm(top[v] - base[v], axis=1)
     counts = np.where((storeys >= 1) & ~prisms.ridge[p] & (tall >= 5 * storeys), storeys, 0)
@@ -244,30 +280,32 @@ def _window_quads(prisms: S.Prisms, camera: Camera, v, w, p, base, top) -> list[
     for c, (t, z) in enumerate(((0.07, lo), (0.93, lo), (0.93, hi), (0.07, hi))):
         corners[:, c, :2] = p0 + t * along
         corners[:, c, 2] = z
-    uv, _ = camera.project(corners.reshape(-1, 3))
+    uv, _ = seen.camera.project(corners.reshape(-1, 3))
     flat = (uv - 0.5).reshape(total, 8).tolist()
     ends = np.cumsum(counts).tolist()
     return [flat[e - n : e] for e, n in zip(ends, counts.tolist(), strict=True)]
 
 
-def _roof_calls(prisms: S.Prisms, camera: Camera, shading: _Shading, parts, top, fog) -> dict[int, list]:
+def _roof_calls(seen: _SeenPrisms) -> dict[int, list[DrawCall]]:
     """part -> [(roof polygon, colour)]: flat roofs whole, pitched-looking ones as two lit halves."""
+    prisms, camera, parts, fog = seen.prisms, seen.camera, seen.parts, seen.fog
     if not camera.ortho:
         parts = parts[camera.position[2] > prisms.z1[parts]]  # a roof above the camera is not seen
-    colours = shading.colours(prisms.roof[parts].astype(np.float64), np.ones(len(parts)), fog[parts])
-    xy = top - 0.5
+    colours = seen.shading.colours(prisms.roof[parts].astype(np.float64), np.ones(len(parts)), fog[parts])
+    xy = seen.top - 0.5
     calls = {}
     for part, colour in zip(parts.tolist(), colours, strict=True):
         s, e = prisms.start[part], prisms.start[part + 1]
         if prisms.ridge[part] and e - s == 4:
-            calls[part] = _ridge_roof(prisms, camera, shading, part, fog[part])
+            calls[part] = _ridge_roof(seen, part)
         else:
             calls[part] = [(xy[s:e].ravel().tolist(), colour)]
     return calls
 
 
-def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog: float) -> list:
-    """Two halves either side of the long axis, each lit as a 30° slope facing its side."""
+def _ridge_roof(seen: _SeenPrisms, p: int) -> list[DrawCall]:
+    """Part ``p``'s roof as two halves either side of its long axis, each lit as a 30° slope facing out."""
+    prisms, shading, fog = seen.prisms, seen.shading, seen.fog[p]
     v = prisms.verts[prisms.start[p] : prisms.start[p] + 4]
     if np.linalg.norm(v[1] - v[0]) < np.linalg.norm(v[2] - v[1]):
         v = np.roll(v, -1, axis=0)  # v0 -> v1 is now a long side
@@ -280,11 +318,13 @@ def _ridge_roof(prisms: S.Prisms, camera: Camera, shading: _Shading, p: int, fog
         np.tile(prisms.roof[p].astype(np.float64), (2, 1)), shading.shade(normals), np.full(2, fog)
     )
     corners = np.concatenate([halves.reshape(8, 2), np.full((8, 1), prisms.z1[p])], axis=1)
-    uv, _ = camera.project(corners)
+    uv, _ = seen.camera.project(corners)
     return list(zip((uv - 0.5).reshape(2, 8).tolist(), colours, strict=True))
 
 
-def _tree_calls(trees: S.Trees, camera: Camera, shading: _Shading, crowns, uv, radius) -> dict[int, list]:
+def _tree_calls(
+    trees: S.Trees, camera: Camera, shading: _Shading, crowns: np.ndarray, uv: np.ndarray, radius: np.ndarray
+) -> dict[int, list[DrawCall]]:
     """tree -> [(ellipse box, colour)]: the crown, and a lit cap towards the sun on crowns big enough."""
     centre = np.column_stack([trees.xy[crowns], trees.top[crowns] - trees.radius[crowns]])
     lit_uv, _ = camera.project(centre + 0.35 * trees.radius[crowns, None] * shading.sun)

@@ -16,17 +16,18 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from PIL import Image
 from tqdm import tqdm
 
 from model.geotags import COLUMNS as GEOTAG_COLUMNS
-from model.synth import scene as S
-from model.synth.camera import RINGS, drone_views, satellite_view
-from model.synth.geo import footprint_geojson
-from model.synth.render import SUPERSAMPLE, render_view
-from model.synth.scene import Location, SynthError
-from model.synth.world import World, build_world
+from synth import scene as S
+from synth.camera import RINGS, drone_views, satellite_view
+from synth.geo import footprint_geojson
+from synth.render import SUPERSAMPLE, render_view
+from synth.scene import Location, SynthError
+from synth.world import World, build_world
 
 VERSION = 1
 JPEG_QUALITY = 90
@@ -74,12 +75,12 @@ def load_world(config: SynthConfig) -> World:
     counts = (config.train_locations, config.test_locations, config.distractors)
     if config.world is None:
         return build_world(config.seed, *counts)
-    from model.synth.raster import raster_world  # rasterio only when asked for
+    from synth.raster import raster_world  # rasterio only when asked for
 
     return raster_world(config.world, config.seed, *counts)
 
 
-def generate(config: SynthConfig, progress: bool = True) -> dict:
+def generate(config: SynthConfig, progress: bool = True) -> dict[str, Any]:
     """Render and write the whole set; returns the synth.json content."""
     config.validate()
     out = Path(config.out)
@@ -119,7 +120,8 @@ def _clear_out(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def metadata(world: World, config: SynthConfig) -> dict:
+def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
+    """The content of synth.json: the generator, its parameters, sizes and the world's metadata."""
     params = asdict(config)
     for key in ("out", "workers", "overwrite", "world"):
         params.pop(key)
@@ -161,7 +163,7 @@ def location_files(world: World, location: Location, config: SynthConfig) -> dic
     return files
 
 
-_STATE: dict = {}
+_STATE: dict[str, Any] = {}  # each render process's world and config (set once by _init_worker)
 
 
 def _init_worker(world: World, config: SynthConfig) -> None:

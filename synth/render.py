@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageChops, ImageEnhance, ImageFilter
 
-from model.synth.camera import HAZE_M, Camera, Look, View
-from model.synth.extrude import draw_objects
-from model.synth.scene import GroundPatch
+from synth.camera import HAZE_M, Camera, Look, View
+from synth.extrude import draw_objects
+from synth.scene import GroundPatch
 
 if TYPE_CHECKING:
-    from model.synth.world import World
+    from synth.world import World
 
 SUPERSAMPLE = 2
 BLEND = 0.25  # half-width, in pyramid levels, of the soft switch between two levels
@@ -95,7 +95,9 @@ def _ground_perspective(patch: GroundPatch, camera: Camera, look: Look) -> Image
     return image
 
 
-def _level_and_distance(patch: GroundPatch, camera: Camera, to_ground: np.ndarray, grid: int = 33):
+def _level_and_distance(
+    patch: GroundPatch, camera: Camera, to_ground: np.ndarray, grid: int = 33
+) -> tuple[np.ndarray, np.ndarray]:
     """Mip level (log2 of texels per pixel) and camera distance of the ground seen, on a coarse grid."""
     n = camera.size
     u, v = np.meshgrid(np.linspace(0, n, grid), np.linspace(0, n, grid))
