@@ -48,7 +48,7 @@ from index.store import (
     write_gallery,
     write_manifest,
 )
-from model.train import Processes, start_processes
+from model.runtime import Processes, start_processes
 
 PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)
 

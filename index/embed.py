@@ -15,6 +15,7 @@ from PIL import Image
 from model.checkpoint import file_sha256, load_checkpoint
 from model.config import ModelConfig
 from model.network import ASANet
+from model.runtime import resolve_device
 from model.transforms import EvalTransform
 
 
@@ -26,11 +27,12 @@ class Embedder:
     flip: bool = True
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", flip: bool = True) -> Embedder:
-        """Load a checkpoint (CheckpointError on a bad file) in eval mode on `device`."""
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        return cls(load_checkpoint(path, device), file_sha256(path), torch.device(device), flip)
+    def from_checkpoint(
+        cls, path: str | Path, device: str | torch.device = "cpu", flip: bool = True
+    ) -> Embedder:
+        """Load a checkpoint (CheckpointError on a bad file) in eval mode on `device` ("auto" allowed)."""
+        resolved = resolve_device(device)
+        return cls(load_checkpoint(path, resolved), file_sha256(path), resolved, flip)
 
     @property
     def config(self) -> ModelConfig:

@@ -268,16 +268,17 @@ def evaluate_checkpoint(
     data_root: str | Path,
     batch_size: int = 64,
     workers: int = 2,
-    device: str | None = None,
+    device: str = "auto",
     flip: bool = True,
     geotags: str | Path | None = None,
 ) -> dict[str, dict[str, float]]:
     """`evaluate_model` for a checkpoint file (and a geotag table path)."""
     from model.checkpoint import load_checkpoint
+    from model.runtime import resolve_device
 
     tags = read_geotags(geotags) if geotags else None  # read first: a bad table fails before inference
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    return evaluate_model(load_checkpoint(checkpoint, dev), data_root, batch_size, workers, flip, tags)
+    model = load_checkpoint(checkpoint, resolve_device(device))
+    return evaluate_model(model, data_root, batch_size, workers, flip, tags)
 
 
 def format_table(results: dict[str, dict[str, float]]) -> str:
@@ -311,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     parser.add_argument(
         "--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation"
     )

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
-import os
 import random
 import sys
 import time
@@ -28,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 import yaml
 from pydantic import ValidationError
 from safetensors.torch import load_file
@@ -39,6 +37,7 @@ from model.config import TrainConfig
 from model.data import DatasetError, SatelliteRepeatSampler, University1652Train
 from model.losses import asa_loss
 from model.network import ASANet
+from model.runtime import Processes, start_processes, stop_processes
 from model.vit import load_pretrained
 
 STATE_FILE = "last.state.pt"
@@ -107,39 +106,7 @@ def config_differences(saved: TrainConfig, current: TrainConfig) -> list[str]:
     ]
 
 
-# --- processes and devices ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Processes:
-    rank: int
-    world_size: int
-    device: torch.device
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-def start_processes(device_setting: str) -> Processes:
-    """Join the torchrun process group when WORLD_SIZE > 1 (nccl on CUDA, gloo on CPU); pick the device."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device_setting == "auto":
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        device = torch.device(device_setting)
-    if device.type == "cuda":
-        device = torch.device("cuda", local_rank if world_size > 1 else (device.index or 0))
-        torch.cuda.set_device(device)
-    if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return Processes(rank, world_size, device)
+# --- reproducibility ----------------------------------------------------------------------------------------
 
 
 def seed_everything(seed: int) -> None:
@@ -378,8 +345,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False) -> ASA
                 log.write(json.dumps(record) + "\n")
             summary = ", ".join(f"{k} {v:.4f}" for k, v in record["loss"].items())
             print(f"epoch {trainer.epoch}: {summary}; {record['images_per_s']:.1f} img/s", file=sys.stderr)
-    if processes.distributed:
-        dist.barrier()
+    processes.barrier()
     return trainer.model
 
 
@@ -394,8 +360,7 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
         geotags = read_geotags(data.test_geotags) if data.test_geotags else None
         result = evaluate_model(trainer.model, data.test_root, workers=data.workers, geotags=geotags)
         trainer.wrapped.train()
-    if trainer.processes.distributed:
-        dist.barrier()
+    trainer.processes.barrier()
     return result
 
 
@@ -432,8 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"asa-train: error: {exc}", file=sys.stderr)
         return 2
     finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        stop_processes()
     return 0
 
 
