@@ -1,9 +1,9 @@
 """Index build throughput (tiles/s) vs the bare descriptor throughput of the same model.
 
-The build side is the real embedding loop of `asa-index build` (`index.build.embed_partitions`): GeoTIFF
-windows read and resized in DataLoader workers, batched `describe()` in the main process. The bare side is
-`describe()` alone on ready-made tensors of the same batch size, the same number of images. The ratio
-says how much decoding and tiling cost on top of the model (goal: >= 0.9).
+The build side is the real embedding loop of `asa-index build` (`index.build.embedding.embed_partitions`):
+GeoTIFF windows read and resized in DataLoader workers, batched `describe()` in the main process. The bare
+side is `describe()` alone on ready-made tensors of the same batch size, the same number of images. The
+ratio says how much decoding and tiling cost on top of the model (goal: >= 0.9).
 
 The raster is generated: a JPEG-compressed, 256-px-tiled RGB GeoTIFF in EPSG:2056 at 0.5 m/px, with a
 texture made of random blocks, so that decoding does real work. Tiles: 140 m every 70 m.
@@ -25,12 +25,14 @@ import torch
 from common import machine, report
 from rasterio.transform import from_origin
 
-from index.build import BuildOptions, embed_partitions
+from index.build.embedding import embed_partitions
+from index.build.plan import BuildOptions, BuildRun
 from index.embed import Embedder
 from index.geotiff import plan_tiles
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256, save_checkpoint
 from model.config import ModelConfig
 from model.network import ASANet
+from model.runtime import Processes
 
 TILE_M, STRIDE_M, GSD_M = 140.0, 70.0, 0.5
 
@@ -79,6 +81,7 @@ def bench_model(
     embedder = embedder_for(model, size, folder)
     records = plan_tiles(raster, TILE_M, STRIDE_M)[:tiles]
     options = BuildOptions(view="satellite", batch_size=batch, workers=workers, partition_size=batch * 8)
+    processes = Processes(rank=0, world_size=1, device=embedder.device)
     images = torch.randn(batch, 3, embedder.config.img_size, embedder.config.img_size)
     embedder.describe_tensors(images)  # warm-up
 
@@ -90,8 +93,10 @@ def bench_model(
 
     def build() -> float:
         with tempfile.TemporaryDirectory(dir=folder) as work:
+            out = Path(work) / "index"  # never written: only the embedding stage runs
+            run = BuildRun(out, records, embedder, options, Path(work), processes, progress=False)
             start = time.perf_counter()
-            embed_partitions(records, embedder, options, Path(work), progress=False)
+            embed_partitions(run)
             return len(records) / (time.perf_counter() - start)
 
     bare_rates, build_rates = [], []

@@ -137,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from index.build import BuildOptions, build_index
+    from index.build.plan import BuildOptions
+    from index.build.runner import build_index
     from index.faiss_index import parse_memory
     from index.sources import GeoTiffOptions, SourceError, Sources
     from index.store import read_manifest

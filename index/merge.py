@@ -3,23 +3,14 @@ combined into one; ids are renumbered shard after shard, so they stay unique and
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
 import faiss
 
 from index.gallery import GalleryIndex
-from index.publish import check_replaceable, staged_directory
-from index.store import (
-    FAISS_FILE,
-    SQLITE_FILE,
-    TRAINED_FILE,
-    IndexFormatError,
-    Manifest,
-    write_gallery,
-    write_manifest,
-)
+from index.publish import check_replaceable, publish_index
+from index.store import TRAINED_FILE, IndexFormatError, Manifest
 
 # Manifest fields that must agree for shards to be one index.
 MUST_MATCH = ("view", "checkpoint_sha256", "model", "flip", "dim", "metric", "factory", "trained_sha256")
@@ -70,12 +61,10 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
                 "sources": [f"merged:{s.path}" for s in shards],
             }
         )
-        with staged_directory(out) as staging:
-            faiss.write_index(merged, str(staging / FAISS_FILE))
-            if (shards[0].path / TRAINED_FILE).is_file():
-                shutil.copyfile(shards[0].path / TRAINED_FILE, staging / TRAINED_FILE)
-            write_gallery(staging / SQLITE_FILE, (r for s in shards for r in s.table.all_records()))
-            return write_manifest(staging, manifest, started)
+        trained_file = shards[0].path / TRAINED_FILE  # the shards share it: check_compatible
+        trained = trained_file.read_bytes() if trained_file.is_file() else None
+        records = (r for s in shards for r in s.table.all_records())
+        return publish_index(out, merged, records, manifest, started, trained)
     finally:
         for shard in shards:
             shard.close()

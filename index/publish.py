@@ -1,4 +1,5 @@
-"""Replacing a directory atomically: a reader sees the old index or the new one, never a mixture."""
+"""Publishing an index directory: written in full into a staging sibling, then swapped in atomically, so
+that a reader sees the old index or the new one, never a mixture."""
 
 from __future__ import annotations
 
@@ -7,9 +8,24 @@ import ctypes.util
 import json
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import faiss
+
+from index.records import GalleryRecord
+from index.store import (
+    FAISS_FILE,
+    FORMAT,
+    MANIFEST_FILE,
+    SQLITE_FILE,
+    TRAINED_FILE,
+    IndexFormatError,
+    Manifest,
+    write_gallery,
+    write_manifest,
+)
 
 _RENAME_EXCHANGE = 2  # linux/fs.h
 
@@ -29,8 +45,6 @@ def _exchange(a: Path, b: Path) -> bool:
 def check_replaceable(target: Path) -> None:
     """Only an absent path, an empty folder or an existing index may be replaced: an index build must never
     delete a folder of images that a user passed as --out by mistake."""
-    from index.store import FORMAT, MANIFEST_FILE, IndexFormatError
-
     if not target.exists():
         return
     if not target.is_dir():
@@ -83,3 +97,21 @@ def staged_directory(target: Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def publish_index(
+    out: Path,
+    index: faiss.Index,
+    records: Iterable[GalleryRecord],
+    manifest: Manifest,
+    started: float,
+    trained: bytes | None = None,
+) -> Manifest:
+    """Write a whole index (FAISS file, trained quantizer if any, gallery table, the manifest last) and
+    publish it as `out`; returns the manifest stamped with the build time since `started`."""
+    with staged_directory(out) as staging:
+        faiss.write_index(index, str(staging / FAISS_FILE))
+        if trained is not None:
+            (staging / TRAINED_FILE).write_bytes(trained)
+        write_gallery(staging / SQLITE_FILE, records)
+        return write_manifest(staging, manifest, started)

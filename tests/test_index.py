@@ -19,7 +19,8 @@ import torch
 import torch.multiprocessing as mp
 from PIL import Image
 
-from index.build import BuildOptions, build_index, plan_hash, work_directory
+from index.build.plan import BuildOptions, plan_hash, work_directory
+from index.build.runner import build_index
 from index.cli import main as index_main
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
@@ -160,12 +161,12 @@ def test_failed_merge_keeps_the_old_index_and_no_staging(synth, satellite_index,
     build(tmp_path / "shard", gallery_sources(synth), view="satellite")
     out = tmp_path / "merged"
     subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
-    import index.merge as merge_module
+    import index.publish as publish_module
 
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(merge_module, "write_gallery", fail)
+    monkeypatch.setattr(publish_module, "write_gallery", fail)
     with pytest.raises(OSError, match="disk full"):
         merge_indexes(out, [satellite_index, tmp_path / "shard"])
     assert len(GalleryIndex.open(out)) == len(GalleryIndex.open(satellite_index))
@@ -198,12 +199,12 @@ def test_rebuild_replaces_and_failed_build_keeps_old(synth, satellite_index, tmp
     out = tmp_path / "index"
     subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
     before = vectors_of(out)
-    import index.build as build_module
+    import index.publish as publish_module
 
     def fail(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(build_module, "write_gallery", fail)
+    monkeypatch.setattr(publish_module, "write_gallery", fail)
     with pytest.raises(RuntimeError, match="disk full"):
         build(out, gallery_sources(synth, "drone"), view="drone")
     old = GalleryIndex.open(out)

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from index.build import BuildOptions, build_index
+from index.build.plan import BuildOptions
+from index.build.runner import build_index
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile

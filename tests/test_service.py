@@ -15,7 +15,8 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from index.build import BuildOptions, build_index
+from index.build.plan import BuildOptions
+from index.build.runner import build_index
 from index.sources import Sources
 from model.checkpoint import DEMO_CHECKPOINT
 from model.synth.writer import SynthConfig, generate

@@ -1,0 +1,161 @@
+"""Planning a build: its options, the records to embed, the partitions they fall into, and the work folder
+named by a hash of all that (where a resumed build finds the partitions already embedded)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from index.embed import Embedder
+from index.faiss_index import auto_factory, check_sample_size, new_index
+from index.publish import check_replaceable
+from index.records import GalleryRecord
+from index.sources import Sources
+from index.store import TRAINED_FILE, IndexFormatError, read_manifest
+from model.runtime import Processes
+
+PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)
+VIEWS = ("satellite", "drone")
+
+
+def _option(default: Any, help_text: str) -> Any:
+    """A BuildOptions field with the help text `asa-index build` shows for it."""
+    return field(default=default, metadata={"help": help_text})
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """How a gallery is indexed. `asa-index build` takes its defaults and help texts from these fields."""
+
+    view: str = field(
+        metadata={
+            "help": "which branch the gallery is: satellite tiles (/localize) or drone images (/navigate)",
+            "choices": VIEWS,
+        }
+    )
+    # a FAISS factory string, or "auto" (chosen by size and memory_budget)
+    factory: str = _option("Flat", "FAISS factory string, e.g. IVF1024,Flat or HNSW32")
+    memory_budget: int = _option(4 * 2**30, "for --auto: index memory budget, e.g. 512M or 16G")
+    batch_size: int = _option(32, "images per forward pass (partition-size must be a multiple)")
+    workers: int = _option(2, "DataLoader worker processes")
+    partition_size: int = _option(PARTITION_SIZE, "items per saved partition (the unit a resumed build skips)")
+    # reuse this index's trained (empty) quantizer: shards that merge
+    trained_from: Path | None = _option(None, "reuse this index's trained quantizer (for merging)")
+    # training sample for IVF / PQ (None: faiss_index.training_size)
+    train_size: int | None = _option(
+        None, "gallery vectors to train IVF / PQ on (default: 256 per IVF list, at least 10000)"
+    )
+
+
+@dataclass(frozen=True)
+class Partitions:
+    """`count` records cut into runs of `size` consecutive ones (the last may be shorter)."""
+
+    count: int
+    size: int
+
+    def __len__(self) -> int:
+        return -(-self.count // self.size)
+
+    def positions(self, p: int) -> range:
+        return range(p * self.size, min((p + 1) * self.size, self.count))
+
+
+@dataclass(frozen=True)
+class BuildRun:
+    """One build as every stage sees it: what is embedded, with which model, by which process, and where to."""
+
+    out: Path  # the index directory to publish
+    records: list[GalleryRecord]
+    embedder: Embedder
+    options: BuildOptions  # with "auto" resolved to a factory string
+    work: Path  # the embedded partitions, kept until the index is published
+    processes: Processes
+    sources: list[str] = field(default_factory=list)  # what was indexed, for the manifest
+    progress: bool = True
+    started: float = field(default_factory=time.perf_counter)  # the manifest's build_seconds count from here
+
+    @property
+    def partitions(self) -> Partitions:
+        return Partitions(len(self.records), self.options.partition_size)
+
+
+def plan_build(
+    out: Path,
+    sources: Sources,
+    checkpoint: str | Path,
+    options: BuildOptions,
+    processes: Processes,
+    *,
+    progress: bool,
+    started: float,
+) -> BuildRun:
+    """The run, with all that can be checked before embedding checked, and its work folder created."""
+    check_replaceable(out)  # before any work: never embed for minutes, then refuse
+    embedder = Embedder.from_checkpoint(checkpoint, processes.device)
+    if options.trained_from is not None:
+        check_trained_from(options.trained_from, embedder)
+    records = sources.records()
+    options = _resolve_factory(options, len(records), embedder.dim)
+    work = work_directory(out, plan_hash(records, embedder, options))
+    work.mkdir(parents=True, exist_ok=True)
+    return BuildRun(out, records, embedder, options, work, processes, sources.describe(), progress, started)
+
+
+def _resolve_factory(options: BuildOptions, count: int, dim: int) -> BuildOptions:
+    """Options with "auto" replaced by the factory chosen for the gallery size. An unusable factory string or
+    training sample fails here, before any embedding."""
+    if options.factory == "auto":
+        options = replace(options, factory=auto_factory(count, dim, options.memory_budget))
+    check_sample_size(new_index(options.factory, dim), options.train_size)
+    return options
+
+
+def check_trained_from(source: Path, embedder: Embedder) -> None:
+    """The index whose trained quantizer a shard reuses must have one, and fit this model."""
+    manifest = read_manifest(source)
+    if not (source / TRAINED_FILE).is_file():
+        raise IndexFormatError(
+            f"--trained-from {source}: a {manifest.factory} index has no trained quantizer"
+        )
+    if manifest.dim != embedder.dim or manifest.checkpoint_sha256 != embedder.checkpoint_sha256:
+        raise IndexFormatError(f"--trained-from {source}: built with another checkpoint or dimension")
+
+
+def plan_hash(records: list[GalleryRecord], embedder: Embedder, options: BuildOptions) -> str:
+    """Identifies the work: same records (files unchanged), checkpoint, preprocessing and partitioning ->
+    same partitions. A file rewritten under its old name changes the plan: no stale partition is reused."""
+    digest = hashlib.sha256()
+    header = [
+        embedder.checkpoint_sha256,
+        embedder.flip,
+        embedder.config.img_size,
+        options.partition_size,
+        options.batch_size,
+    ]
+    digest.update(json.dumps(header).encode())
+    versions: dict[str, list[int] | None] = {}  # a raster's many tiles share one stat
+    for r in records:
+        if r.path not in versions:
+            versions[r.path] = _file_version(r.path)
+        window = asdict(r.window) if r.window else None
+        digest.update(json.dumps([r.path, window, versions[r.path]]).encode())
+    return digest.hexdigest()
+
+
+def _file_version(path: str) -> list[int] | None:
+    """Size and modification time in ns; None for a missing file (its item is then reported unreadable)."""
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    return [stat.st_size, stat.st_mtime_ns]
+
+
+def work_directory(out: Path, plan: str) -> Path:
+    return out.parent / f".{out.name}.work-{plan[:16]}"

@@ -1,0 +1,45 @@
+"""`build_index`: the stages of a build, in order, on this process's share of the work."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+from index.build.assemble import assemble_index
+from index.build.embedding import embed_partitions, readable_items
+from index.build.plan import BuildOptions, BuildRun, plan_build
+from index.sources import Sources
+from index.store import Manifest
+from model.runtime import start_processes, stop_processes
+
+
+def build_index(
+    out: str | Path,
+    sources: Sources,
+    checkpoint: str | Path,
+    options: BuildOptions,
+    device: str = "auto",
+    progress: bool = True,
+) -> Manifest | None:
+    """The whole job. Returns the manifest on rank 0 (None on other ranks)."""
+    started = time.perf_counter()
+    processes = start_processes(device)
+    try:
+        out = Path(out).resolve()
+        run = plan_build(out, sources, checkpoint, options, processes, progress=progress, started=started)
+        return _embed_and_assemble(run)
+    finally:
+        if processes.distributed:
+            stop_processes()
+
+
+def _embed_and_assemble(run: BuildRun) -> Manifest | None:
+    embed_partitions(run)
+    run.processes.barrier()  # every partition saved before rank 0 reads them back
+    if not run.processes.is_main:
+        return None
+    records, vectors = readable_items(run)
+    manifest = assemble_index(run, records, vectors)
+    shutil.rmtree(run.work, ignore_errors=True)
+    return manifest
