@@ -26,7 +26,8 @@ from common import machine, report
 from rasterio.transform import from_origin
 
 from index.build.embedding import embed_partitions
-from index.build.plan import BuildOptions, BuildRun
+from index.build.options import BuildOptions
+from index.build.plan import BuildRun
 from index.embed import Embedder
 from index.geotiff import plan_tiles
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256, save_checkpoint

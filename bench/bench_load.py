@@ -32,7 +32,7 @@ from common import machine, report
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from index.build.plan import BuildOptions  # noqa: E402
+from index.build.options import BuildOptions  # noqa: E402
 from index.build.runner import build_index  # noqa: E402
 from index.embed import Embedder  # noqa: E402
 from index.sources import Sources  # noqa: E402

@@ -5,9 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import MISSING, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from index.build.options import BuildOptions
 from model.checkpoint import DEMO_CHECKPOINT
+
+if TYPE_CHECKING:
+    from index.sources import Sources
 
 PROG = "asa-index"
 
@@ -44,78 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, description="Build, inspect, query and merge gallery indexes."
     )
     commands = parser.add_subparsers(dest="command", required=True)
-
     build = commands.add_parser("build", help="embed a geo-tagged gallery into a new index directory")
     build.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
     build.add_argument(
         "--out", type=Path, required=True, help="index directory to write (replaced atomically)"
     )
-    build.add_argument(
-        "--view",
-        choices=("satellite", "drone"),
-        required=True,
-        help="which branch the gallery is: satellite tiles (/localize) or drone images (/navigate)",
-    )
-    build.add_argument(
-        "--images",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="DIR",
-        help="image folder (recursive); pair each with a --geotags table",
-    )
-    build.add_argument(
-        "--geotags",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="CSV",
-        help="table with id (or path), lat, lon[, footprint] for the matching --images",
-    )
-    build.add_argument(
-        "--geotiff", type=Path, nargs="+", default=[], metavar="FILE", help="orthomosaics to tile"
-    )
-    build.add_argument("--tile-size-m", type=_positive_float, help="GeoTIFF tile side in ground metres")
-    build.add_argument(
-        "--stride-m", type=_positive_float, help="GeoTIFF tile stride (default: the tile size)"
-    )
-    build.add_argument(
-        "--scales",
-        type=_positive_float,
-        nargs="+",
-        default=[1.0],
-        help="tile-size multipliers, e.g. 0.75 1 1.5",
-    )
-    build.add_argument("--max-nodata", type=float, default=0.5, help="skip tiles with more nodata than this")
-    build.add_argument(
-        "--flights",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="DIR",
-        help="UAV flight-record folder (EXIF GPS/time, optional pose table)",
-    )
-    build.add_argument(
-        "--index-key", default="Flat", help="FAISS factory string, e.g. IVF1024,Flat or HNSW32"
-    )
-    build.add_argument("--auto", action="store_true", help="pick the index type by gallery size and budget")
-    build.add_argument("--memory-budget", default="4G", help="for --auto: index memory budget (e.g. 4G)")
-    build.add_argument("--trained-from", type=Path, help="reuse this index's trained quantizer (for merging)")
-    build.add_argument(
-        "--train-size",
-        type=_positive_int,
-        help="gallery vectors to train IVF / PQ on (default: 256 per IVF list, at least 10000)",
-    )
-    build.add_argument("--batch-size", type=int, default=32)
-    build.add_argument(
-        "--partition-size",
-        type=int,
-        default=1024,
-        help="items per saved partition (the unit a resumed build skips)",
-    )
-    build.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
-    build.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    build.add_argument("--no-progress", action="store_true")
+    build.add_argument("--view", **_from_options("view"))
+    _add_source_options(build)
+    _add_index_options(build)
+    _add_embedding_options(build)
 
     info = commands.add_parser("info", help="print an index's manifest and counts")
     info.add_argument("index", type=Path)
@@ -136,12 +79,92 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _from_options(name: str, default: object = None) -> dict[str, object]:
+    """argparse keywords from the BuildOptions field `name`: its help text and its default (or `default`, the
+    same value as the command line spells it), shown in --help. A field without a default is required."""
+    spec = next(f for f in fields(BuildOptions) if f.name == name)
+    keywords = dict(spec.metadata)
+    if spec.default is MISSING:
+        return keywords | {"required": True}
+    keywords["default"] = spec.default if default is None else default
+    if keywords["default"] is not None:
+        keywords["help"] += " (default: %(default)s)"
+    return keywords
+
+
+def _add_repeated_folder(parser: argparse.ArgumentParser, flag: str, metavar: str, help_text: str) -> None:
+    parser.add_argument(flag, type=Path, action="append", default=[], metavar=metavar, help=help_text)
+
+
+def _add_source_options(build: argparse.ArgumentParser) -> None:
+    _add_repeated_folder(
+        build, "--images", "DIR", "image folder (recursive); pair each with a --geotags table"
+    )
+    _add_repeated_folder(
+        build, "--geotags", "CSV", "table with id (or path), lat, lon[, footprint] for the matching --images"
+    )
+    build.add_argument(
+        "--geotiff", type=Path, nargs="+", default=[], metavar="FILE", help="orthomosaics to tile"
+    )
+    build.add_argument("--tile-size-m", type=_positive_float, help="GeoTIFF tile side in ground metres")
+    build.add_argument(
+        "--stride-m", type=_positive_float, help="GeoTIFF tile stride (default: the tile size)"
+    )
+    build.add_argument(
+        "--scales",
+        type=_positive_float,
+        nargs="+",
+        default=[1.0],
+        help="tile-size multipliers, e.g. 0.75 1 1.5",
+    )
+    build.add_argument("--max-nodata", type=float, default=0.5, help="skip tiles with more nodata than this")
+    _add_repeated_folder(
+        build, "--flights", "DIR", "UAV flight-record folder (EXIF GPS/time, optional pose table)"
+    )
+
+
+def _add_index_options(build: argparse.ArgumentParser) -> None:
+    build.add_argument("--index-key", **_from_options("factory"))
+    build.add_argument("--auto", action="store_true", help="pick the index type by gallery size and budget")
+    memory = _from_options("memory_budget", _memory_text(BuildOptions.memory_budget))
+    build.add_argument("--memory-budget", **memory)
+    build.add_argument("--trained-from", type=Path, **_from_options("trained_from"))
+    build.add_argument("--train-size", type=_positive_int, **_from_options("train_size"))
+
+
+def _add_embedding_options(build: argparse.ArgumentParser) -> None:
+    build.add_argument("--batch-size", type=int, **_from_options("batch_size"))
+    build.add_argument("--partition-size", type=int, **_from_options("partition_size"))
+    build.add_argument("--workers", type=int, **_from_options("workers"))
+    build.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    build.add_argument("--no-progress", action="store_true")
+
+
+def _memory_text(size: int) -> str:
+    """Bytes as --memory-budget spells them: 4294967296 -> '4G'."""
+    for suffix, scale in (("T", 2**40), ("G", 2**30), ("M", 2**20), ("K", 2**10)):
+        if size % scale == 0:
+            return f"{size // scale}{suffix}"
+    return str(size)
+
+
 def run_build(args: argparse.Namespace) -> int:
-    from index.build.plan import BuildOptions
     from index.build.runner import build_index
-    from index.faiss_index import parse_memory
-    from index.sources import GeoTiffOptions, SourceError, Sources
-    from index.store import read_manifest
+
+    _check_build_arguments(args)
+    sources = _build_sources(args)
+    options = _build_options(args)
+    manifest = build_index(args.out, sources, args.checkpoint, options, args.device, not args.no_progress)
+    if manifest is not None:
+        print(
+            f"{args.out}: {manifest.count} {manifest.view} vectors, {manifest.factory}, "
+            f"{manifest.build_seconds:.1f} s"
+        )
+    return 0
+
+
+def _check_build_arguments(args: argparse.Namespace) -> None:
+    from index.sources import SourceError
 
     if len(args.images) != len(args.geotags):
         raise SourceError(
@@ -151,6 +174,11 @@ def run_build(args: argparse.Namespace) -> int:
         raise SourceError(
             "need --batch-size >= 1, --workers >= 0, --partition-size a multiple of --batch-size"
         )
+
+
+def _build_sources(args: argparse.Namespace) -> Sources:
+    from index.sources import GeoTiffOptions, SourceError, Sources
+
     tiling = None
     if args.geotiff:
         if args.tile_size_m is None:
@@ -163,10 +191,17 @@ def run_build(args: argparse.Namespace) -> int:
     )
     if not (sources.images or sources.geotiffs or sources.flights):
         raise SourceError("no source: give --images DIR --geotags CSV, --geotiff FILE..., or --flights DIR")
+    return sources
+
+
+def _build_options(args: argparse.Namespace) -> BuildOptions:
+    from index.faiss_index import parse_memory
+    from index.store import read_manifest
+
     factory = "auto" if args.auto else args.index_key
     if args.trained_from is not None:
         factory = read_manifest(args.trained_from).factory
-    options = BuildOptions(
+    return BuildOptions(
         view=args.view,
         factory=factory,
         memory_budget=parse_memory(args.memory_budget),
@@ -176,13 +211,6 @@ def run_build(args: argparse.Namespace) -> int:
         trained_from=args.trained_from,
         train_size=args.train_size,
     )
-    manifest = build_index(args.out, sources, args.checkpoint, options, args.device, not args.no_progress)
-    if manifest is not None:
-        print(
-            f"{args.out}: {manifest.count} {manifest.view} vectors, {manifest.factory}, "
-            f"{manifest.build_seconds:.1f} s"
-        )
-    return 0
 
 
 def format_info(manifest: dict, path: Path) -> str:

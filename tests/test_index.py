@@ -19,7 +19,8 @@ import torch
 import torch.multiprocessing as mp
 from PIL import Image
 
-from index.build.plan import BuildOptions, plan_hash, work_directory
+from index.build.options import BuildOptions
+from index.build.plan import plan_hash, work_directory
 from index.build.runner import build_index
 from index.cli import main as index_main
 from index.embed import Embedder

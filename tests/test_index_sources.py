@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from index.build.plan import BuildOptions
+from index.build.options import BuildOptions
 from index.build.runner import build_index
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near

@@ -15,7 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from index.build.plan import BuildOptions
+from index.build.options import BuildOptions
 from index.build.runner import build_index
 from index.sources import Sources
 from model.checkpoint import DEMO_CHECKPOINT

@@ -7,9 +7,10 @@ cross a partition, so a partition's descriptors do not depend on how many proces
 assembles the index in a temporary sibling directory and swaps it in: readers see the old index or the
 new one, never a half-written one.
 
-One module per stage, run in order by `runner.build_index` on one `plan.BuildRun`:
+`options.BuildOptions` is what a build is asked to do; one module per stage, run in order by
+`runner.build_index` on one `plan.BuildRun`:
 
-- `plan`: the options, the records, their partitions, the plan hash and the work folder;
+- `plan`: the records, their partitions, the checks made before embedding, the plan hash, the work folder;
 - `embedding`: the rank's unfinished partitions embedded and saved, then all of them read back;
 - `assemble`: the FAISS index trained, filled and measured, and published with its gallery table.
 """

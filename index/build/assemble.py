@@ -8,7 +8,8 @@ import hashlib
 import faiss
 import numpy as np
 
-from index.build.plan import BuildOptions, BuildRun
+from index.build.options import BuildOptions
+from index.build.plan import BuildRun
 from index.faiss_index import RecallSample, measure_recall, train_index, tune_search_params
 from index.publish import publish_index
 from index.records import GalleryRecord

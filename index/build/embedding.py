@@ -93,7 +93,8 @@ def embed_partitions(run: BuildRun) -> None:
     )
     for images, positions, ok in loader:
         p = int(positions[0]) // partitions.size
-        pending.setdefault(p, []).append((run.embedder.describe_tensors(images), positions.numpy(), ok.numpy()))
+        chunk = (run.embedder.describe_tensors(images), positions.numpy(), ok.numpy())
+        pending.setdefault(p, []).append(chunk)
         bar.update(len(positions))
         done = sum(len(chunk[1]) for chunk in pending[p])
         if done == len(partitions.positions(p)):
@@ -121,7 +122,7 @@ def load_partitions(work: Path, partitions: Partitions) -> tuple[np.ndarray, np.
 
 
 def readable_items(run: BuildRun) -> tuple[list[GalleryRecord], np.ndarray]:
-    """The records whose images could be read, with their descriptors; the others are reported and left out."""
+    """The records whose images could be read and their descriptors; the others are reported, left out."""
     vectors, ok = load_partitions(run.work, run.partitions)
     skipped = [r.path for r, good in zip(run.records, ok, strict=True) if not good]
     if skipped:

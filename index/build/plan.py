@@ -1,5 +1,6 @@
-"""Planning a build: its options, the records to embed, the partitions they fall into, and the work folder
-named by a hash of all that (where a resumed build finds the partitions already embedded)."""
+"""Planning a build: the records to embed, the partitions they fall into, the checks that can fail before
+any embedding, and the work folder named by a hash of all that (where a resumed build finds the partitions
+already embedded)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
+from index.build.options import BuildOptions
 from index.embed import Embedder
 from index.faiss_index import auto_factory, check_sample_size, new_index
 from index.publish import check_replaceable
@@ -18,38 +19,6 @@ from index.records import GalleryRecord
 from index.sources import Sources
 from index.store import TRAINED_FILE, IndexFormatError, read_manifest
 from model.runtime import Processes
-
-PARTITION_SIZE = 1024  # records per saved partition (a multiple of any sensible batch size)
-VIEWS = ("satellite", "drone")
-
-
-def _option(default: Any, help_text: str) -> Any:
-    """A BuildOptions field with the help text `asa-index build` shows for it."""
-    return field(default=default, metadata={"help": help_text})
-
-
-@dataclass(frozen=True)
-class BuildOptions:
-    """How a gallery is indexed. `asa-index build` takes its defaults and help texts from these fields."""
-
-    view: str = field(
-        metadata={
-            "help": "which branch the gallery is: satellite tiles (/localize) or drone images (/navigate)",
-            "choices": VIEWS,
-        }
-    )
-    # a FAISS factory string, or "auto" (chosen by size and memory_budget)
-    factory: str = _option("Flat", "FAISS factory string, e.g. IVF1024,Flat or HNSW32")
-    memory_budget: int = _option(4 * 2**30, "for --auto: index memory budget, e.g. 512M or 16G")
-    batch_size: int = _option(32, "images per forward pass (partition-size must be a multiple)")
-    workers: int = _option(2, "DataLoader worker processes")
-    partition_size: int = _option(PARTITION_SIZE, "items per saved partition (the unit a resumed build skips)")
-    # reuse this index's trained (empty) quantizer: shards that merge
-    trained_from: Path | None = _option(None, "reuse this index's trained quantizer (for merging)")
-    # training sample for IVF / PQ (None: faiss_index.training_size)
-    train_size: int | None = _option(
-        None, "gallery vectors to train IVF / PQ on (default: 256 per IVF list, at least 10000)"
-    )
 
 
 @dataclass(frozen=True)
@@ -68,7 +37,7 @@ class Partitions:
 
 @dataclass(frozen=True)
 class BuildRun:
-    """One build as every stage sees it: what is embedded, with which model, by which process, and where to."""
+    """One build as every stage sees it: what is embedded, by which model and process, and where to."""
 
     out: Path  # the index directory to publish
     records: list[GalleryRecord]

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from index.build.assemble import assemble_index
 from index.build.embedding import embed_partitions, readable_items
-from index.build.plan import BuildOptions, BuildRun, plan_build
+from index.build.options import BuildOptions
+from index.build.plan import BuildRun, plan_build
 from index.sources import Sources
 from index.store import Manifest
 from model.runtime import start_processes, stop_processes
