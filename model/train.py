@@ -1,4 +1,4 @@
-"""Training: the paper's recipe (FSRA's conventions) behind the `asa-train` command.
+"""Training: the paper's recipe (FSRA's conventions); the `asa-train` command is model/cli/train.py.
 
 One process, or several under `torchrun` (DistributedDataParallel: nccl on GPUs, gloo on CPU). Only rank 0
 writes logs and checkpoints. A run folder holds:
@@ -14,7 +14,6 @@ writes logs and checkpoints. A run folder holds:
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import json
 import random
@@ -34,10 +33,10 @@ from torch.nn.parallel import DistributedDataParallel
 
 from model.checkpoint import CheckpointError, read_metadata, save_checkpoint
 from model.config import TrainConfig
-from model.data import DatasetError, SatelliteRepeatSampler, University1652Train
+from model.data import SatelliteRepeatSampler, University1652Train
 from model.losses import asa_loss
 from model.network import ASANet
-from model.runtime import Processes, start_processes, stop_processes
+from model.runtime import Processes, start_processes
 from model.vit import load_pretrained
 
 STATE_FILE = "last.state.pt"
@@ -362,44 +361,3 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
         trainer.wrapped.train()
     trainer.processes.barrier()
     return result
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="asa-train", description="Train the two-branch ASA network.")
-    parser.add_argument(
-        "--config", type=Path, help="YAML config (see configs/); default: the run's saved one"
-    )
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set optim.epochs=10 (repeatable)")  # fmt: skip
-    parser.add_argument("--data", help="training data root (overrides data.root)")
-    parser.add_argument("--out", type=Path, help="run folder (default: runs/<config name>)")
-    parser.add_argument(
-        "--pretrained", help="ImageNet ViT weights for the backbone (overrides run.pretrained)"
-    )
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    overrides = list(args.set)
-    if args.data:
-        overrides.append(f"data.root={args.data}")
-    if args.pretrained:
-        overrides.append(f"run.pretrained={args.pretrained}")
-    out = args.out or Path("runs") / (args.config.stem if args.config else "default")
-    try:
-        if args.config is None and not (args.resume and (out / "config.yaml").is_file()):
-            raise ConfigError("--config is required (unless --resume finds the run's saved config.yaml)")
-        config = load_config(args.config or out / "config.yaml", overrides)
-        train(config, out, resume=args.resume)
-    except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
-        print(f"asa-train: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        stop_processes()
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

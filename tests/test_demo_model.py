@@ -5,7 +5,7 @@ import json
 import torch
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint
-from model.evaluate import main as eval_main
+from model.cli.evaluate import main as eval_main
 from model.synth.cli import main as synth_main
 
 

@@ -12,8 +12,9 @@ from conftest import give_trained_like_final_norm
 from PIL import Image
 
 from model.checkpoint import load_checkpoint, save_checkpoint
+from model.cli.evaluate import main
 from model.config import ModelConfig
-from model.evaluate import main, retrieval_metrics
+from model.evaluate import retrieval_metrics
 from model.network import ASANet
 from model.transforms import EvalTransform
 
@@ -96,7 +97,9 @@ def test_asa_eval_prints_both_directions_and_writes_json(test_tree, checkpoint, 
 
 def test_asa_eval_reports_user_errors_without_traceback(test_tree, checkpoint, tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "model.evaluate", *args], capture_output=True, text=True)
+        return subprocess.run(
+            [sys.executable, "-m", "model.cli.evaluate", *args], capture_output=True, text=True
+        )
 
     missing = run("--checkpoint", str(checkpoint), "--data", str(tmp_path))
     assert missing.returncode == 2 and "query_drone" in missing.stderr and "Traceback" not in missing.stderr

@@ -3,9 +3,9 @@
 import json
 from pathlib import Path
 
-from model.evaluate import main as eval_main
+from model.cli.evaluate import main as eval_main
+from model.cli.train import main as train_main
 from model.synth.cli import main as synth_main
-from model.train import main as train_main
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from index.cli import build_parser as index_parser
-from model.evaluate import build_parser as eval_parser
+from model.cli.evaluate import build_parser as eval_parser
+from model.cli.train import build_parser as train_parser
 from model.synth.cli import build_parser as synth_parser
-from model.train import build_parser as train_parser
 from service.cli import build_parser as serve_parser
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,7 +24,7 @@ PARSERS = {
     "asa-train": train_parser,
     "asa-serve": serve_parser,
 }
-MODULES = {"index.cli": "asa-index", "model.train": "asa-train", "service.cli": "asa-serve"}
+MODULES = {"index.cli": "asa-index", "model.cli.train": "asa-train", "service.cli": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
 
 

@@ -180,7 +180,7 @@ def test_two_process_ddp_ends_with_identical_weights(train_root, tmp_path):
 def test_cli_reports_bad_configs_without_traceback(tmp_path, train_root):
     def run(*args):
         env = os.environ | {"PYTHONPATH": str(REPO)}
-        command = [sys.executable, "-m", "model.train", *args]
+        command = [sys.executable, "-m", "model.cli.train", *args]
         return subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, env=env)
 
     bad = tmp_path / "bad.yaml"

@@ -1,0 +1,83 @@
+"""`asa-eval`: the command line of evaluation (model/evaluate.py)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model.evaluate import METRE_THRESHOLDS, METRIC_KEYS, evaluate_checkpoint
+
+
+def format_table(results: dict[str, dict[str, float]]) -> str:
+    header = f"{'direction':<18}" + "".join(f"{k:>9}" for k in METRIC_KEYS)
+    rows = [f"{name:<18}" + "".join(f"{m[k]:>9.2f}" for k in METRIC_KEYS) for name, m in results.items()]
+    lines = [header, *rows]
+    for name, m in results.items():
+        if "mean_m" in m:
+            shares = "  ".join(f"MA@{k}m {m[f'MA@{k}m']:.2f}%" for k in METRE_THRESHOLDS)
+            lines.append(
+                f"{name} top-1 error: mean {m['mean_m']:.1f} m, median {m['median_m']:.1f} m; {shares}"
+            )
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from model.checkpoint import DEMO_CHECKPOINT
+
+    parser = argparse.ArgumentParser(
+        prog="asa-eval",
+        description="Evaluate a checkpoint on a University-1652-layout test set (both directions).",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=DEMO_CHECKPOINT,
+        help="asa-geoloc .safetensors checkpoint (default: the demo model)",
+    )
+    parser.add_argument(
+        "--data", required=True, type=Path, help="dataset root (holding test/) or the test folder"
+    )
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    parser.add_argument(
+        "--no-flip", action="store_true", help="skip the horizontal-flip test-time augmentation"
+    )
+    parser.add_argument("--json", type=Path, default=None, help="also write the metrics to this JSON file")
+    parser.add_argument(
+        "--geotags", type=Path, default=None, help="geotags.csv: adds metre-level drone->satellite errors"
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    from model.checkpoint import CheckpointError
+    from model.data import DatasetError
+    from model.geotags import GeotagError
+
+    try:
+        results = evaluate_checkpoint(
+            args.checkpoint,
+            args.data,
+            args.batch_size,
+            args.workers,
+            args.device,
+            flip=not args.no_flip,
+            geotags=args.geotags,
+        )
+    except (CheckpointError, DatasetError, GeotagError) as exc:
+        print(f"asa-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(results))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
