@@ -92,15 +92,13 @@ def _from_options(name: str, default: object = None) -> dict[str, object]:
     return keywords
 
 
-def _add_repeated_folder(parser: argparse.ArgumentParser, flag: str, metavar: str, help_text: str) -> None:
+def _add_repeated_path(parser: argparse.ArgumentParser, flag: str, metavar: str, help_text: str) -> None:
     parser.add_argument(flag, type=Path, action="append", default=[], metavar=metavar, help=help_text)
 
 
 def _add_source_options(build: argparse.ArgumentParser) -> None:
-    _add_repeated_folder(
-        build, "--images", "DIR", "image folder (recursive); pair each with a --geotags table"
-    )
-    _add_repeated_folder(
+    _add_repeated_path(build, "--images", "DIR", "image folder (recursive); pair each with a --geotags table")
+    _add_repeated_path(
         build, "--geotags", "CSV", "table with id (or path), lat, lon[, footprint] for the matching --images"
     )
     build.add_argument(
@@ -118,7 +116,7 @@ def _add_source_options(build: argparse.ArgumentParser) -> None:
         help="tile-size multipliers, e.g. 0.75 1 1.5",
     )
     build.add_argument("--max-nodata", type=float, default=0.5, help="skip tiles with more nodata than this")
-    _add_repeated_folder(
+    _add_repeated_path(
         build, "--flights", "DIR", "UAV flight-record folder (EXIF GPS/time, optional pose table)"
     )
 
