@@ -1,4 +1,4 @@
-"""Training: the paper's recipe (FSRA's conventions) behind the `asa-train` command.
+"""Training: the paper's recipe (FSRA's conventions); the `asa-train` command is model/cli/train.py.
 
 One process, or several under `torchrun` (DistributedDataParallel: nccl on GPUs, gloo on CPU). Only rank 0
 writes logs and checkpoints. A run folder holds:
@@ -14,10 +14,8 @@ writes logs and checkpoints. A run folder holds:
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import json
-import os
 import random
 import sys
 import time
@@ -28,7 +26,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 import yaml
 from pydantic import ValidationError
 from safetensors.torch import load_file
@@ -36,9 +33,10 @@ from torch.nn.parallel import DistributedDataParallel
 
 from model.checkpoint import CheckpointError, read_metadata, save_checkpoint
 from model.config import TrainConfig
-from model.data import DatasetError, SatelliteRepeatSampler, University1652Train
+from model.data import SatelliteRepeatSampler, University1652Train
 from model.losses import asa_loss
 from model.network import ASANet
+from model.runtime import Processes, start_processes
 from model.vit import load_pretrained
 
 STATE_FILE = "last.state.pt"
@@ -107,39 +105,7 @@ def config_differences(saved: TrainConfig, current: TrainConfig) -> list[str]:
     ]
 
 
-# --- processes and devices ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Processes:
-    rank: int
-    world_size: int
-    device: torch.device
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-def start_processes(device_setting: str) -> Processes:
-    """Join the torchrun process group when WORLD_SIZE > 1 (nccl on CUDA, gloo on CPU); pick the device."""
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device_setting == "auto":
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        device = torch.device(device_setting)
-    if device.type == "cuda":
-        device = torch.device("cuda", local_rank if world_size > 1 else (device.index or 0))
-        torch.cuda.set_device(device)
-    if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return Processes(rank, world_size, device)
+# --- reproducibility ----------------------------------------------------------------------------------------
 
 
 def seed_everything(seed: int) -> None:
@@ -383,8 +349,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False) -> ASA
                 log.write(json.dumps(record) + "\n")
             summary = ", ".join(f"{k} {v:.4f}" for k, v in record["loss"].items())
             print(f"epoch {trainer.epoch}: {summary}; {record['images_per_s']:.1f} img/s", file=sys.stderr)
-    if processes.distributed:
-        dist.barrier()
+    processes.barrier()
     return trainer.model
 
 
@@ -399,48 +364,5 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
         geotags = read_geotags(data.test_geotags) if data.test_geotags else None
         result = evaluate_model(trainer.model, data.test_root, workers=data.workers, geotags=geotags)
         trainer.wrapped.train()
-    if trainer.processes.distributed:
-        dist.barrier()
+    trainer.processes.barrier()
     return result
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="asa-train", description="Train the two-branch ASA network.")
-    parser.add_argument(
-        "--config", type=Path, help="YAML config (see configs/); default: the run's saved one"
-    )
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set optim.epochs=10 (repeatable)")  # fmt: skip
-    parser.add_argument("--data", help="training data root (overrides data.root)")
-    parser.add_argument("--out", type=Path, help="run folder (default: runs/<config name>)")
-    parser.add_argument(
-        "--pretrained", help="ImageNet ViT weights for the backbone (overrides run.pretrained)"
-    )
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last epoch")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    overrides = list(args.set)
-    if args.data:
-        overrides.append(f"data.root={args.data}")
-    if args.pretrained:
-        overrides.append(f"run.pretrained={args.pretrained}")
-    out = args.out or Path("runs") / (args.config.stem if args.config else "default")
-    try:
-        if args.config is None and not (args.resume and (out / "config.yaml").is_file()):
-            raise ConfigError("--config is required (unless --resume finds the run's saved config.yaml)")
-        config = load_config(args.config or out / "config.yaml", overrides)
-        train(config, out, resume=args.resume)
-    except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
-        print(f"asa-train: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -10,7 +10,8 @@ import pytest
 import torch
 from PIL import Image
 
-from index.build import BuildOptions, build_index
+from index.build.options import BuildOptions
+from index.build.runner import build_index
 from index.embed import Embedder
 from index.sources import Sources
 from model.checkpoint import save_checkpoint

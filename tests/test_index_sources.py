@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from index.build import BuildOptions, build_index
+from index.build.options import BuildOptions
+from index.build.runner import build_index
 from index.cli import main as index_main
 from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
