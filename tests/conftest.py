@@ -1,17 +1,23 @@
-"""Shared test helpers."""
+"""Fixtures shared by the test modules (plain helpers are in tests/support/)."""
 
-import torch
+from __future__ import annotations
 
-from model.network import ASANet
+from pathlib import Path
+
+import pytest
+
+from index.embed import Embedder
+from model.checkpoint import DEMO_CHECKPOINT
+from tests.support.region import build_region
 
 
-def give_trained_like_final_norm(model: ASANet, seed: int = 0) -> ASANet:
-    """A fresh ViT ends in LayerNorm(weight 1, bias 0), which makes every patch's channel mean (ASA's Q)
-    zero up to rounding, so ASA's discrete choices are rounding noise. Trained and ImageNet weights are not
-    like that; tests that compare ASA outputs give the model a final norm like theirs."""
-    g = torch.Generator().manual_seed(seed)
-    norm = model.backbone.norm
-    with torch.no_grad():
-        norm.weight.copy_(1 + 0.5 * torch.randn(norm.weight.shape, generator=g))
-        norm.bias.copy_(0.5 * torch.randn(norm.bias.shape, generator=g))
-    return model
+@pytest.fixture(scope="session")
+def region(tmp_path_factory) -> Path:
+    """A tiny asa-synth region with its satellite and drone indexes; read-only (tests copy what they edit)."""
+    return build_region(tmp_path_factory.mktemp("region"))
+
+
+@pytest.fixture(scope="session")
+def embedder() -> Embedder:
+    """The committed demo model, on the CPU."""
+    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import httpx
 
-from tests.test_serve_cli import REPO, start_serve
+from tests.support import REPO
+from tests.support.servers import start_serve
 
 
 def run(*args: str) -> None:

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import give_trained_like_final_norm
 from PIL import Image
 
 from model.checkpoint import load_checkpoint, save_checkpoint
@@ -16,6 +15,7 @@ from model.config import ModelConfig
 from model.evaluate import main, retrieval_metrics
 from model.network import ASANet
 from model.transforms import EvalTransform
+from tests.support.models import give_trained_like_final_norm
 
 BUILDINGS = ["0003", "0017", "0420"]
 DISTRACTORS = ["0500", "0777"]

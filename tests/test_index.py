@@ -29,7 +29,7 @@ from index.sources import Sources, load_item_image
 from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
 from model.checkpoint import DEMO_CHECKPOINT
 from model.synth.writer import SynthConfig, generate
-from tests.test_train import free_port
+from tests.support.servers import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,7 +12,7 @@ from PIL import Image, ImageFile
 from PIL.TiffImagePlugin import IFDRational
 
 from index.flights import FlightRecordError, FlightRecordWarning, read_flight
-from tests.shared_data import shared_path
+from tests.support.shared_data import shared_path
 
 GPS_IFD, EXIF_IFD = 0x8825, 0x8769
 

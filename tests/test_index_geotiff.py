@@ -21,7 +21,7 @@ from rasterio.transform import Affine
 from index import geotiff
 from index.geotiff import GeoTiffError, plan_tiles, read_tile
 from index.records import Window
-from tests.shared_data import shared_path
+from tests.support.shared_data import shared_path
 
 GEOD = pyproj.Geod(ellps="WGS84")
 UTM32 = "EPSG:32632"  # central meridian 9°E: no grid convergence at easting 500 km

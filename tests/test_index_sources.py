@@ -14,7 +14,7 @@ from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile
 from index.sources import GeoTiffOptions, Sources, decode_image
 from model.checkpoint import DEMO_CHECKPOINT
-from tests.shared_data import shared_path
+from tests.support.shared_data import shared_path
 
 
 def build(out: Path, sources: Sources, view: str) -> GalleryIndex:

@@ -5,11 +5,11 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import give_trained_like_final_norm
 
 from model.config import ModelConfig
 from model.losses import asa_loss, cross_view_triplet, head_cross_entropy
 from model.network import ASANet, ClassBlock
+from tests.support.models import give_trained_like_final_norm
 
 TINY = ModelConfig(backbone="vit_micro", img_size=64, num_parts=2, num_classes=6)
 

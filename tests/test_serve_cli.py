@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import shutil
-import socket
-import subprocess
-import sys
-import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -19,18 +13,12 @@ from model.config import ModelConfig
 from model.network import ASANet
 from service.cli import build_parser, main, settings_from
 from service.settings import env_reference
-from tests.test_service import drone_photo, region  # noqa: F401 - the module fixture
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tests.support import REPO
+from tests.support.region import drone_photo
+from tests.support.servers import start_serve
 
 
-def test_command_line_beats_environment(region):  # noqa: F811
+def test_command_line_beats_environment(region):
     environ = {
         "ASA_SATELLITE_INDEX": str(region / "satellite"),
         "ASA_PORT": "9001",
@@ -42,7 +30,7 @@ def test_command_line_beats_environment(region):  # noqa: F811
     assert settings.max_batch_size == 4 and settings.checkpoint == DEMO_CHECKPOINT
 
 
-def test_index_mmap_is_on_by_default_and_can_be_switched_off(region):  # noqa: F811
+def test_index_mmap_is_on_by_default_and_can_be_switched_off(region):
     environ = {"ASA_SATELLITE_INDEX": str(region / "satellite")}
     assert settings_from(build_parser().parse_args([]), environ).index_mmap is True
     off = settings_from(build_parser().parse_args(["--index-mmap", "false"]), environ)
@@ -64,7 +52,7 @@ def run_main(argv: list[str], capsys) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-def test_bad_paths_stop_with_one_line(region, tmp_path, capsys):  # noqa: F811
+def test_bad_paths_stop_with_one_line(region, tmp_path, capsys):
     cases = [
         (["--satellite-index", str(tmp_path / "none")], "index directory not found"),
         (
@@ -84,7 +72,7 @@ def test_bad_paths_stop_with_one_line(region, tmp_path, capsys):  # noqa: F811
         assert code == 2 and message in err and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
 
 
-def test_index_from_another_checkpoint_is_refused(region, tmp_path, capsys):  # noqa: F811
+def test_index_from_another_checkpoint_is_refused(region, tmp_path, capsys):
     torch.manual_seed(1)
     other = save_checkpoint(
         tmp_path / "other.safetensors", ASANet(ModelConfig(backbone="vit_micro", img_size=64))
@@ -98,42 +86,8 @@ def test_index_from_another_checkpoint_is_refused(region, tmp_path, capsys):  # 
     assert code == 2 and "unreadable manifest" in err
 
 
-def wait_ready(url: str, job: subprocess.Popen, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if job.poll() is not None:
-            raise AssertionError(f"asa-serve exited with {job.returncode}")
-        try:
-            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise AssertionError("asa-serve never became ready")
-
-
-def start_serve(*args: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
-    """`asa-serve ARGS` on a free loopback port (stderr piped for inspection), once /readyz says ready."""
-    port = free_port()
-    environ = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    job = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--port", str(port), "--log-level", "warning", *args],
-        env=environ,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(url, job)
-    except AssertionError:
-        job.kill()
-        raise
-    return job, url
-
-
 @pytest.mark.parametrize("workers", [1, 2])
-def test_real_server_answers(region, workers):  # noqa: F811
+def test_real_server_answers(region, workers):
     env = {"ASA_SATELLITE_INDEX": str(region / "satellite"), "ASA_TORCH_THREADS": "1"}
     job, url = start_serve("--workers", str(workers), "--drone-index", str(region / "drone"), env=env)
     try:

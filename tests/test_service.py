@@ -8,79 +8,21 @@ import json
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from index.build import BuildOptions, build_index
-from index.sources import Sources
-from model.checkpoint import DEMO_CHECKPOINT
-from model.synth.writer import SynthConfig, generate
 from service.app import create_app
-from service.settings import ServiceSettings
-
-PROBLEM = "application/problem+json"
-
-
-@pytest.fixture(scope="module")
-def region(tmp_path_factory) -> Path:
-    """A tiny asa-synth region with its satellite and drone indexes; one drone image has no geotag."""
-    root = tmp_path_factory.mktemp("region")
-    generate(
-        SynthConfig(
-            root / "synth", seed=21, train_locations=0, test_locations=6, distractors=2, views=2, size=64
-        ),
-        progress=False,
-    )
-    synth = root / "synth"
-    stray = synth / "test" / "gallery_drone" / "unknown-place"
-    stray.mkdir()
-    Image.new("RGB", (64, 64), (40, 90, 40)).save(stray / "photo.jpg")
-    options = {"workers": 0, "batch_size": 8}
-    for view, folder in (("satellite", "gallery_satellite"), ("drone", "gallery_drone")):
-        sources = Sources(images=[(synth / "test" / folder, synth / "geotags.csv")])
-        build_index(root / view, sources, DEMO_CHECKPOINT, BuildOptions(view=view, **options), "cpu", False)
-    return root
-
-
-def settings(region: Path, **overrides) -> ServiceSettings:
-    values = {"satellite_index": region / "satellite", "drone_index": region / "drone", "torch_threads": 1}
-    return ServiceSettings(**{**values, **overrides})
+from tests.support.region import drone_photo, png_bytes, satellite_tile
+from tests.support.service import PROBLEM, assert_problem, settings
 
 
 @pytest.fixture(scope="module")
 def client(region):
     with TestClient(create_app(settings(region)), raise_server_exceptions=False) as c:
         yield c
-
-
-def drone_photo(region: Path, location: str = "0001") -> Path:
-    folders = sorted((region / "synth" / "test" / "query_drone").iterdir())
-    folder = next((f for f in folders if f.name == location), folders[0])
-    return sorted(folder.iterdir())[0]
-
-
-def satellite_tile(region: Path, index: int = 0) -> Path:
-    folder = sorted((region / "synth" / "test" / "gallery_satellite").iterdir())[index]
-    return next(folder.iterdir())
-
-
-def png_bytes(image: Image.Image, fmt: str = "PNG", **params) -> bytes:
-    buffer = io.BytesIO()
-    image.save(buffer, fmt, **params)
-    return buffer.getvalue()
-
-
-def assert_problem(response, status: int) -> dict:
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"] == PROBLEM
-    body = response.json()
-    assert body["status"] == status and body["title"] and body["detail"]
-    assert body["request_id"] == response.headers["x-request-id"]
-    return body
 
 
 # --- answers ------------------------------------------------------------------------------------------------

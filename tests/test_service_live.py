@@ -4,7 +4,6 @@ parameters that must never give a 5xx, 32 concurrent clients, API keys and CORS.
 from __future__ import annotations
 
 import asyncio
-import subprocess
 from pathlib import Path
 
 import httpx
@@ -16,26 +15,14 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from service.app import create_app
-from tests.test_serve_cli import REPO, start_serve
-from tests.test_service import drone_photo, png_bytes, region, satellite_tile, settings  # noqa: F401
-
-PROBLEM = "application/problem+json"
-
-
-def start_server(root: Path, *extra: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
-    """asa-serve over the region's satellite and drone indexes, one torch thread."""
-    return start_serve(
-        "--satellite-index",
-        str(root / "satellite"),
-        "--drone-index",
-        str(root / "drone"),
-        *extra,
-        env={"ASA_TORCH_THREADS": "1", **(env or {})},
-    )
+from tests.support import REPO
+from tests.support.region import drone_photo, png_bytes, satellite_tile
+from tests.support.servers import start_server
+from tests.support.service import PROBLEM, settings
 
 
 @pytest.fixture(scope="module")
-def live(region):  # noqa: F811
+def live(region):
     job, url = start_server(region, "--max-body-bytes", "2000000", "--queue-size", "256")
     with httpx.Client(base_url=url, timeout=60) as client:
         yield client
@@ -48,7 +35,7 @@ def image(mode: str = "RGB", size: tuple[int, int] = (64, 64), fmt: str = "PNG",
     return png_bytes(Image.new(mode, size), fmt, **params)
 
 
-def bad_inputs(region: Path) -> list[tuple[str, dict, int]]:  # noqa: F811
+def bad_inputs(region: Path) -> list[tuple[str, dict, int]]:
     """(name, request keyword arguments, expected status): at least 20 kinds."""
     jpeg = drone_photo(region).read_bytes()
     png = image("RGB", (64, 64))
@@ -91,7 +78,7 @@ def bad_inputs(region: Path) -> list[tuple[str, dict, int]]:  # noqa: F811
     ]
 
 
-def test_bad_input_battery(live, region):  # noqa: F811
+def test_bad_input_battery(live, region):
     cases = bad_inputs(region)
     assert len(cases) >= 20
     for name, request, expected in cases:
@@ -157,7 +144,7 @@ def test_fuzzed_real_images_never_5xx(live, width, height, mode, cut):
         assert response.status_code == 200
 
 
-def test_32_concurrent_clients_all_answered_correctly(live, region):  # noqa: F811
+def test_32_concurrent_clients_all_answered_correctly(live, region):
     tiles = [satellite_tile(region, i) for i in range(8)]
     expected = {t: t.parent.name for t in tiles}
 
@@ -181,7 +168,7 @@ def test_32_concurrent_clients_all_answered_correctly(live, region):  # noqa: F8
     assert float(count.split()[-1]) >= 32
 
 
-def test_api_keys(region, tmp_path):  # noqa: F811
+def test_api_keys(region, tmp_path):
     key_file = tmp_path / "keys"
     key_file.write_text("# team keys\nfile-key\n")
     app = create_app(settings(region, api_keys="alpha,beta", api_keys_file=key_file))
@@ -202,7 +189,7 @@ def test_api_keys(region, tmp_path):  # noqa: F811
         assert c.get("/metrics", headers={"X-API-Key": "alpha"}).status_code == 200
 
 
-def test_api_key_on_a_real_server(region):  # noqa: F811
+def test_api_key_on_a_real_server(region):
     job, url = start_server(region, env={"ASA_API_KEYS": "s3cret"})
     try:
         photo = drone_photo(region).read_bytes()
@@ -216,7 +203,7 @@ def test_api_key_on_a_real_server(region):  # noqa: F811
         job.wait(timeout=30)
 
 
-def test_cors_off_by_default_and_on_when_configured(region):  # noqa: F811
+def test_cors_off_by_default_and_on_when_configured(region):
     origin = {"Origin": "https://maps.example.org"}
     with TestClient(create_app(settings(region))) as c:
         assert "access-control-allow-origin" not in c.get("/healthz", headers=origin).headers

@@ -2,7 +2,6 @@
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,7 @@ from safetensors.torch import load_file
 from model.config import TrainConfig
 from model.network import ASANet
 from model.train import ConfigError, load_config, train
+from tests.support.servers import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 CLASSES = ["0001", "0002", "0003", "0004"]
@@ -144,12 +144,6 @@ def test_evaluation_during_training(train_root, tmp_path):
     assert "eval" not in log[0]
     assert set(log[1]["eval"]) == {"drone->satellite", "satellite->drone"}
     assert 0 <= log[1]["eval"]["drone->satellite"]["R@1"] <= 100
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def ddp_worker(rank: int, world_size: int, port: int, root: str, out: str, dumps: str) -> None:

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_service import drone_photo, region, satellite_tile  # noqa: F401 - the module fixture
-from tests.test_service_live import start_server
+from tests.support.region import satellite_tile
+from tests.support.servers import start_server
 
 BROWSER = next((b for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None)
 
@@ -103,7 +103,7 @@ def page_socket(browser_ws: str) -> str:
     return pages[0]["webSocketDebuggerUrl"]
 
 
-def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):  # noqa: F811
+def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):
     server, url = start_server(region)
     browser, browser_ws = start_browser(tmp_path)
     try:

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-SHARED_DATA = Path(
-    os.environ.get("ASA_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
-)
+from tests.support import REPO
+
+SHARED_DATA = Path(os.environ.get("ASA_SHARED_DATA") or REPO.parent / "shared" / "data")
 
 
 def shared_path(relative: str) -> Path:
