@@ -529,7 +529,5 @@ def gallery_extent(index: GalleryIndex) -> dict[str, Any]:
 
 
 def app_from_environment() -> FastAPI:
-    """uvicorn factory (`asa-serve`, several workers): settings from the ASA_* variables."""
-    from service.settings import environment_values
-
-    return create_app(ServiceSettings(**environment_values()))
+    """uvicorn factory (`asa-serve --workers N`): settings from the ASA_* variables `asa-serve` exported."""
+    return create_app(ServiceSettings())

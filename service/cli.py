@@ -9,7 +9,7 @@ import sys
 
 from pydantic import ValidationError
 
-from service.settings import ENV_PREFIX, ServiceSettings, environment_values
+from service.settings import ENV_PREFIX, ServiceSettings
 
 PROG = "asa-serve"
 
@@ -33,12 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def settings_from(args: argparse.Namespace, environ: dict[str, str] | None = None) -> ServiceSettings:
-    values: dict[str, object] = environment_values(environ)
-    values.update(
-        {k: v for k, v in vars(args).items() if v is not None and k in ServiceSettings.model_fields}
-    )
-    return ServiceSettings(**values)
+def settings_from(args: argparse.Namespace) -> ServiceSettings:
+    """The options given on the command line; ServiceSettings fills the rest from ASA_* and defaults."""
+    given = {k: v for k, v in vars(args).items() if v is not None and k in ServiceSettings.model_fields}
+    return ServiceSettings(**given)
 
 
 def one_line(exc: ValidationError) -> str:

@@ -1,23 +1,26 @@
 """Service settings: every option of `asa-serve` also settable as an `ASA_*` environment variable.
 
-Precedence: command-line option > environment variable > default. Values are validated up front (pydantic)
-so that a bad setting stops the start with one line naming it.
+Precedence: command-line option (given to the constructor) > environment variable > default; an empty
+variable counts as unset. Values are validated up front (pydantic) so that a bad setting stops the start
+with one line naming it.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.checkpoint import DEMO_CHECKPOINT
 
 ENV_PREFIX = "ASA_"
 
 
-class ServiceSettings(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, env_ignore_empty=True, extra="forbid", frozen=True
+    )
 
     checkpoint: Path = Field(DEMO_CHECKPOINT, description="asa-geoloc checkpoint (.safetensors)")
     satellite_index: Path = Field(..., description="index directory of the satellite gallery (/localize)")
@@ -72,23 +75,15 @@ class ServiceSettings(BaseModel):
         return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
 
 
-def environment_values(environ: dict[str, str] | None = None) -> dict[str, str]:
-    """Settings given as ASA_<NAME> variables (e.g. ASA_SATELLITE_INDEX), as raw strings."""
-    environ = os.environ if environ is None else environ
-    values = {}
-    for name in ServiceSettings.model_fields:
-        key = ENV_PREFIX + name.upper()
-        if environ.get(key, "") != "":
-            values[name] = environ[key]
-    return values
-
-
 def env_reference() -> list[tuple[str, str, str]]:
     """(variable, default, description) of every setting: the README's configuration table."""
     rows = []
     for name, field in ServiceSettings.model_fields.items():
-        default = "required" if field.is_required() else str(field.default)
-        if name == "checkpoint":
+        if field.is_required():
+            default = "required"
+        elif name == "checkpoint":  # the committed demo model, relative to the repository
             default = "weights/demo-synth.safetensors"
+        else:
+            default = "''" if field.default == "" else str(field.default)
         rows.append((ENV_PREFIX + name.upper(), default, field.description or ""))
     return rows

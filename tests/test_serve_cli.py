@@ -18,24 +18,32 @@ from tests.support.region import drone_photo
 from tests.support.servers import start_serve
 
 
-def test_command_line_beats_environment(region):
+def set_environment(monkeypatch, environ: dict[str, str]) -> None:
+    for name, value in environ.items():
+        monkeypatch.setenv(name, value)
+
+
+def test_command_line_beats_environment(region, monkeypatch):
     environ = {
         "ASA_SATELLITE_INDEX": str(region / "satellite"),
         "ASA_PORT": "9001",
         "ASA_MAX_BATCH_SIZE": "4",
     }
+    set_environment(monkeypatch, environ)
     args = build_parser().parse_args(["--port", "9002"])
-    settings = settings_from(args, environ)
+    settings = settings_from(args)
     assert settings.satellite_index == region / "satellite" and settings.port == 9002
     assert settings.max_batch_size == 4 and settings.checkpoint == DEMO_CHECKPOINT
 
 
-def test_index_mmap_is_on_by_default_and_can_be_switched_off(region):
+def test_index_mmap_is_on_by_default_and_can_be_switched_off(region, monkeypatch):
     environ = {"ASA_SATELLITE_INDEX": str(region / "satellite")}
-    assert settings_from(build_parser().parse_args([]), environ).index_mmap is True
-    off = settings_from(build_parser().parse_args(["--index-mmap", "false"]), environ)
+    set_environment(monkeypatch, environ)
+    assert settings_from(build_parser().parse_args([])).index_mmap is True
+    off = settings_from(build_parser().parse_args(["--index-mmap", "false"]))
     assert off.index_mmap is False
-    from_environment = settings_from(build_parser().parse_args([]), {**environ, "ASA_INDEX_MMAP": "0"})
+    set_environment(monkeypatch, {**environ, "ASA_INDEX_MMAP": "0"})
+    from_environment = settings_from(build_parser().parse_args([]))
     assert from_environment.index_mmap is False
 
 
