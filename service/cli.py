@@ -61,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValidationError as exc:
         print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
         return 2
-    from service.app import StartupError, check_startup, create_app
+    from service.app import create_app
+    from service.lifecycle import StartupError, check_startup
 
     try:
         check_startup(settings)

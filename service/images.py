@@ -1,4 +1,5 @@
-"""Uploaded images: format from the bytes, size limits before decoding, every failure a client error.
+"""Uploaded images: format from the bytes, size limits before decoding, every failure a client error; and
+the decoded image as the model's input.
 
 Order matters for safety: `Image.open` only parses the header, so the format and the pixel count are checked
 before any pixel is decoded (a decompression bomb is refused by its header, never expanded).
@@ -9,9 +10,11 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 
+import torch
 from PIL import Image, UnidentifiedImageError
 
 from index.sources import finish_image, use_draft
+from model.transforms import to_normalized_tensor
 from service.problems import Problem
 
 FORMATS = ("JPEG", "PNG", "WEBP", "TIFF")
@@ -49,6 +52,11 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
             return finish_image(image, size)  # the first frame of a multi-frame image
         except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
             raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
+
+
+def model_input(image: Image.Image) -> torch.Tensor:
+    """A decoded upload as the model's input tensor [3, S, S]: the one place the service normalises."""
+    return to_normalized_tensor(image)
 
 
 def signature(data: bytes) -> str | None:

@@ -46,7 +46,9 @@ class ServiceSettings(BaseSettings):
     decode_threads: int = Field(2, ge=1, description="threads decoding uploaded images")
     thumbnail_max: int = Field(1024, ge=16, description="largest tile thumbnail side (pixels)")
     api_keys: str = Field(
-        "", description="comma-separated API keys; when set, all but /healthz, /readyz and the page need one"
+        "",
+        description="comma-separated API keys; when set, all but /healthz, /readyz, the page and the API "
+        "docs need one",
     )
     api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")

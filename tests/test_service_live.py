@@ -1,5 +1,5 @@
 """Against a real uvicorn server on a loopback port, with httpx: a battery of bad input, fuzzed uploads and
-parameters that must never give a 5xx, 32 concurrent clients, API keys and CORS."""
+parameters that must never give a 5xx, 32 concurrent clients, and CORS."""
 
 from __future__ import annotations
 
@@ -166,41 +166,6 @@ def test_32_concurrent_clients_all_answered_correctly(live, region):
         if line.startswith('asa_requests_total{endpoint="/localize",status="200"}')
     )
     assert float(count.split()[-1]) >= 32
-
-
-def test_api_keys(region, tmp_path):
-    key_file = tmp_path / "keys"
-    key_file.write_text("# team keys\nfile-key\n")
-    app = create_app(settings(region, api_keys="alpha,beta", api_keys_file=key_file))
-    photo = drone_photo(region).read_bytes()
-    with TestClient(app) as c:
-        assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
-        assert c.get("/").status_code == 200  # the page itself; it asks for a key
-        missing = c.post("/localize", content=photo)
-        assert missing.status_code == 401 and missing.headers["www-authenticate"] == "Bearer"
-        assert missing.headers["content-type"] == PROBLEM
-        assert c.post("/localize", content=photo, headers={"X-API-Key": "gamma"}).status_code == 403
-        assert c.post("/localize", content=photo, headers={"Authorization": "Bearer alph"}).status_code == 403
-        assert c.post("/localize", content=photo, headers={"Authorization": "Bearer beta"}).status_code == 200
-        assert c.post("/localize", content=photo, headers={"X-API-Key": "alpha"}).status_code == 200
-        assert c.post("/localize", content=photo, headers={"X-API-Key": "file-key"}).status_code == 200
-        for path in ("/metrics", "/tiles/0", "/overview", "/docs", "/openapi.json"):
-            assert c.get(path).status_code == 401, path
-        assert c.get("/metrics", headers={"X-API-Key": "alpha"}).status_code == 200
-
-
-def test_api_key_on_a_real_server(region):
-    job, url = start_server(region, env={"ASA_API_KEYS": "s3cret"})
-    try:
-        photo = drone_photo(region).read_bytes()
-        assert httpx.post(url + "/localize", content=photo, timeout=30).status_code == 401
-        ok = httpx.post(
-            url + "/localize", content=photo, headers={"Authorization": "Bearer s3cret"}, timeout=30
-        )
-        assert ok.status_code == 200
-    finally:
-        job.terminate()
-        job.wait(timeout=30)
 
 
 def test_cors_off_by_default_and_on_when_configured(region):

@@ -1,0 +1,61 @@
+"""Gallery images for the browser, by id only (`/tiles/{item}`, `/flight-images/{item}`), and the
+galleries' extents (`/overview`)."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Response
+from fastapi import Path as PathParam
+
+from index.gallery import GalleryIndex
+from service.auth import API_KEY_REQUIRED
+from service.dependencies import LoadedDep, SettingsDep
+from service.lifecycle import Loaded
+from service.problems import Problem
+from service.settings import ServiceSettings
+from service.thumbnails import thumbnail_jpeg
+
+Size = Annotated[
+    int | None, Query(ge=16, le=4096, description="longest side in pixels (capped by thumbnail_max)")
+]
+ItemId = Annotated[int, PathParam(ge=0, lt=2**63, description="gallery item id (the FAISS id)")]
+JPEG = {"response_class": Response, "responses": {200: {"content": {"image/jpeg": {}}}}}
+
+router = APIRouter(tags=["gallery"], dependencies=[API_KEY_REQUIRED])
+
+
+@router.get("/tiles/{item}", summary="A satellite gallery tile as JPEG", **JPEG)
+async def tile(loaded: LoadedDep, settings: SettingsDep, item: ItemId, size: Size = None) -> Response:
+    return await gallery_image(loaded, loaded.satellite, item, thumbnail_side(settings, size))
+
+
+@router.get("/flight-images/{item}", summary="A flight-record image as JPEG", **JPEG)
+async def flight_image(loaded: LoadedDep, settings: SettingsDep, item: ItemId, size: Size = None) -> Response:
+    return await gallery_image(loaded, loaded.drone, item, thumbnail_side(settings, size))
+
+
+def thumbnail_side(settings: ServiceSettings, size: int | None) -> int:
+    return min(size or settings.thumbnail_max, settings.thumbnail_max)
+
+
+async def gallery_image(loaded: Loaded, index: GalleryIndex | None, item: int, side: int) -> Response:
+    if index is None:
+        raise Problem(404, "No such index", "this server has no drone index")
+    record = index.table.records([item]).get(item)
+    if record is None:
+        raise Problem(404, "Unknown id", f"no gallery item {item} (ids run 0..{len(index) - 1})")
+    data = await asyncio.get_running_loop().run_in_executor(loaded.decoder, thumbnail_jpeg, record, side)
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "public, max-age=3600"})
+
+
+@router.get("/overview", summary="The gallery's extent and item positions, for the web page")
+async def overview(loaded: LoadedDep) -> dict[str, Any]:
+    return {view: gallery_extent(index) for view, index in loaded.indexes()}
+
+
+def gallery_extent(index: GalleryIndex) -> dict[str, Any]:
+    """Bounding box [west, south, east, north] of the gallery's positions (RFC 7946 order) and its size."""
+    bounds = index.table.bounds()
+    return {"count": len(index), "bbox": list(bounds) if bounds else None}

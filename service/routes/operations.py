@@ -1,0 +1,38 @@
+"""For operators and orchestrators: liveness, readiness and Prometheus metrics."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.auth import API_KEY_REQUIRED
+from service.dependencies import LoadedDep, MetricsDep
+
+router = APIRouter(tags=["operations"])  # /healthz and /readyz stay public: probes carry no key
+
+
+@router.get("/healthz", summary="Liveness")
+async def healthz() -> dict[str, str]:
+    return {"status": "alive"}
+
+
+@router.get("/readyz", summary="Readiness: model and indexes loaded, consistent and warmed up")
+async def readyz(loaded: LoadedDep) -> dict[str, Any]:
+    return {
+        "status": "ready",
+        "satellite_vectors": len(loaded.satellite),
+        "drone_vectors": len(loaded.drone) if loaded.drone else None,
+    }
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {}}}},
+    dependencies=[API_KEY_REQUIRED],
+)
+async def prometheus(metrics: MetricsDep) -> Response:
+    return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
