@@ -4,7 +4,7 @@ galleries' extents (`/overview`)."""
 from __future__ import annotations
 
 import asyncio
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 from fastapi import Path as PathParam
@@ -14,6 +14,7 @@ from service.auth import API_KEY_REQUIRED
 from service.dependencies import LoadedDep, SettingsDep
 from service.lifecycle import Loaded
 from service.problems import Problem
+from service.schemas import GalleryExtent
 from service.settings import ServiceSettings
 from service.thumbnails import thumbnail_jpeg
 
@@ -50,12 +51,16 @@ async def gallery_image(loaded: Loaded, index: GalleryIndex | None, item: int, s
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "public, max-age=3600"})
 
 
-@router.get("/overview", summary="The gallery's extent and item positions, for the web page")
-async def overview(loaded: LoadedDep) -> dict[str, Any]:
+@router.get(
+    "/overview",
+    summary="The gallery's extent and item positions, for the web page",
+    response_model=dict[str, GalleryExtent],
+)
+async def overview(loaded: LoadedDep) -> dict[str, GalleryExtent]:
     return {view: gallery_extent(index) for view, index in loaded.indexes()}
 
 
-def gallery_extent(index: GalleryIndex) -> dict[str, Any]:
+def gallery_extent(index: GalleryIndex) -> GalleryExtent:
     """Bounding box [west, south, east, north] of the gallery's positions (RFC 7946 order) and its size."""
     bounds = index.table.bounds()
-    return {"count": len(index), "bbox": list(bounds) if bounds else None}
+    return GalleryExtent(count=len(index), bbox=list(bounds) if bounds else None)

@@ -2,29 +2,29 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.auth import API_KEY_REQUIRED
 from service.dependencies import LoadedDep, MetricsDep
+from service.schemas import Liveness, Readiness
 
 router = APIRouter(tags=["operations"])  # /healthz and /readyz stay public: probes carry no key
 
 
-@router.get("/healthz", summary="Liveness")
-async def healthz() -> dict[str, str]:
-    return {"status": "alive"}
+@router.get("/healthz", summary="Liveness", response_model=Liveness)
+async def healthz() -> Liveness:
+    return Liveness(status="alive")
 
 
-@router.get("/readyz", summary="Readiness: model and indexes loaded, consistent and warmed up")
-async def readyz(loaded: LoadedDep) -> dict[str, Any]:
-    return {
-        "status": "ready",
-        "satellite_vectors": len(loaded.satellite),
-        "drone_vectors": len(loaded.drone) if loaded.drone else None,
-    }
+@router.get(
+    "/readyz",
+    summary="Readiness: model and indexes loaded, consistent and warmed up",
+    response_model=Readiness,
+)
+async def readyz(loaded: LoadedDep) -> Readiness:
+    drone = len(loaded.drone) if loaded.drone else None
+    return Readiness(status="ready", satellite_vectors=len(loaded.satellite), drone_vectors=drone)
 
 
 @router.get(

@@ -24,6 +24,7 @@ from service.images import ImageLimits, decode_upload, model_input
 from service.lifecycle import Loaded
 from service.metrics import ServiceMetrics
 from service.problems import Problem
+from service.schemas import FeatureCollection
 from service.settings import ServiceSettings
 from service.uploads import IMAGE_BODY, image_bytes
 
@@ -39,7 +40,11 @@ class GeoJSONResponse(JSONResponse):
 
 
 router = APIRouter(tags=["queries"], dependencies=[API_KEY_REQUIRED])
-QUERY_ROUTE = {"response_class": GeoJSONResponse, "openapi_extra": IMAGE_BODY}
+QUERY_ROUTE = {  # the answer is built as a dict and sent as is; the model documents it
+    "response_model": FeatureCollection,
+    "response_class": GeoJSONResponse,
+    "openapi_extra": IMAGE_BODY,
+}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,99 @@
+"""Response models: what `/openapi.json` says the service returns.
+
+The GeoJSON answers are built as plain dicts by `index.query.feature_collection` (shared with `asa-index
+query`) and sent as they are; these models describe that shape for the schema and for tests that validate
+real answers against it, so a change on either side shows up as a failing test.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from index.records import SourceKind
+from model.config import ModelConfig
+
+Position = Annotated[list[float], Field(min_length=2, max_length=3, description="[lon, lat] (RFC 7946)")]
+
+
+class Point(BaseModel):
+    type: Literal["Point"]
+    coordinates: Position
+
+
+class Polygon(BaseModel):
+    """A footprint as stored in the index: outer ring first, closed, `[lon, lat]` positions."""
+
+    model_config = ConfigDict(extra="allow")  # GeoJSON allows foreign members such as `bbox`
+
+    type: Literal["Polygon"]
+    coordinates: list[list[Position]]
+
+
+Geometry = Annotated[Polygon | Point, Field(discriminator="type")]
+
+
+class HitProperties(BaseModel):
+    rank: int = Field(ge=1, description="1 is the best match")
+    id: int = Field(ge=0, description="gallery item id: /tiles/{id} or /flight-images/{id}")
+    name: str
+    score: float = Field(description="cosine similarity of the unit descriptors (higher is better)")
+    distance: float = Field(description="squared L2 distance (= 2 - 2 score)")
+    source: SourceKind
+    center: Position | None = Field(description="the item's position; null where unknown")
+    altitude: float | None
+    heading: float | None
+    timestamp: str | None
+    flight: str | None
+    extra: dict[str, Any]
+
+
+class Feature(BaseModel):
+    type: Literal["Feature"]
+    id: int
+    geometry: Geometry | None = Field(description="footprint, else the position as a Point, else null")
+    properties: HitProperties
+
+
+class ModelInfo(ModelConfig):
+    """The checkpoint's model configuration and the checkpoint's SHA-256."""
+
+    checkpoint_sha256: str
+
+
+class IndexInfo(BaseModel):
+    view: str
+    count: int
+    factory: str
+    built_at: str
+    format_version: int
+
+
+class FeatureCollection(BaseModel):
+    """A `/localize` or `/navigate` answer: the ranked gallery items as GeoJSON (RFC 7946)."""
+
+    type: Literal["FeatureCollection"]
+    best: Point | None = Field(description="the top-1 item's position; null without hits or position")
+    model: ModelInfo
+    index: IndexInfo
+    timing_ms: dict[str, float] = Field(
+        description="receive, decode, preprocess, queue, inference, search, total"
+    )
+    batch_size: int = Field(ge=1, description="images in the micro-batch this query ran in")
+    features: list[Feature]
+
+
+class Liveness(BaseModel):
+    status: Literal["alive"]
+
+
+class Readiness(BaseModel):
+    status: Literal["ready"]
+    satellite_vectors: int
+    drone_vectors: int | None = Field(description="null without a drone index")
+
+
+class GalleryExtent(BaseModel):
+    count: int
+    bbox: list[float] | None = Field(description="[west, south, east, north] of the positions (RFC 7946)")
