@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +44,9 @@ class Embedder:
     def dim(self) -> int:
         return self.config.descriptor_dim
 
-    @property
+    @cached_property
     def transform(self) -> EvalTransform:
-        """The model's input preprocessing (picklable: DataLoader workers use it)."""
+        """The model's input preprocessing, made once (picklable: DataLoader workers use it)."""
         return EvalTransform.for_model(self.config)
 
     def preprocess(self, image: Image.Image) -> torch.Tensor:

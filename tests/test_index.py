@@ -31,7 +31,7 @@ from index.sources import Sources, load_item_image
 from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
 from model.checkpoint import DEMO_CHECKPOINT
 from synth.writer import SynthConfig, generate
-from tests.test_train import free_port
+from tests.support.servers import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,11 +61,6 @@ def satellite_index(synth, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("indexes") / "satellite"
     build(out, gallery_sources(synth))
     return out
-
-
-@pytest.fixture(scope="module")
-def embedder() -> Embedder:
-    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
 
 
 def test_gallery_item_finds_itself_first(synth, satellite_index, embedder):

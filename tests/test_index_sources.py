@@ -6,30 +6,23 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import pytest
 from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.runner import build_index
 from index.cli import main as index_main
-from index.embed import Embedder
 from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile
 from index.sources import GeoTiffOptions, Sources, image_folder_records
 from model.checkpoint import DEMO_CHECKPOINT
 from model.images import open_rgb
-from tests.shared_data import shared_path
+from tests.support.shared_data import shared_path
 
 
 def build(out: Path, sources: Sources, view: str) -> GalleryIndex:
     options = BuildOptions(view=view, workers=0, batch_size=8)
     build_index(out, sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
     return GalleryIndex.open(out)
-
-
-@pytest.fixture(scope="module")
-def embedder() -> Embedder:
-    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
 
 
 def test_geotiff_gallery_localizes_its_own_tiles(tmp_path, embedder):
