@@ -11,6 +11,7 @@ import faiss
 from index.gallery import GalleryIndex
 from index.publish import check_replaceable, publish_index
 from index.store import TRAINED_FILE, IndexFormatError, Manifest
+from model.config import ModelConfig
 
 # Manifest fields that must agree for shards to be one index.
 MUST_MATCH = ("view", "checkpoint_sha256", "model", "flip", "dim", "metric", "factory", "trained_sha256")
@@ -20,12 +21,19 @@ def check_compatible(shards: list[GalleryIndex]) -> None:
     first = shards[0]
     for shard in shards[1:]:
         for field in MUST_MATCH:
-            a, b = getattr(first.manifest, field), getattr(shard.manifest, field)
+            a, b = _comparable(first.manifest, field), _comparable(shard.manifest, field)
             if a != b:
                 raise IndexFormatError(
                     f"cannot merge {shard.path} into {first.path}: "
                     f"{field} differs ({_short(a)} vs {_short(b)})"
                 )
+
+
+def _comparable(manifest: Manifest, field: str) -> object:
+    """A manifest field as compared; the model config through ModelConfig, so that a shard written before
+    a config field existed (e.g. the input normalisation) reads its default, as its checkpoint does."""
+    value = getattr(manifest, field)
+    return ModelConfig.model_validate(value) if field == "model" else value
 
 
 def _short(value: object) -> str:

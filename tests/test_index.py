@@ -175,6 +175,22 @@ def test_merge_refuses_different_views(satellite_index, synth, tmp_path):
         merge_indexes(tmp_path / "m", [satellite_index, tmp_path / "drone"])
 
 
+def test_a_shard_from_before_the_normalisation_was_recorded_still_merges(satellite_index, synth, tmp_path):
+    build(tmp_path / "new", gallery_sources(synth), view="satellite")
+    old = tmp_path / "old"
+    subprocess.run(["cp", "-r", str(satellite_index), str(old)], check=True)
+    manifest = json.loads((old / MANIFEST_FILE).read_text())
+    for field in ("mean", "std", "resize"):  # what an index built before these were recorded lacks
+        del manifest["model"][field]
+    (old / MANIFEST_FILE).write_text(json.dumps(manifest))
+    merged = merge_indexes(tmp_path / "merged", [old, tmp_path / "new"])
+    assert merged.count == 2 * len(GalleryIndex.open(satellite_index))
+    manifest["model"]["img_size"] += 16  # a real difference is still refused
+    (old / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(IndexFormatError, match="model differs"):
+        merge_indexes(tmp_path / "merged-2", [old, tmp_path / "new"])
+
+
 def test_ivf_index_records_tuned_recall(synth, tmp_path):
     build(tmp_path / "ivf", gallery_sources(synth, "drone"), view="drone", factory="IVF2,Flat")
     manifest = GalleryIndex.open(tmp_path / "ivf").manifest
