@@ -31,9 +31,8 @@ from index.sources import Sources, load_item_image
 from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
 from model.checkpoint import DEMO_CHECKPOINT
 from synth.writer import SynthConfig, generate
+from tests.support import REPO
 from tests.support.servers import free_port
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,11 @@
 """The whole offline pipeline on a tiny generated set: asa-synth -> asa-train -> asa-eval."""
 
 import json
-from pathlib import Path
 
 from model.cli.evaluate import main as eval_main
 from model.cli.train import main as train_main
 from synth.cli import main as synth_main
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.support import REPO
 
 
 def test_synth_train_eval(tmp_path):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import re
 import shlex
-from pathlib import Path
 
 import pytest
 
@@ -15,8 +14,8 @@ from model.cli.evaluate import build_parser as eval_parser
 from model.cli.train import build_parser as train_parser
 from service.cli import build_parser as serve_parser
 from synth.cli import build_parser as synth_parser
+from tests.support import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 PARSERS = {
     "asa-index": index_parser,
     "asa-eval": eval_parser,

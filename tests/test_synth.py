@@ -17,6 +17,7 @@ from pyproj import Geod, Transformer
 from model.data import TEST_SPLITS, University1652Test, University1652Train
 from synth import TILE_FOOTPRINT_M, SynthConfig, drone_views, load_world, render_view, satellite_view
 from synth.cli import main
+from tests.support import REPO
 
 GEOTIFF = Path(__file__).resolve().parents[2] / "shared" / "data" / "geotiff"
 LAUSANNE = GEOTIFF / "lausanne_1091-322_00.tif"
@@ -299,9 +300,7 @@ def test_geotiff_tiles_show_the_raster(tmp_path):
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "synth.cli", *args]
-    return subprocess.run(
-        cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=120
-    )
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=120)
 
 
 def one_line_error(result: subprocess.CompletedProcess, needle: str) -> None:

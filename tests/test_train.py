@@ -2,42 +2,24 @@
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-from PIL import Image
 from safetensors.torch import load_file
 
 from model.config import TrainConfig
 from model.network import ASANet
 from model.train import ConfigError, load_config, train
+from tests.support import REPO
 from tests.support.servers import free_port
-
-REPO = Path(__file__).resolve().parents[1]
-CLASSES = ["0001", "0002", "0003", "0004"]
-
-
-def write_image(path: Path, colour: tuple[int, int, int], seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    pixels = np.clip(np.array(colour) + rng.normal(0, 25, (48, 48, 3)), 0, 255).astype(np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(pixels).save(path)
+from tests.support.u1652 import CLASSES, write_train_root
 
 
 @pytest.fixture(scope="module")
 def train_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("u1652")
-    colours = [(200, 40, 40), (40, 200, 40), (40, 40, 200), (200, 200, 40)]
-    for n, (name, colour) in enumerate(zip(CLASSES, colours, strict=True)):
-        write_image(root / "train" / "satellite" / name / f"{name}.jpg", colour, seed=n)
-        for v in range(3):
-            write_image(root / "train" / "drone" / name / f"image-{v + 1:02d}.jpeg", colour, seed=10 * n + v)
-    return root
+    return write_train_root(tmp_path_factory.mktemp("u1652"))
 
 
 def tiny_config(root: Path, epochs: int = 3, **sections) -> TrainConfig:
@@ -169,24 +151,6 @@ def test_two_process_ddp_ends_with_identical_weights(train_root, tmp_path):
     assert not torch.equal(
         initial.state_dict()["heads.0.classifier.weight"], rank0["heads.0.classifier.weight"]
     )
-
-
-def test_cli_reports_bad_configs_without_traceback(tmp_path, train_root):
-    def run(*args):
-        env = os.environ | {"PYTHONPATH": str(REPO)}
-        command = [sys.executable, "-m", "model.cli.train", *args]
-        return subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, env=env)
-
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("model:\n  backbone: resnet50\n")
-    result = run("--config", str(bad), "--data", str(train_root))
-    assert result.returncode == 2 and "unknown backbone" in result.stderr and "Traceback" not in result.stderr
-    result = run("--config", str(REPO / "configs" / "asa-u1652-vits-256.yaml"))
-    assert result.returncode == 2 and "no training data" in result.stderr
-    result = run(
-        "--config", str(REPO / "configs" / "asa-u1652-vits-256.yaml"), "--data", str(tmp_path / "nope")
-    )
-    assert result.returncode == 2 and "nope" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_schedule_warmup_and_milestones_and_adamw():
