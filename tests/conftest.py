@@ -8,6 +8,8 @@ import pytest
 
 from index.embed import Embedder
 from model.checkpoint import DEMO_CHECKPOINT
+from synth.writer import SynthConfig, generate
+from tests.support.index import build, gallery_sources
 from tests.support.region import build_region
 
 
@@ -21,3 +23,23 @@ def region(tmp_path_factory) -> Path:
 def embedder() -> Embedder:
     """The committed demo model, on the CPU."""
     return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+
+
+@pytest.fixture(scope="session")
+def synth(tmp_path_factory) -> Path:
+    """A tiny asa-synth data set (8 test locations, 4 distractors, 2 drone views each) for the index tests;
+    read-only."""
+    root = tmp_path_factory.mktemp("synth")
+    generate(
+        SynthConfig(root, seed=11, train_locations=0, test_locations=8, distractors=4, views=2, size=64),
+        progress=False,
+    )
+    return root
+
+
+@pytest.fixture(scope="session")
+def satellite_index(synth, tmp_path_factory) -> Path:
+    """The satellite index of `synth` (Flat); read-only (tests copy what they edit)."""
+    out = tmp_path_factory.mktemp("indexes") / "satellite"
+    build(out, gallery_sources(synth))
+    return out
