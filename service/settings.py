@@ -28,7 +28,10 @@ class ServiceSettings(BaseSettings):
     host: str = Field("127.0.0.1", description="interface to listen on")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (each loads the model)")
-    device: str = Field("cpu", description="torch device for inference: cpu, cuda, cuda:1 ...")
+    device: str = Field(
+        "cpu",
+        description="torch device for inference: cpu, cuda, cuda:1 ..., auto (cuda when a GPU is visible)",
+    )
     max_body_bytes: int = Field(20 * 2**20, ge=1024, description="largest accepted request body (bytes)")
     max_pixels: int = Field(50_000_000, ge=1, description="largest accepted image (width x height)")
     min_side: int = Field(16, ge=1, description="smallest accepted image side (pixels)")
