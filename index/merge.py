@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import faiss
+from pydantic import ValidationError
 
 from index.gallery import GalleryIndex
 from index.publish import check_replaceable, publish_index
@@ -21,7 +22,10 @@ def check_compatible(shards: list[GalleryIndex]) -> None:
     first = shards[0]
     for shard in shards[1:]:
         for field in MUST_MATCH:
-            a, b = _comparable(first.manifest, field), _comparable(shard.manifest, field)
+            a, b = (
+                _comparable(first.manifest, first.path, field),
+                _comparable(shard.manifest, shard.path, field),
+            )
             if a != b:
                 raise IndexFormatError(
                     f"cannot merge {shard.path} into {first.path}: "
@@ -29,11 +33,16 @@ def check_compatible(shards: list[GalleryIndex]) -> None:
                 )
 
 
-def _comparable(manifest: Manifest, field: str) -> object:
+def _comparable(manifest: Manifest, manifest_path: Path, field: str) -> object:
     """A manifest field as compared; the model config through ModelConfig, so that a shard written before
     a config field existed (e.g. the input normalisation) reads its default, as its checkpoint does."""
     value = getattr(manifest, field)
-    return ModelConfig.model_validate(value) if field == "model" else value
+    if field != "model":
+        return value
+    try:
+        return ModelConfig.model_validate(value)
+    except ValidationError as exc:
+        raise IndexFormatError(f"{manifest_path}: model config not readable by this version: {exc}") from None
 
 
 def _short(value: object) -> str:

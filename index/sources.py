@@ -1,5 +1,5 @@
 """Gallery sources: an image folder with a geotag table, GeoTIFF orthomosaics, UAV flight records; and the
-one function that loads an item's pixels (used by the build and by the service's tile endpoint)."""
+one function that loads an item's pixels at the model's input size (the build)."""
 
 from __future__ import annotations
 

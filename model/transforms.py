@@ -8,6 +8,7 @@ global Python/NumPy/torch RNG state.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -40,7 +41,13 @@ def to_normalized_tensor(
         image = image.convert("RGB")
     array = np.asarray(image, dtype=np.float32) / 255.0
     tensor = torch.from_numpy(array).permute(2, 0, 1).contiguous()
-    return (tensor - torch.tensor(mean).view(3, 1, 1)) / torch.tensor(std).view(3, 1, 1)
+    return (tensor - _channels(mean)) / _channels(std)
+
+
+@lru_cache(maxsize=16)
+def _channels(values: Triple) -> torch.Tensor:
+    """A per-channel constant as a [3, 1, 1] tensor, made once per distinct value (not per image)."""
+    return torch.tensor(values, dtype=torch.float32).view(3, 1, 1)
 
 
 def _uniform(generator: torch.Generator, low: float, high: float) -> float:

@@ -14,8 +14,17 @@ from PIL import Image, UnidentifiedImageError
 from model.images import upright_rgb, use_draft
 from service.problems import Problem
 
-FORMATS = ("JPEG", "PNG", "WEBP", "TIFF")
-MEDIA_TYPES = ("image/jpeg", "image/png", "image/webp", "image/tiff")
+# The one table of accepted uploads: Pillow format -> (media type, name in messages).
+UPLOAD_FORMATS: dict[str, tuple[str, str]] = {
+    "JPEG": ("image/jpeg", "JPEG"),
+    "PNG": ("image/png", "PNG"),
+    "WEBP": ("image/webp", "WebP"),
+    "TIFF": ("image/tiff", "TIFF"),
+}
+FORMATS = tuple(UPLOAD_FORMATS)
+MEDIA_TYPES = tuple(media_type for media_type, _ in UPLOAD_FORMATS.values())
+_NAMES = [name for _, name in UPLOAD_FORMATS.values()]
+UNSUPPORTED = f"the body is not a {', '.join(_NAMES[:-1])} or {_NAMES[-1]} image"
 
 
 @dataclass(frozen=True)
@@ -35,9 +44,7 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
             raise Problem(
                 400, "Corrupt image", f"a {signature(data)} signature but no readable header"
             ) from exc
-        raise Problem(
-            415, "Unsupported image format", "the body is not a JPEG, PNG, WebP or TIFF image"
-        ) from exc
+        raise Problem(415, "Unsupported image format", UNSUPPORTED) from exc
     except Image.DecompressionBombError as exc:
         raise Problem(413, "Image too large", str(exc)) from exc
     except (OSError, SyntaxError, ValueError) as exc:  # a recognised format with a broken header

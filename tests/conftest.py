@@ -2,15 +2,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from index.embed import Embedder
 from model.checkpoint import DEMO_CHECKPOINT
+from service.settings import ENV_PREFIX, ServiceSettings
 from synth.writer import SynthConfig, generate
 from tests.support.index import build, gallery_sources
 from tests.support.region import build_region
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_service_settings_from_the_shell() -> Iterator[None]:
+    """ServiceSettings reads ASA_* variables: a developer's shell (say ASA_API_KEYS) must not change what
+    the tests see, from the first (session- or module-scoped) fixture on. Tests that mean to set one do."""
+    with pytest.MonkeyPatch.context() as patch:
+        for name in ServiceSettings.model_fields:
+            patch.delenv(ENV_PREFIX + name.upper(), raising=False)
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -72,6 +72,10 @@ def test_a_shard_from_before_the_normalisation_was_recorded_still_merges(satelli
     (old / MANIFEST_FILE).write_text(json.dumps(manifest))
     with pytest.raises(IndexFormatError, match="model differs"):
         merge_indexes(tmp_path / "merged-2", [old, tmp_path / "new"])
+    manifest["model"]["from_a_newer_version"] = 1  # a config this version cannot read: one line, no traceback
+    (old / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(IndexFormatError, match="model config not readable"):
+        merge_indexes(tmp_path / "merged-3", [tmp_path / "new", old])
 
 
 def test_trained_shards_merge_only_with_the_same_quantizer(synth, tmp_path):

@@ -54,6 +54,14 @@ def test_api_keys(region, tmp_path):
         assert c.get("/metrics", headers={"X-API-Key": "alpha"}).status_code == 200
 
 
+def test_every_protected_route_refuses_a_request_without_a_key(region):
+    photo = drone_photo(region).read_bytes()
+    with TestClient(create_app(settings(region, api_keys="alpha"))) as c:
+        for method, path in sorted(PROTECTED):
+            response = c.request(method.upper(), path.replace("{item}", "0"), content=photo)
+            assert response.status_code == 401, (method, path)
+
+
 def test_api_key_on_a_real_server(region):
     job, url = start_server(region, env={"ASA_API_KEYS": "s3cret"})
     try:

@@ -18,8 +18,9 @@ from model.data import TEST_SPLITS, University1652Test, University1652Train
 from synth import TILE_FOOTPRINT_M, SynthConfig, drone_views, load_world, render_view, satellite_view
 from synth.cli import main
 from tests.support import REPO
+from tests.support.shared_data import SHARED_DATA
 
-GEOTIFF = Path(__file__).resolve().parents[2] / "shared" / "data" / "geotiff"
+GEOTIFF = SHARED_DATA / "geotiff"
 LAUSANNE = GEOTIFF / "lausanne_1091-322_00.tif"
 DENVER = GEOTIFF / "denver_hro_2014_0.15m.tif"
 SEED, TRAIN, TEST, DISTRACTORS, VIEWS, SIZE = 3, 3, 2, 2, 3, 64
