@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.asa import Strategy
+from model.evaluate import GalleryProtocol
 from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Triple
 from model.vit import PRESETS
 
@@ -84,6 +85,9 @@ class DataConfig(Strict):
     root: str | None = Field(None, description="University-1652-layout root with train/ (or give --data)")
     test_root: str | None = Field(None, description="root with test/ for evaluation during training")
     test_geotags: str | None = Field(None, description="geotags.csv of test_root: adds metre-level errors")
+    test_gallery: GalleryProtocol = Field(
+        "full", description="gallery protocol of those evaluations: full (the paper's) or query-only"
+    )
     satellite_repeats: int = Field(3, ge=1, description="k x satellite sampling")
     pad: int = Field(0, ge=0, description="edge pad before the random crop, pixels")
     color_jitter: float = Field(0.0, ge=0)

@@ -4,12 +4,17 @@
 work per query (n = number of good gallery items), instead of the baseline's per-query full sort. It ranks
 exactly as the baseline does except on exact score ties, which it resolves against the good item (a
 collapsed model whose scores are all equal gets R@1 = 0, not 100).
+
+Two gallery protocols (`GALLERY_PROTOCOLS`): "full" ranks every gallery item, distractor classes included
+(the University-1652 baseline, FSRA, the paper, QDFL); "query-only" first drops the gallery items whose
+label no query has (Sample4Geo, DAC, CAMP, MEAN), then applies the same rules to what is left.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -18,6 +23,13 @@ from torch import Tensor
 from model.geotags import Geotag, positions, read_geotags
 
 METRIC_KEYS = ("R@1", "R@5", "R@10", "R@top1", "AP")
+GalleryProtocol = Literal["full", "query-only"]
+GALLERY_PROTOCOLS: tuple[GalleryProtocol, ...] = get_args(GalleryProtocol)
+# Who ranks against which gallery (notes §7): said in asa-eval's table so figures are compared like for like.
+GALLERY_DESCRIPTIONS = {
+    "full": "every gallery class ranked, distractors included (University-1652 baseline, FSRA, ASA paper)",
+    "query-only": "gallery classes without a query dropped before ranking (Sample4Geo, DAC, CAMP, MEAN)",
+}
 # Score-matrix elements per chunk: bounds memory (a few hundred MB of temporaries) whatever the sizes.
 CHUNK_ELEMENTS = 1 << 23
 
@@ -100,20 +112,50 @@ def _trapezoid_ap(ranks: Tensor, counts: Tensor) -> Tensor:
     return terms.sum(dim=1) / counts.clamp(min=1)
 
 
+def check_gallery_protocol(gallery: str) -> GalleryProtocol:
+    """`gallery` itself if it names a protocol; else a ValueError listing them."""
+    if gallery not in GALLERY_PROTOCOLS:
+        raise ValueError(f"unknown gallery protocol {gallery!r}; valid: {', '.join(GALLERY_PROTOCOLS)}")
+    return gallery  # type: ignore[return-value]
+
+
+def select_gallery(
+    gallery: GalleryProtocol,
+    query_labels: np.ndarray | Tensor,
+    gallery_features: np.ndarray | Tensor,
+    gallery_labels: np.ndarray | Tensor,
+) -> tuple[Tensor, Tensor]:
+    """The gallery (features, labels) a protocol ranks: all of it ("full"), or only the items whose label
+    some query has ("query-only": distractor classes, and junk, are dropped, so R@top1's 1% is of what
+    remains)."""
+    gf, gl = _as_tensor(gallery_features, torch.float32), _as_tensor(gallery_labels, torch.int64)
+    if check_gallery_protocol(gallery) == "full":
+        return gf, gl
+    if len(gf) != len(gl):
+        raise ValueError("one label per feature row is required")
+    keep = torch.isin(gl, _as_tensor(query_labels, torch.int64).unique())
+    if not keep.any():
+        raise ValueError("query-only gallery is empty: no gallery item has a query's label")
+    return gf[keep], gl[keep]
+
+
 def retrieval_metrics(
     query_features: np.ndarray | Tensor,
     query_labels: np.ndarray | Tensor,
     gallery_features: np.ndarray | Tensor,
     gallery_labels: np.ndarray | Tensor,
+    *,
+    gallery: GalleryProtocol = "full",
 ) -> dict[str, float]:
     """Recall@1/5/10, Recall@top1% and mean AP in percent, by the University-1652 protocol.
 
     Features are L2-normalised descriptors (score = dot product). A gallery label of -1 is junk and removed
-    from the ranking; distractors stay in it. A query without any good gallery item counts as a miss (AP 0)
-    in the means, as in the baseline.
+    from the ranking; distractors stay in it unless `gallery="query-only"` drops them first
+    (`select_gallery`). A query without any good gallery item counts as a miss (AP 0) in the means, as in
+    the baseline.
     """
-    qf, gf = _as_tensor(query_features, torch.float32), _as_tensor(gallery_features, torch.float32)
-    ql, gl = _as_tensor(query_labels, torch.int64), _as_tensor(gallery_labels, torch.int64)
+    gf, gl = select_gallery(gallery, query_labels, gallery_features, gallery_labels)
+    qf, ql = _as_tensor(query_features, torch.float32), _as_tensor(query_labels, torch.int64)
     if qf.ndim != 2 or gf.ndim != 2 or qf.shape[1] != gf.shape[1]:
         raise ValueError(f"feature shapes {tuple(qf.shape)} and {tuple(gf.shape)} are not [Q, D] and [G, D]")
     if len(ql) != len(qf) or len(gl) != len(gf):
@@ -226,6 +268,22 @@ def localization_errors(
     return errors | {f"MA@{k}m": float(100.0 * (metres <= k).mean()) for k in METRE_THRESHOLDS}
 
 
+def evaluate_direction(
+    query: tuple[Tensor, Tensor],
+    gallery: tuple[Tensor, Tensor],
+    protocol: GalleryProtocol = "full",
+    geotags: dict[int, Geotag] | None = None,
+) -> dict[str, float | int | str]:
+    """One direction's metrics on (descriptors, labels) pairs, with the protocol and the sizes it ranked
+    (`gallery`, `queries`, `gallery_size`); with geotags, metre errors of the top-1 in that same gallery."""
+    gallery_features, gallery_labels = select_gallery(protocol, query[1], *gallery)
+    result: dict[str, float | int | str] = dict(retrieval_metrics(*query, gallery_features, gallery_labels))
+    result |= {"gallery": protocol, "queries": len(query[1]), "gallery_size": len(gallery_labels)}
+    if geotags is not None:
+        result |= localization_errors(*query, gallery_features, gallery_labels, geotags)
+    return result
+
+
 def evaluate_model(
     model: torch.nn.Module,
     data_root: str | Path,
@@ -233,12 +291,15 @@ def evaluate_model(
     workers: int = 2,
     flip: bool = True,
     geotags: dict[int, Geotag] | None = None,
-) -> dict[str, dict[str, float]]:
-    """Both retrieval directions of a model on a University-1652-layout test root; with geotags, the
-    drone->satellite direction also gets metre-level errors."""
+    gallery: GalleryProtocol = "full",
+) -> dict[str, dict[str, float | int | str]]:
+    """Both retrieval directions of a model on a University-1652-layout test root, each ranked against the
+    `gallery` protocol's gallery; with geotags, the drone->satellite direction also gets metre-level errors.
+    Besides the metrics each direction says `gallery` (the protocol), `queries` and `gallery_size`."""
     from model.data import University1652Test
     from model.transforms import EvalTransform
 
+    check_gallery_protocol(gallery)  # before any inference
     device = next(model.parameters()).device
     transform = EvalTransform.for_model(model.config)  # the input the checkpoint was trained on
     splits = {
@@ -252,14 +313,15 @@ def evaluate_model(
             dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
         )
         descriptors[split] = extract_descriptors(model, loader, device, desc=split, flip=flip)
-    results = {
-        name: retrieval_metrics(*descriptors[query], *descriptors[gallery])
-        for name, (query, gallery) in DIRECTIONS.items()
+    return {
+        name: evaluate_direction(
+            descriptors[query],
+            descriptors[target],
+            gallery,
+            geotags if name == "drone->satellite" else None,
+        )
+        for name, (query, target) in DIRECTIONS.items()
     }
-    if geotags is not None:
-        errors = localization_errors(*descriptors["query_drone"], *descriptors["gallery_satellite"], geotags)
-        results["drone->satellite"] |= errors
-    return results
 
 
 def evaluate_checkpoint(
@@ -270,11 +332,13 @@ def evaluate_checkpoint(
     device: str = "auto",
     flip: bool = True,
     geotags: str | Path | None = None,
-) -> dict[str, dict[str, float]]:
+    gallery: GalleryProtocol = "full",
+) -> dict[str, dict[str, float | int | str]]:
     """`evaluate_model` for a checkpoint file (and a geotag table path)."""
     from model.checkpoint import load_checkpoint
     from model.runtime import resolve_device
 
+    check_gallery_protocol(gallery)
     tags = read_geotags(geotags) if geotags else None  # read first: a bad table fails before inference
     model = load_checkpoint(checkpoint, resolve_device(device))
-    return evaluate_model(model, data_root, batch_size, workers, flip, tags)
+    return evaluate_model(model, data_root, batch_size, workers, flip, tags, gallery)

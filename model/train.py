@@ -362,7 +362,9 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
     if trainer.processes.is_main:
         data = trainer.config.data
         geotags = read_geotags(data.test_geotags) if data.test_geotags else None
-        result = evaluate_model(trainer.model, data.test_root, workers=data.workers, geotags=geotags)
+        result = evaluate_model(
+            trainer.model, data.test_root, workers=data.workers, geotags=geotags, gallery=data.test_gallery
+        )
         trainer.wrapped.train()
     trainer.processes.barrier()
     return result

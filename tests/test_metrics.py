@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from model.evaluate import METRIC_KEYS, reference_retrieval_metrics, retrieval_metrics, top1_percent_index
+from model.evaluate import (
+    METRIC_KEYS,
+    reference_retrieval_metrics,
+    retrieval_metrics,
+    select_gallery,
+    top1_percent_index,
+)
 
 
 def ranked_gallery(good_ranks: list[int], size: int = 12):
@@ -132,3 +138,65 @@ def test_rejects_mismatched_shapes():
         retrieval_metrics(np.zeros((2, 3)), [0, 1], np.zeros((2, 4)), [0, 1])
     with pytest.raises(ValueError, match="label"):
         retrieval_metrics(np.zeros((2, 3)), [0], np.zeros((2, 3)), [0, 1])
+
+
+# --- gallery protocols -----------------------------------------------------------------------------------
+
+
+def with_distractors(rng, queries, per_class, classes=10, distractors=10, dim=16):
+    """Queries of `classes` classes and a gallery of those classes plus `distractors` classes no query
+    has, each a near twin of a query class: the distractors are the only confusers there are."""
+    centres = rng.normal(size=(classes, dim))
+    twins = centres[rng.integers(0, classes, distractors)] + rng.normal(size=(distractors, dim)) * 0.3
+    query_labels = rng.integers(0, classes, queries)
+    gallery_labels = np.repeat(np.arange(classes + distractors), per_class)
+    all_centres = np.concatenate([centres, twins])
+    qf = centres[query_labels] + rng.normal(size=(queries, dim)) * 0.6
+    gf = all_centres[gallery_labels] + rng.normal(size=(len(gallery_labels), dim)) * 0.6
+    qf /= np.linalg.norm(qf, axis=1, keepdims=True)
+    gf /= np.linalg.norm(gf, axis=1, keepdims=True)
+    return qf.astype(np.float32), query_labels, gf.astype(np.float32), gallery_labels
+
+
+@pytest.mark.parametrize("per_class", [1, 6])  # drone -> satellite and satellite -> drone shapes
+def test_query_only_is_the_gallery_that_never_had_the_distractors(per_class):
+    qf, ql, gf, gl = with_distractors(np.random.default_rng(per_class), 200, per_class)
+    without = gl < 10  # what a gallery built without the distractor classes would hold
+    query_only = retrieval_metrics(qf, ql, gf, gl, gallery="query-only")
+    assert query_only == retrieval_metrics(qf, ql, gf[without], gl[without])
+    assert query_only == pytest.approx(
+        reference_retrieval_metrics(qf, ql, gf[without], gl[without]), abs=1e-9
+    )
+    full = retrieval_metrics(qf, ql, gf, gl)
+    assert full == retrieval_metrics(qf, ql, gf, gl, gallery="full")  # the default is the full gallery
+    assert query_only["R@1"] > full["R@1"] and query_only["AP"] > full["AP"]  # the twins took some rank 1s
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_dropping_distractors_never_lowers_recall(seed):
+    # Queries of 40 classes against a gallery of 25: the other gallery classes are distractors.
+    qf, ql, gf, gl = random_problem(np.random.default_rng(seed), 150, 400, 12, 40)
+    ql = ql % 25
+    full, query_only = (
+        retrieval_metrics(qf, ql, gf, gl),
+        retrieval_metrics(qf, ql, gf, gl, gallery="query-only"),
+    )
+    assert all(query_only[k] >= full[k] for k in ("R@1", "R@5", "R@10", "AP")), (full, query_only)
+
+
+def test_select_gallery_keeps_only_query_classes():
+    features = np.eye(5, dtype=np.float32)
+    labels = np.array([3, -1, 7, 3, 9])
+    kept_features, kept_labels = select_gallery("query-only", [3, 9, 3], features, labels)
+    assert kept_labels.tolist() == [3, 3, 9]  # junk and the distractor 7 dropped, order kept
+    assert torch.equal(kept_features, torch.from_numpy(features[[0, 3, 4]]))
+    full_features, full_labels = select_gallery("full", [3], features, labels)
+    assert full_labels.tolist() == labels.tolist() and len(full_features) == 5
+
+
+def test_unknown_or_empty_query_only_gallery_is_an_error():
+    features = np.eye(3, dtype=np.float32)
+    with pytest.raises(ValueError, match="query-only"):
+        retrieval_metrics(features, [0, 1, 2], features, [0, 1, 2], gallery="distractor-free")
+    with pytest.raises(ValueError, match="empty"):
+        retrieval_metrics(features, [5, 6, 7], features, [0, 1, 2], gallery="query-only")

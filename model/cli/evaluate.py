@@ -7,13 +7,23 @@ import json
 import sys
 from pathlib import Path
 
-from model.evaluate import METRE_THRESHOLDS, METRIC_KEYS, evaluate_checkpoint
+from model.evaluate import (
+    GALLERY_DESCRIPTIONS,
+    GALLERY_PROTOCOLS,
+    METRE_THRESHOLDS,
+    METRIC_KEYS,
+    evaluate_checkpoint,
+)
 
 
-def format_table(results: dict[str, dict[str, float]]) -> str:
-    header = f"{'direction':<18}" + "".join(f"{k:>9}" for k in METRIC_KEYS)
-    rows = [f"{name:<18}" + "".join(f"{m[k]:>9.2f}" for k in METRIC_KEYS) for name, m in results.items()]
-    lines = [header, *rows]
+def format_table(results: dict[str, dict[str, float | int | str]]) -> str:
+    """The protocol line, one row per direction (metrics, then the sizes ranked), the metre errors."""
+    protocols = sorted({str(m["gallery"]) for m in results.values()})
+    lines = [f"gallery {p}: {GALLERY_DESCRIPTIONS[p]}" for p in protocols]
+    lines.append(f"{'direction':<18}" + "".join(f"{k:>9}" for k in (*METRIC_KEYS, "queries", "gallery")))
+    for name, m in results.items():
+        metrics = "".join(f"{m[k]:>9.2f}" for k in METRIC_KEYS)
+        lines.append(f"{name:<18}{metrics}{m['queries']:>9}{m['gallery_size']:>9}")
     for name, m in results.items():
         if "mean_m" in m:
             shares = "  ".join(f"MA@{k}m {m[f'MA@{k}m']:.2f}%" for k in METRE_THRESHOLDS)
@@ -49,6 +59,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--geotags", type=Path, default=None, help="geotags.csv: adds metre-level drone->satellite errors"
     )
+    parser.add_argument(
+        "--gallery",
+        choices=GALLERY_PROTOCOLS,
+        default="full",
+        help="full: rank against the whole gallery, distractors included (the paper's and the "
+        "University-1652 baseline's protocol; default); query-only: drop gallery classes that no query "
+        "belongs to first (Sample4Geo, DAC, CAMP, MEAN)",
+    )
     return parser
 
 
@@ -68,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             args.device,
             flip=not args.no_flip,
             geotags=args.geotags,
+            gallery=args.gallery,
         )
     except (CheckpointError, DatasetError, GeotagError) as exc:
         print(f"asa-eval: error: {exc}", file=sys.stderr)
