@@ -296,7 +296,7 @@ def evaluate_model(
     """Both retrieval directions of a model on a University-1652-layout test root, each ranked against the
     `gallery` protocol's gallery; with geotags, the drone->satellite direction also gets metre-level errors.
     Besides the metrics each direction says `gallery` (the protocol), `queries` and `gallery_size`."""
-    from model.data import University1652Test
+    from model.data import DatasetError, University1652Test
     from model.transforms import EvalTransform
 
     check_gallery_protocol(gallery)  # before any inference
@@ -313,15 +313,13 @@ def evaluate_model(
             dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
         )
         descriptors[split] = extract_descriptors(model, loader, device, desc=split, flip=flip)
-    return {
-        name: evaluate_direction(
-            descriptors[query],
-            descriptors[target],
-            gallery,
-            geotags if name == "drone->satellite" else None,
-        )
-        for name, (query, target) in DIRECTIONS.items()
-    }
+    results = {}
+    for name, (query, target) in DIRECTIONS.items():
+        if gallery == "query-only" and not torch.isin(descriptors[target][1], descriptors[query][1]).any():
+            raise DatasetError(f"{data_root}: no {target} building is among the {query} buildings")
+        tags = geotags if name == "drone->satellite" else None
+        results[name] = evaluate_direction(descriptors[query], descriptors[target], gallery, tags)
+    return results
 
 
 def evaluate_checkpoint(

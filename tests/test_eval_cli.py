@@ -131,6 +131,17 @@ def test_asa_eval_query_only_drops_the_distractor_buildings(test_tree, checkpoin
         main([*args, "--gallery", "no-distractors"])  # argparse refuses an unknown protocol
 
 
+def test_asa_eval_query_only_without_shared_buildings_is_a_one_line_error(tmp_path, checkpoint, capsys):
+    for split, building in (("query_drone", "0001"), ("gallery_satellite", "0002")):
+        write_image(tmp_path / "test" / split / building / "a.jpg", seed=1)
+    for split, building in (("query_satellite", "0001"), ("gallery_drone", "0001")):
+        write_image(tmp_path / "test" / split / building / "a.jpg", seed=2)
+    args = ["--checkpoint", str(checkpoint), "--data", str(tmp_path), "--workers", "0"]
+    assert main([*args, "--gallery", "query-only"]) == 2
+    assert "no gallery_satellite building is among the query_drone buildings" in capsys.readouterr().err
+    assert main(args) == 0  # the full gallery still ranks (every query a miss)
+
+
 def test_asa_eval_reports_user_errors_without_traceback(test_tree, checkpoint, tmp_path):
     def run(*args):
         return subprocess.run(
