@@ -198,6 +198,11 @@ def run_check(args: argparse.Namespace, sues: Path, geotiffs: list[Path]) -> dic
     }
 
 
+def write_json(path: Path, result: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+
+
 def print_report(result: dict[str, Any]) -> None:
     n = result["gallery_size"]
     used = ", ".join(f"{name} {k}" for name, k in result["distractor_sources"].items() if k)
@@ -241,10 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, CheckError) as exc:
         print(f"real_check_sues200: error: {exc}", file=sys.stderr)
         return 2
+    if args.json:  # written first: the table is a view of this record
+        write_json(args.json, result)
     print_report(result)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 
