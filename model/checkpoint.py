@@ -26,17 +26,37 @@ class CheckpointError(ValueError):
     """A file that is not a loadable asa-geoloc checkpoint; the message says why."""
 
 
-def save_checkpoint(path: str | Path, model: ASANet, extra: dict[str, Any] | None = None) -> Path:
-    """Write the model's weights and config (plus JSON-serialisable `extra`, e.g. epoch or metrics)."""
+# Header flag of a checkpoint saved without the classifier layers (`save_checkpoint(..., heads=False)`).
+INFERENCE_ONLY = "inference_only"
+
+
+def is_classifier_key(key: str) -> bool:
+    """`heads.N.classifier.*`: the C-way layers only training needs (the descriptor stops before them)."""
+    parts = key.split(".")
+    return len(parts) == 4 and parts[0] == "heads" and parts[2] == "classifier"
+
+
+def save_checkpoint(
+    path: str | Path, model: ASANet, extra: dict[str, Any] | None = None, heads: bool = True
+) -> Path:
+    """Write the model's weights and config (plus JSON-serialisable `extra`, e.g. epoch or metrics).
+    `heads=False` leaves out the classifier layers: an inference checkpoint (describe, index, service,
+    evaluation), marked as such in its header; it cannot resume training."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    state = {
+        k: v.detach().contiguous().cpu()
+        for k, v in model.state_dict().items()
+        if heads or not is_classifier_key(k)
+    }
     metadata = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "model_config": model.config.model_dump_json(),
         "extra": json.dumps(extra or {}),
     }
+    if not heads or model.inference_only:
+        metadata[INFERENCE_ONLY] = "true"
     tmp = path.with_name(path.name + ".tmp")
     save_file(state, str(tmp), metadata=metadata)
     tmp.replace(path)  # never leave a half-written checkpoint under the real name
@@ -45,6 +65,17 @@ def save_checkpoint(path: str | Path, model: ASANet, extra: dict[str, Any] | Non
 
 def read_metadata(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
     """The config and `extra` of a checkpoint, without loading its weights."""
+    config, extra, _ = read_header(path)
+    return config, extra
+
+
+def is_inference_only(path: str | Path) -> bool:
+    """Whether a checkpoint was saved without its classifier layers."""
+    return read_header(path)[2]
+
+
+def read_header(path: str | Path) -> tuple[ModelConfig, dict[str, Any], bool]:
+    """(config, extra, inference_only) of a checkpoint, without loading its weights."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -66,16 +97,17 @@ def read_metadata(path: str | Path) -> tuple[ModelConfig, dict[str, Any]]:
         config = ModelConfig.model_validate_json(metadata["model_config"])
     except (KeyError, ValidationError) as exc:
         raise CheckpointError(f"{path}: invalid model config in checkpoint: {exc}") from exc
-    return config, json.loads(metadata.get("extra", "{}"))
+    return config, json.loads(metadata.get("extra", "{}")), metadata.get(INFERENCE_ONLY) == "true"
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> ASANet:
     """Rebuild the network from a checkpoint, in eval mode. Any missing, unexpected or mis-shaped tensor is
-    a CheckpointError naming it."""
+    a CheckpointError naming it. An inference checkpoint gives a model without classifier layers
+    (`model.inference_only`): `describe` works, a training forward raises."""
     from safetensors.torch import load_file
 
-    config, _ = read_metadata(path)
-    model = ASANet(config)
+    config, _, inference_only = read_header(path)
+    model = ASANet(config, classifiers=not inference_only)
     state = load_file(str(path))
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))

@@ -7,8 +7,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.asa import Strategy
-from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Triple
-from model.vit import PRESETS
+from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Augment, Triple
+from model.vit import PRESETS, Stem, conv_stem_widths
 
 
 class ModelConfig(BaseModel):
@@ -20,6 +20,10 @@ class ModelConfig(BaseModel):
 
     backbone: str = Field("vit_small_fsra", description="a preset of model.vit.PRESETS")
     img_size: int = Field(256, gt=0)
+    stem: Stem = Field("patchify", description="patchify (ViT's, the paper's) or conv (early convolutions)")
+    patch_size: int | None = Field(
+        None, ge=2, le=64, description="None: the preset's (16); 8 = 4x the tokens"
+    )
     num_parts: int = Field(2, ge=1, le=8)
     strategy: Strategy = "soft"
     alpha: float = Field(1.0, gt=0)
@@ -51,17 +55,22 @@ class ModelConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check_geometry(self) -> ModelConfig:
-        patch = PRESETS[self.backbone].patch_size
+        patch = self.patch
         if self.img_size % patch:
-            raise ValueError(
-                f"img_size {self.img_size} must be divisible by the {self.backbone} patch size {patch}"
-            )
+            raise ValueError(f"img_size {self.img_size} must be divisible by the patch size {patch}")
+        if self.stem == "conv":
+            conv_stem_widths(patch, PRESETS[self.backbone].embed_dim)  # a power of two
         patches = (self.img_size // patch) ** 2
         if self.num_parts > patches:
             raise ValueError(
                 f"num_parts {self.num_parts} exceeds the {patches} patches of a {self.img_size} px image"
             )
         return self
+
+    @property
+    def patch(self) -> int:
+        """The effective patch size (total stride of the stem)."""
+        return self.patch_size or PRESETS[self.backbone].patch_size
 
     @property
     def num_heads(self) -> int:
@@ -87,6 +96,11 @@ class DataConfig(Strict):
     satellite_repeats: int = Field(3, ge=1, description="k x satellite sampling")
     pad: int = Field(0, ge=0, description="edge pad before the random crop, pixels")
     color_jitter: float = Field(0.0, ge=0)
+    augment: Augment = Field(default_factory=Augment, description="viewpoint-gap augmentations (all off)")
+    geo_hard_negatives: bool = Field(
+        False, description="batches of places near each other (needs the training set's geotags.csv)"
+    )
+    train_geotags: str | None = Field(None, description="geotags.csv of data.root (default ROOT/geotags.csv)")
     workers: int = Field(2, ge=0, description="DataLoader worker processes")
 
 
@@ -102,6 +116,9 @@ class OptimConfig(Strict):
     milestones: list[int] = Field(default_factory=lambda: [70, 110], description="epochs where lr *= gamma")
     gamma: float = Field(0.1, gt=0, le=1)
     warmup_epochs: int = Field(0, ge=0, description="linear lr warm-up (0: none, as in the paper)")
+    ema_decay: float | None = Field(
+        None, gt=0, lt=1, description="EMA of the weights per step (None: off); checkpoints hold the EMA"
+    )
 
     @model_validator(mode="after")
     def _check_milestones(self) -> OptimConfig:
@@ -115,6 +132,8 @@ class OptimConfig(Strict):
 class LossConfig(Strict):
     triplet_margin: float = Field(0.3, ge=0)
     triplet_weight: float = Field(1.0, ge=0)
+    infonce_weight: float = Field(0.0, ge=0, description="symmetric cross-view InfoNCE (0: off, the paper)")
+    infonce_temperature: float = Field(0.1, ge=0.01, le=1, description="fixed; logits = cosine / T")
 
 
 class RunConfig(Strict):

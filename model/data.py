@@ -15,12 +15,13 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
+import numpy as np
 import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
 from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
-from model.transforms import IMAGENET_MEAN, IMAGENET_STD, EvalTransform, TrainTransform, Triple
+from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Augment, EvalTransform, TrainTransform, Triple
 
 TEST_SPLITS = ("query_drone", "gallery_satellite", "query_satellite", "gallery_drone")
 
@@ -137,6 +138,7 @@ class University1652Train(Dataset):
         color_jitter: float = 0.0,
         mean: Triple = IMAGENET_MEAN,
         std: Triple = IMAGENET_STD,
+        augment: Augment | None = None,
     ) -> None:
         self.root = Path(root)
         train = _train_folder(self.root)
@@ -152,9 +154,11 @@ class University1652Train(Dataset):
         )
         self.classes, self.satellite_paths, self.drone_paths = _pair_views(satellite_root, drone_root)
         self.num_classes = len(self.classes)
-        augment = partial(TrainTransform, size, pad=pad, color_jitter=color_jitter, mean=mean, std=std)
-        self.satellite_transform = satellite_transform or augment("satellite")
-        self.drone_transform = drone_transform or augment("drone")
+        make = partial(
+            TrainTransform, size, pad=pad, color_jitter=color_jitter, mean=mean, std=std, augment=augment
+        )
+        self.satellite_transform = satellite_transform or make("satellite")
+        self.drone_transform = drone_transform or make("drone")
 
     def __len__(self) -> int:
         return self.num_classes
@@ -224,13 +228,15 @@ class SatelliteRepeatSampler(Sampler[TrainSample]):
         # Wrap to the 64-bit range torch accepts for any user seed.
         mixed = (self.seed * 1_000_003 + self.epoch) % (1 << 64)
         generator = torch.Generator().manual_seed(mixed)
-        if self.shuffle:
-            buildings = torch.randperm(self.num_classes, generator=generator)
-        else:
-            buildings = torch.arange(self.num_classes)
-        indices = buildings.repeat_interleave(self.repeats).tolist()
+        indices = self.building_order(generator).repeat_interleave(self.repeats).tolist()
         seeds = torch.randint(0, 2**63 - 1, (len(indices),), generator=generator, dtype=torch.int64).tolist()
         return [TrainSample(i, s) for i, s in zip(indices, seeds, strict=True)]
+
+    def building_order(self, generator: torch.Generator) -> torch.Tensor:
+        """The epoch's order of buildings (each then repeated k times in a row)."""
+        if self.shuffle:
+            return torch.randperm(self.num_classes, generator=generator)
+        return torch.arange(self.num_classes)
 
     def __iter__(self) -> Iterator[TrainSample]:
         order = self.epoch_order()
@@ -253,6 +259,46 @@ class SatelliteRepeatSampler(Sampler[TrainSample]):
         self.set_epoch(int(state["epoch"]))
         self.seed = int(state["seed"])
         self.repeats = int(state["repeats"])
+
+
+class GeoNeighbourSampler(SatelliteRepeatSampler):
+    """k-times satellite sampling with geographic hard negatives: the epoch is a sequence of neighbourhoods,
+    each `group` places near each other (a random unused place and its nearest unused places), so that one
+    batch holds nearby places, the hardest negatives of a real gallery.
+
+    Positions are (lat, lon) per building. Everything else is SatelliteRepeatSampler's: same epoch length,
+    per-copy seeds, one order per (seed, epoch) on every rank and the strided shards. Use
+    `group = batch_size * num_replicas // repeats`: a global batch of the DataLoader then covers about one
+    neighbourhood, and rank r's share of it holds nearby places too.
+    """
+
+    def __init__(self, positions: np.ndarray, group: int, repeats: int = 3, seed: int = 0,
+                 num_replicas: int = 1, rank: int = 0) -> None:  # fmt: skip
+        positions = np.asarray(positions, dtype=np.float64)
+        if positions.ndim != 2 or positions.shape[1] != 2:
+            raise ValueError(f"positions must be [num_classes, 2] (lat, lon), got shape {positions.shape}")
+        if group < 1:
+            raise ValueError(f"group must be >= 1, got {group}")
+        super().__init__(len(positions), repeats, seed, True, num_replicas, rank)
+        self.group = group
+        # Local metres (equirectangular about the mean latitude): exact enough to rank neighbours.
+        lat0 = np.radians(positions[:, 0].mean())
+        self.metres = np.radians(positions) * 6_371_000.0 * np.array([1.0, np.cos(lat0)])
+
+    def building_order(self, generator: torch.Generator) -> torch.Tensor:
+        seeds = torch.randperm(self.num_classes, generator=generator).tolist()
+        unused = np.ones(self.num_classes, dtype=bool)
+        order: list[int] = []
+        for start in seeds:  # one vectorised distance pass per neighbourhood, not per place
+            if not unused[start]:
+                continue
+            distance = np.linalg.norm(self.metres - self.metres[start], axis=1)
+            distance[~unused] = np.inf
+            take = min(self.group, int(unused.sum()))
+            members = np.argpartition(distance, take - 1)[:take] if take < len(distance) else np.arange(take)
+            unused[members] = False
+            order += members.tolist()
+        return torch.tensor(order, dtype=torch.int64)
 
 
 # --------------------------------------------------------------------------- test

@@ -22,25 +22,37 @@ class ClassBlock(nn.Module):
     """
 
     def __init__(
-        self, in_dim: int, num_classes: int, bottleneck_dim: int = 512, dropout: float = 0.5
+        self,
+        in_dim: int,
+        num_classes: int,
+        bottleneck_dim: int = 512,
+        dropout: float = 0.5,
+        classifier: bool = True,
     ) -> None:
         super().__init__()
         self.add_block = nn.Sequential(
             nn.Linear(in_dim, bottleneck_dim), nn.BatchNorm1d(bottleneck_dim), nn.Dropout(dropout)
         )
-        self.classifier = nn.Linear(bottleneck_dim, num_classes)
         nn.init.kaiming_normal_(self.add_block[0].weight, mode="fan_out")
         nn.init.zeros_(self.add_block[0].bias)
         nn.init.ones_(self.add_block[1].weight)
         nn.init.zeros_(self.add_block[1].bias)
-        nn.init.normal_(self.classifier.weight, std=0.001)
-        nn.init.zeros_(self.classifier.bias)
+        # The classifier is needed for training only; an inference model (classifier=False) has none.
+        self.classifier = nn.Linear(bottleneck_dim, num_classes) if classifier else None
+        if self.classifier is not None:
+            nn.init.normal_(self.classifier.weight, std=0.001)
+            nn.init.zeros_(self.classifier.bias)
 
     def embed(self, x: Tensor) -> Tensor:
         """The 512-d feature: after dropout in training, after BN in eval (dropout is then the identity)."""
         return self.add_block(x)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if self.classifier is None:
+            raise RuntimeError(
+                "this model has no classifier heads (an inference-only checkpoint): it describes images "
+                "but cannot be trained; train from the run's full checkpoint"
+            )
         feature = self.embed(x)
         return self.classifier(feature), feature
 
@@ -55,18 +67,22 @@ class ViewOutput:
 
 class ASANet(nn.Module):
     """Shared-weight two-branch network. Both views go through the same backbone, ASA and heads; each view is
-    a separate forward so that BatchNorm statistics stay per view, as in FSRA."""
+    a separate forward so that BatchNorm statistics stay per view, as in FSRA. `classifiers=False` builds the
+    inference model: the descriptor path without the C-way classifier layers (`inference_only`)."""
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, classifiers: bool = True) -> None:
         super().__init__()
         self.config = config
-        self.backbone: VisionTransformer = build_vit(config.backbone, config.img_size, config.drop_path)
+        self.inference_only = not classifiers
+        self.backbone: VisionTransformer = build_vit(
+            config.backbone, config.img_size, config.drop_path, config.patch_size, config.stem
+        )
         self.asa = AdaptiveSemanticAggregation(
             config.num_parts, config.strategy, config.alpha, config.beta, config.kmeans_iters
         )
         dim = self.backbone.embed_dim
         self.heads = nn.ModuleList(
-            ClassBlock(dim, config.num_classes, config.bottleneck_dim, config.dropout)
+            ClassBlock(dim, config.num_classes, config.bottleneck_dim, config.dropout, classifiers)
             for _ in range(config.num_heads)
         )
 

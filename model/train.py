@@ -5,8 +5,10 @@ writes logs and checkpoints. A run folder holds:
 
     config.yaml                 the resolved configuration
     log.jsonl                   one line per epoch: loss terms, lr per group, images/s, epoch time, eval
-    last.safetensors            the latest weights (the core checkpoint format) ...
-    last.state.pt               ... and the optimiser / scheduler / scaler / sampler / RNG state to resume
+    last.safetensors            the latest weights (the core checkpoint format; the EMA weights with
+                                optim.ema_decay) ...
+    last.state.pt               ... and the optimiser / scheduler / scaler / sampler / RNG (/ EMA and live
+                                weights) state to resume
     checkpoints/epoch_NNNN.safetensors   every `run.checkpoint_every` epochs and at the end
 
 `--resume` continues from `last.*` and gives the same weights as an uninterrupted run.
@@ -31,9 +33,11 @@ from pydantic import ValidationError
 from safetensors.torch import load_file
 from torch.nn.parallel import DistributedDataParallel
 
-from model.checkpoint import CheckpointError, read_metadata, save_checkpoint
+from model.checkpoint import CheckpointError, read_header, save_checkpoint
 from model.config import TrainConfig
-from model.data import SatelliteRepeatSampler, University1652Train
+from model.data import GeoNeighbourSampler, SatelliteRepeatSampler, University1652Train
+from model.ema import WeightEma
+from model.geotags import GeotagError, read_geotags
 from model.losses import asa_loss
 from model.network import ASANet
 from model.runtime import Processes, start_processes
@@ -177,20 +181,28 @@ class Trainer:
     loader: torch.utils.data.DataLoader
     processes: Processes
     out_dir: Path
+    ema: WeightEma | None = None
     epoch: int = 0  # epochs completed
 
     @property
     def amp(self) -> bool:
         return self.config.run.amp and self.processes.device.type == "cuda"
 
+    @property
+    def saved_model(self) -> ASANet:
+        """The weights evaluation and checkpoints use: the EMA copy when there is one."""
+        return self.model if self.ema is None else self.ema.model
+
     def save(self, numbered: bool) -> None:
         """Write `last.*` (and a numbered checkpoint); weights first, then the state that points at them."""
-        extra = {"epoch": self.epoch}
+        extra: dict[str, Any] = {"epoch": self.epoch}
+        if self.ema is not None:
+            extra |= {"weights": "ema", "ema_decay": self.ema.decay, "ema_updates": self.ema.updates}
         if numbered:
             save_checkpoint(
-                self.out_dir / "checkpoints" / f"epoch_{self.epoch:04d}.safetensors", self.model, extra
+                self.out_dir / "checkpoints" / f"epoch_{self.epoch:04d}.safetensors", self.saved_model, extra
             )
-        save_checkpoint(self.out_dir / LAST_CHECKPOINT, self.model, extra)
+        save_checkpoint(self.out_dir / LAST_CHECKPOINT, self.saved_model, extra)
         state = {
             "epoch": self.epoch,
             "optimizer": self.optimizer.state_dict(),
@@ -199,6 +211,8 @@ class Trainer:
             "sampler": self.sampler.state_dict(),
             "rng": rng_state(),
         }
+        if self.ema is not None:  # the checkpoint holds the EMA weights: keep the live ones here
+            state |= {"ema": self.ema.state_dict(), "live_model": self.model.state_dict()}
         tmp = self.out_dir / (STATE_FILE + ".tmp")
         torch.save(state, tmp)
         tmp.replace(self.out_dir / STATE_FILE)
@@ -210,11 +224,21 @@ class Trainer:
             raise ConfigError(
                 f"--resume: {self.out_dir} has no {LAST_CHECKPOINT} + {STATE_FILE} to resume from"
             )
+        _, extra, inference_only = read_header(weights)
+        if inference_only:
+            raise CheckpointError(
+                f"{weights} is an inference checkpoint (no classifier heads): training cannot resume from it"
+            )
         state = torch.load(state_path, map_location="cpu", weights_only=False)
-        _, extra = read_metadata(weights)
         if extra.get("epoch") != state["epoch"]:
             raise CheckpointError(f"{weights} (epoch {extra.get('epoch')}) and {state_path} disagree")
-        self.model.load_state_dict(load_file(str(weights), device=str(self.processes.device)))
+        if (self.ema is None) != ("ema" not in state):
+            raise ConfigError(f"--resume: optim.ema_decay must match the run's ({extra.get('ema_decay')})")
+        if self.ema is None:
+            self.model.load_state_dict(load_file(str(weights), device=str(self.processes.device)))
+        else:
+            self.model.load_state_dict(state["live_model"])
+            self.ema.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
@@ -244,11 +268,14 @@ class Trainer:
             labels = labels.to(device, non_blocking=True)
             with autocast:
                 terms = asa_loss(self.wrapped(satellite, drone), labels, loss_cfg.triplet_margin,
-                                 loss_cfg.triplet_weight)  # fmt: skip
+                                 loss_cfg.triplet_weight, loss_cfg.infonce_weight,
+                                 loss_cfg.infonce_temperature)  # fmt: skip
             self.optimizer.zero_grad(set_to_none=True)
             self.scaler.scale(terms.total).backward()
             self.scaler.step(self.optimizer)
             self.scaler.update()
+            if self.ema is not None:
+                self.ema.update(self.model)
             for key, value in terms.as_floats().items():
                 sums[key] = sums.get(key, 0.0) + value
             steps += 1
@@ -274,6 +301,7 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         color_jitter=data.color_jitter,
         mean=config.model.mean,  # the normalisation the checkpoint will record
         std=config.model.std,
+        augment=data.augment,
     )
     config = config.model_copy(
         update={"model": config.model.model_copy(update={"num_classes": dataset.num_classes})}
@@ -285,10 +313,7 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         if processes.is_main:
             print(f"asa-train: loaded {config.run.pretrained}: {report}", file=sys.stderr)
     wrapped = DistributedDataParallel(model) if processes.distributed else model
-    sampler = SatelliteRepeatSampler(
-        dataset.num_classes, data.satellite_repeats, seed=config.run.seed,
-        num_replicas=processes.world_size, rank=processes.rank,
-    )  # fmt: skip
+    sampler = build_sampler(config, dataset, processes)
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=config.optim.batch_size, sampler=sampler, num_workers=data.workers,
         drop_last=True, pin_memory=processes.device.type == "cuda", persistent_workers=data.workers > 0,
@@ -306,7 +331,41 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
     scaler = torch.amp.GradScaler(
         processes.device.type, enabled=config.run.amp and processes.device.type == "cuda"
     )
-    return Trainer(config, model, wrapped, optimizer, scheduler, scaler, sampler, loader, processes, out_dir)
+    ema = WeightEma(model, config.optim.ema_decay) if config.optim.ema_decay else None
+    return Trainer(
+        config, model, wrapped, optimizer, scheduler, scaler, sampler, loader, processes, out_dir, ema
+    )
+
+
+def build_sampler(
+    config: TrainConfig, dataset: University1652Train, processes: Processes
+) -> SatelliteRepeatSampler:
+    """k x satellite sampling; with data.geo_hard_negatives, in neighbourhoods of one global batch."""
+    data, shards = config.data, {"num_replicas": processes.world_size, "rank": processes.rank}
+    if not data.geo_hard_negatives:
+        return SatelliteRepeatSampler(dataset.num_classes, data.satellite_repeats, config.run.seed, **shards)
+    group = max(1, config.optim.batch_size * processes.world_size // data.satellite_repeats)
+    positions = training_positions(data.train_geotags or Path(data.root) / "geotags.csv", dataset.classes)
+    return GeoNeighbourSampler(positions, group, data.satellite_repeats, config.run.seed, **shards)
+
+
+def training_positions(path: str | Path, classes: list[str]) -> np.ndarray:
+    """(lat, lon) of every training place from a geotags.csv; a clear ConfigError when there is none."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(
+            f"data.geo_hard_negatives needs the training set's geotags.csv, and {path} does not exist "
+            "(asa-synth writes one at the data root; University-1652 has none): set data.train_geotags "
+            "or turn the option off"
+        )
+    try:
+        tags = read_geotags(path)
+        missing = [c for c in classes if not c.isdigit() or int(c) not in tags]
+    except GeotagError as exc:
+        raise ConfigError(f"data.geo_hard_negatives: {exc}") from exc
+    if missing:
+        raise ConfigError(f"data.geo_hard_negatives: {path} has no row for training place(s) {missing[:10]}")
+    return np.array([(tags[int(c)].lat, tags[int(c)].lon) for c in classes])
 
 
 def prepare_run_folder(config: TrainConfig, out_dir: Path, resume: bool) -> None:
@@ -362,7 +421,7 @@ def evaluate_during_training(trainer: Trainer) -> dict[str, Any] | None:
     if trainer.processes.is_main:
         data = trainer.config.data
         geotags = read_geotags(data.test_geotags) if data.test_geotags else None
-        result = evaluate_model(trainer.model, data.test_root, workers=data.workers, geotags=geotags)
+        result = evaluate_model(trainer.saved_model, data.test_root, workers=data.workers, geotags=geotags)
         trainer.wrapped.train()
     trainer.processes.barrier()
     return result

@@ -7,18 +7,24 @@ mlp.fc2`, `norm`) match timm's, so an ImageNet checkpoint from a local file load
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 
+Stem = Literal["patchify", "conv"]
+
+
 @dataclass(frozen=True)
 class ViTSpec:
-    """Shape of a ViT. `attn_scale=None` means the usual head_dim**-0.5."""
+    """Shape of a ViT. `attn_scale=None` means the usual head_dim**-0.5. `stem` is how pixels become tokens:
+    `patchify` (one patch_size x patch_size convolution, the ViT paper's) or `conv` (early convolutions)."""
 
     embed_dim: int
     depth: int
@@ -29,6 +35,7 @@ class ViTSpec:
     attn_scale: float | None = None
     drop_path: float = 0.1
     norm_eps: float = 1e-6
+    stem: Stem = "patchify"
 
 
 PRESETS: dict[str, ViTSpec] = {
@@ -49,6 +56,38 @@ class PatchEmbed(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.proj(x).flatten(2).transpose(1, 2)  # [B, N, D]
+
+
+def conv_stem_widths(patch_size: int, embed_dim: int) -> list[int]:
+    """Channels of the stride-2 3x3 convolutions of the conv stem: log2(patch_size) layers doubling up to
+    embed_dim (Xiao et al. 2021, "Early Convolutions Help Transformers See Better": 24-48-96-192 for a
+    192-d ViT at patch 16)."""
+    layers = patch_size.bit_length() - 1
+    if patch_size < 2 or 1 << layers != patch_size:
+        raise ValueError(f"the conv stem needs a power-of-two patch size >= 2, got {patch_size}")
+    return [max(embed_dim >> (layers - 1 - i), 8) for i in range(layers)]
+
+
+class ConvStem(nn.Module):
+    """Early convolutions: stride-2 3x3 conv + BatchNorm + ReLU layers reaching the total stride
+    `patch_size`, then a 1x1 projection to the embedding width. Same token grid as the patchify stem."""
+
+    def __init__(self, patch_size: int, embed_dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels = 3
+        for width in conv_stem_widths(patch_size, embed_dim):
+            layers += [
+                nn.Conv2d(channels, width, kernel_size=3, stride=2, padding=1, bias=False),
+                nn.BatchNorm2d(width),
+                nn.ReLU(inplace=True),
+            ]
+            channels = width
+        self.stem = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(channels, embed_dim, kernel_size=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(self.stem(x)).flatten(2).transpose(1, 2)  # [B, N, D]
 
 
 class Attention(nn.Module):
@@ -118,7 +157,8 @@ class VisionTransformer(nn.Module):
         self.img_size = img_size
         self.grid = img_size // spec.patch_size
         dim = spec.embed_dim
-        self.patch_embed = PatchEmbed(spec.patch_size, dim)
+        stem = ConvStem if spec.stem == "conv" else PatchEmbed
+        self.patch_embed = stem(spec.patch_size, dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
         self.pos_embed = nn.Parameter(torch.zeros(1, self.grid * self.grid + 1, dim))
         rates = torch.linspace(0, spec.drop_path, spec.depth).tolist()  # timm's linear decay rule
@@ -142,6 +182,10 @@ class VisionTransformer(nn.Module):
                 nn.init.trunc_normal_(module.weight, std=0.02)
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.Conv2d) and isinstance(self.patch_embed, ConvStem):
+                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
             elif isinstance(module, nn.LayerNorm):
                 nn.init.ones_(module.weight)
                 nn.init.zeros_(module.bias)
@@ -159,11 +203,22 @@ class VisionTransformer(nn.Module):
         return x[:, 0], x[:, 1:]
 
 
-def build_vit(preset: str, img_size: int, drop_path: float | None = None) -> VisionTransformer:
-    """Build a preset backbone; `drop_path` overrides the preset's stochastic-depth rate."""
+def build_vit(
+    preset: str,
+    img_size: int,
+    drop_path: float | None = None,
+    patch_size: int | None = None,
+    stem: Stem = "patchify",
+) -> VisionTransformer:
+    """Build a preset backbone; `drop_path` and `patch_size` (None: the preset's) override the preset's,
+    `stem` chooses the patchify or the conv stem."""
     if preset not in PRESETS:
         raise ValueError(f"unknown backbone preset {preset!r}; choose one of {sorted(PRESETS)}")
-    spec = PRESETS[preset] if drop_path is None else replace(PRESETS[preset], drop_path=drop_path)
+    spec = replace(PRESETS[preset], stem=stem)
+    if drop_path is not None:
+        spec = replace(spec, drop_path=drop_path)
+    if patch_size is not None:
+        spec = replace(spec, patch_size=patch_size)
     return VisionTransformer(spec, img_size)
 
 
@@ -172,12 +227,13 @@ def build_vit(preset: str, img_size: int, drop_path: float | None = None) -> Vis
 
 @dataclass
 class LoadReport:
-    """What `load_pretrained` did: keys the checkpoint lacked, keys it had that the model ignores, and
-    tensors it resampled to fit."""
+    """What `load_pretrained` did: keys the checkpoint lacked, keys it had that the model ignores, tensors
+    it resampled to fit, and patch-embedding tensors it skipped because the model's stem differs."""
 
     missing: list[str]
     unexpected: list[str]
     resampled: list[str]
+    skipped: list[str] = dataclasses.field(default_factory=list)
 
     def __str__(self) -> str:
         parts = [
@@ -186,6 +242,11 @@ class LoadReport:
         ]
         if self.resampled:
             parts.append(f"resampled: {self.resampled}")
+        if self.skipped:
+            parts.append(
+                f"skipped {len(self.skipped)} patch-embedding tensors (the model's stem or patch size differs; "
+                f"its own stem starts from random weights): {self.skipped}"
+            )
         return "; ".join(parts)
 
 
@@ -230,13 +291,16 @@ def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
     """Load ImageNet (timm-named) weights into `model`, resampling the position grid to the input grid.
     The backbone of an asa-geoloc checkpoint (keys `backbone.*`) loads the same way (fine-tuning).
 
-    Shape mismatches other than the position grid are errors; the classifier `head.*` of an ImageNet
-    checkpoint is reported as unexpected and ignored.
+    The patch embedding loads as a unit: when the file's `patch_embed.*` tensors are not exactly the model's
+    (a conv stem, another patch size), all of them are skipped and reported. Other shape mismatches than
+    the position grid are errors; the classifier `head.*` of an ImageNet checkpoint is reported as
+    unexpected and ignored.
     """
     state = read_state_dict(path)
     if any(k.startswith("backbone.") for k in state):  # an asa-geoloc checkpoint: take its backbone
         state = {k.removeprefix("backbone."): v for k, v in state.items() if k.startswith("backbone.")}
     own = model.state_dict()
+    skipped = skip_foreign_patch_embedding(state, own)
     resampled = []
     if "pos_embed" in state and state["pos_embed"].shape != own["pos_embed"].shape:
         state["pos_embed"] = resample_pos_embed(state["pos_embed"], model.grid)
@@ -252,4 +316,18 @@ def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
         )
     result = model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
     unexpected = sorted(k for k in state if k not in own)
-    return LoadReport(missing=sorted(result.missing_keys), unexpected=unexpected, resampled=resampled)
+    return LoadReport(sorted(result.missing_keys), unexpected, resampled, skipped)
+
+
+def skip_foreign_patch_embedding(state: dict[str, Tensor], own: dict[str, Tensor]) -> list[str]:
+    """Remove the file's `patch_embed.*` tensors from `state` unless they are exactly the model's (names and
+    shapes); returns the removed names. A file of another width keeps them, so that the shape check names
+    the real mismatch."""
+    theirs = {k: v.shape for k, v in state.items() if k.startswith("patch_embed.")}
+    mine = {k: v.shape for k, v in own.items() if k.startswith("patch_embed.")}
+    width = state.get("patch_embed.proj.weight")
+    if theirs == mine or width is None or width.shape[0] != own["patch_embed.proj.weight"].shape[0]:
+        return []
+    for key in theirs:
+        del state[key]
+    return sorted(theirs)

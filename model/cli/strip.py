@@ -1,0 +1,41 @@
+"""`python -m model.cli.strip IN OUT`: an inference checkpoint from a training one, without the classifier
+layers (`heads.N.classifier.*`, num_classes x 512 per head), which only training needs. The descriptor, the
+index, the service and `asa-eval` read the result; `asa-train --resume` refuses it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from model.checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m model.cli.strip",
+        description="Write an inference checkpoint without classifier heads.",
+    )
+    parser.add_argument("checkpoint", type=Path, help="a checkpoint written by asa-train")
+    parser.add_argument("out", type=Path, help="the inference checkpoint to write")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.out.resolve() == args.checkpoint.resolve():
+            raise CheckpointError("OUT must differ from the checkpoint (a run's checkpoint stays resumable)")
+        model = load_checkpoint(args.checkpoint)
+        _, extra = read_metadata(args.checkpoint)
+        save_checkpoint(args.out, model, extra, heads=False)
+    except CheckpointError as exc:
+        print(f"strip: error: {exc}", file=sys.stderr)
+        return 2
+    before, after = args.checkpoint.stat().st_size, args.out.stat().st_size
+    print(f"{args.out}: {after / 1e6:.1f} MB (from {before / 1e6:.1f} MB), inference only", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
