@@ -17,7 +17,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-
 Stem = Literal["patchify", "conv"]
 
 
@@ -244,8 +243,8 @@ class LoadReport:
             parts.append(f"resampled: {self.resampled}")
         if self.skipped:
             parts.append(
-                f"skipped {len(self.skipped)} patch-embedding tensors (the model's stem or patch size differs; "
-                f"its own stem starts from random weights): {self.skipped}"
+                f"skipped {len(self.skipped)} patch-embedding tensors (the model's stem or patch size "
+                f"differs; its own stem starts from random weights): {self.skipped}"
             )
         return "; ".join(parts)
 
