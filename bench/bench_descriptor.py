@@ -6,7 +6,11 @@ the reference runs the backbone alone on the same 2B images. Rounds alternate th
 both alike; the ratio of median throughputs is the cost of everything ASA adds (goal: >= 0.97).
 Random weights with a trained-like final norm (so k-means has real work to do) at 256 px, batch 32.
 
+Backbone variants (issue 13's levers): `--stems patchify conv` and `--patch-sizes 16 8` run every
+combination for each preset and report the backbone's parameter count and token count beside the rates.
+
 Usage: python bench/bench_descriptor.py [--presets vit_small_fsra vit_small] [--rounds 5] [--json OUT]
+       python bench/bench_descriptor.py --presets vit_micro --size 128 --stems patchify conv --patch-sizes 16 8
 """
 
 from __future__ import annotations
@@ -39,9 +43,12 @@ def seconds(fn) -> float:
     return time.perf_counter() - start
 
 
-def bench_preset(preset: str, size: int, batch: int, rounds: int) -> dict:
+def bench_preset(
+    preset: str, size: int, batch: int, rounds: int, stem: str = "patchify", patch_size: int | None = None
+) -> dict:
     torch.manual_seed(0)
-    model = trained_like(ASANet(ModelConfig(backbone=preset, img_size=size))).eval()
+    config = ModelConfig(backbone=preset, img_size=size, stem=stem, patch_size=patch_size)
+    model = trained_like(ASANet(config)).eval()
     images = torch.randn(batch, 3, size, size)
     both = torch.cat([images, images.flip(-1)])
 
@@ -61,6 +68,10 @@ def bench_preset(preset: str, size: int, batch: int, rounds: int) -> dict:
     backbone_rate = batch / statistics.median(backbone_times)
     return {
         "preset": preset,
+        "stem": stem,
+        "patch_size": config.patch,
+        "tokens": model.backbone.num_patches,
+        "backbone_parameters": sum(p.numel() for p in model.backbone.parameters()),
         "img_size": size,
         "batch": batch,
         "rounds": rounds,
@@ -78,18 +89,23 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--stems", nargs="+", default=["patchify"], choices=["patchify", "conv"])
+    parser.add_argument("--patch-sizes", nargs="+", type=int, default=[None], help="default: the preset's")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     results = {"machine": machine(), "runs": []}
     for preset in args.presets:
-        run = bench_preset(preset, args.size, args.batch, args.rounds)
-        results["runs"].append(run)
-        print(
-            f"{preset:<15} {args.size}px batch {args.batch}: "
-            f"describe {run['describe_images_per_s']:.2f} img/s, "
-            f"backbone {run['backbone_images_per_s']:.2f} img/s, ratio {run['ratio']:.3f}",
-            flush=True,
-        )
+        for stem in args.stems:
+            for patch in args.patch_sizes:
+                run = bench_preset(preset, args.size, args.batch, args.rounds, stem, patch)
+                results["runs"].append(run)
+                print(
+                    f"{preset:<15} {stem:<8} patch {run['patch_size']:>2} ({run['tokens']} tokens, "
+                    f"{run['backbone_parameters'] / 1e6:.3f}M) {args.size}px batch {args.batch}: "
+                    f"describe {run['describe_images_per_s']:.2f} img/s, "
+                    f"backbone {run['backbone_images_per_s']:.2f} img/s, ratio {run['ratio']:.3f}",
+                    flush=True,
+                )
     report(results, args.json)
 
 

@@ -168,3 +168,15 @@ def test_schedule_warmup_and_milestones_and_adamw():
         optimizer.step()
         scheduler.step()
     assert rates == pytest.approx([0.005, 0.01, 0.01, 0.001, 0.001, 0.0001])
+
+
+def test_paper_config_keeps_every_lever_off_and_the_levers_config_turns_them_on():
+    from model.transforms import Augment
+
+    paper = load_config(REPO / "configs" / "asa-u1652-vits-256.yaml")
+    assert (paper.model.stem, paper.model.patch) == ("patchify", 16)
+    assert paper.loss.infonce_weight == 0 and paper.optim.ema_decay is None
+    assert not paper.data.geo_hard_negatives and paper.data.augment == Augment()
+    levers = load_config(REPO / "configs" / "demo-synth-levers.yaml")
+    assert (levers.model.stem, levers.model.patch) == ("conv", 8) and levers.loss.infonce_weight > 0
+    assert levers.optim.ema_decay and levers.data.geo_hard_negatives and levers.data.augment != Augment()
