@@ -10,7 +10,7 @@ Backbone variants (issue 13's levers): `--stems patchify conv` and `--patch-size
 combination for each preset and report the backbone's parameter count and token count beside the rates.
 
 Usage: python bench/bench_descriptor.py [--presets vit_small_fsra vit_small] [--rounds 5] [--json OUT]
-       python bench/bench_descriptor.py --presets vit_micro --size 128 --stems patchify conv --patch-sizes 16 8
+       variants: --presets vit_micro --size 128 --stems patchify conv --patch-sizes 16 8
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The backbone levers: conv stem and patch size, through the network, the checkpoint, pretrained loading
 and the index's embedder; and inference checkpoints without classifier layers."""
 
+import numpy as np
 import pytest
 import torch
 from pydantic import ValidationError
@@ -48,6 +49,7 @@ def test_each_variant_describes_and_round_trips(name, tmp_path):
     assert isinstance(model.backbone.patch_embed, stem)
     images = torch.randn(3, 3, 64, 64)
     cls, tokens = model.backbone(images)
+    assert cls.shape == (3, 128)
     assert tokens.shape == (3, (64 // patch) ** 2, 128)
     descriptors = model.describe(images)
     assert descriptors.shape == (3, 1536)
@@ -149,3 +151,20 @@ def test_resuming_from_an_inference_checkpoint_is_refused(tmp_path):
     (tmp_path / "x.safetensors").replace(run / "last.safetensors")
     with pytest.raises(CheckpointError, match="inference checkpoint"):
         train(config, run, resume=True)
+
+
+def test_index_build_and_evaluation_accept_the_stripped_demo_model(synth, satellite_index, tmp_path):
+    from index.build.options import BuildOptions
+    from index.build.runner import build_index
+    from model.checkpoint import DEMO_CHECKPOINT
+    from model.evaluate import evaluate_checkpoint
+    from tests.support.index import gallery_sources, vectors_of
+
+    stripped = tmp_path / "demo-inference.safetensors"
+    assert strip_main([str(DEMO_CHECKPOINT), str(stripped)]) == 0
+    assert stripped.stat().st_size < 0.3 * DEMO_CHECKPOINT.stat().st_size
+    options = BuildOptions(view="satellite", workers=0, batch_size=4)
+    build_index(tmp_path / "index", gallery_sources(synth), stripped, options, device="cpu", progress=False)
+    assert np.array_equal(vectors_of(tmp_path / "index"), vectors_of(satellite_index))
+    full = evaluate_checkpoint(DEMO_CHECKPOINT, synth, workers=0, device="cpu")
+    assert evaluate_checkpoint(stripped, synth, workers=0, device="cpu") == full

@@ -85,7 +85,7 @@ def test_infonce_geo_negatives_and_augmentations_train_together(train_root, tmp_
         },
         "loss": {"infonce_weight": 0.5, "infonce_temperature": 0.1},
     }
-    with pytest.raises(ConfigError, match="geotags.csv"):  # University-1652 has none
+    with pytest.raises(ConfigError, match=r"geotags\.csv"):  # University-1652 has none
         train(config(train_root, 1, **levers), tmp_path / "none")
     geotags = tmp_path / "geotags.csv"
     geotags.write_text(
