@@ -99,3 +99,19 @@ def test_infonce_geo_negatives_and_augmentations_train_together(train_root, tmp_
     train(config(train_root, 2, **levers), tmp_path / "run")
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert {"infonce", "triplet", "total"} <= set(log[0]["loss"]) and log[1]["loss"]["infonce"] > 0
+
+
+def test_trainer_evaluates_and_saves_the_ema_copy_and_uses_the_geographic_sampler(train_root, tmp_path):
+    from model.data import GeoNeighbourSampler, SatelliteRepeatSampler
+    from model.runtime import start_processes
+    from model.train import build_trainer
+
+    geotags = tmp_path / "geotags.csv"
+    geotags.write_text("id,lat,lon\n" + "".join(f"{c},47.{i},8.0\n" for i, c in enumerate(CLASSES)))
+    processes = start_processes("cpu")
+    plain = build_trainer(config(train_root, 1, optim={"ema_decay": None}), tmp_path / "a", processes)
+    assert plain.saved_model is plain.model and type(plain.sampler) is SatelliteRepeatSampler
+    data = {"geo_hard_negatives": True, "train_geotags": str(geotags)}
+    trainer = build_trainer(config(train_root, 1, data=data), tmp_path / "b", processes)
+    assert trainer.saved_model is trainer.ema.model and trainer.saved_model is not trainer.model
+    assert isinstance(trainer.sampler, GeoNeighbourSampler) and trainer.sampler.group == 4 // 2
