@@ -181,7 +181,7 @@ def test_training_evaluates_with_the_configured_gallery_protocol(monkeypatch):
     monkeypatch.setattr("model.evaluate.evaluate_model", lambda *args, **kwargs: seen.update(kwargs) or {})
     trainer = SimpleNamespace(
         config=config,
-        model=None,
+        saved_model=None,
         processes=SimpleNamespace(is_main=True, barrier=lambda: None),
         wrapped=SimpleNamespace(train=lambda: None),
     )
