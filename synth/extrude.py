@@ -4,6 +4,10 @@ Far things are drawn first: buildings by the distance of their centroid (parts o
 lower parts before the boxes standing on them), trees by their crown's distance. Orthographic (satellite)
 views draw no walls and order by height instead. Walls facing away from the camera are culled, the rest
 are shaded by their orientation to the sun; storeys get window bands when they are big enough to see.
+
+A view only looks at the parts and trees of the grid cells its frustum may reach (:class:`CellIndex`, built
+once per world), so its cost does not grow with the size of the world; the exact visibility tests then run
+on that subset in the world's order, so the image is the same as testing everything.
 """
 
 from __future__ import annotations
@@ -25,6 +29,9 @@ if TYPE_CHECKING:
 
 NEAR_M = 1.0
 FAR_M = 800.0  # beyond the farthest ground a drone view sees
+CELL_M = 64.0  # side of the grid cells that views cull buildings and trees by
+BLOCK_CELLS = 8  # cells a side per block, the coarse level of the culling
+CULL_MARGIN_M = 0.05  # a cell is culled only when all of it is this far outside a view plane
 GLASS = np.array([38, 48, 64], np.float32)
 # One draw call: a flat xy list (polygon, or an ellipse's bounding box) and its colour.
 DrawCall = tuple[list[float], RGB]
@@ -50,6 +57,155 @@ def geometry(world: World) -> Geometry:
         cached = _geometry(world.prisms)
         world._geometry = cached
     return cached
+
+
+@dataclass(frozen=True)
+class CellIndex:
+    """Items (building parts or tree crowns) bucketed by the ``CELL_M`` grid cell of a key point, cells
+    grouped in blocks of ``BLOCK_CELLS`` x ``BLOCK_CELLS``; every cell and block keeps the 3-D bounding box of
+    all its items, so a view rejects whole blocks first, then cells, and never looks at the rest."""
+
+    members: np.ndarray  # item indices grouped by cell, cells grouped by block
+    cell_offsets: np.ndarray  # (C + 1,) cell c owns members[cell_offsets[c]:cell_offsets[c + 1]]
+    cell_box: np.ndarray  # (C, 2, 3) low and high corner of the cell's items
+    block_offsets: np.ndarray  # (K + 1,) block b owns cells block_offsets[b]:block_offsets[b + 1]
+    block_box: np.ndarray  # (K, 2, 3)
+
+    @classmethod
+    def build(cls, key: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> CellIndex:
+        """Index items with (N, 2) key points and (N, 3) bounding boxes ``lo``..``hi``."""
+        cell = np.floor(key / CELL_M).astype(np.int64).reshape(-1, 2)
+        block = np.floor_divide(cell, BLOCK_CELLS)
+        order = np.lexsort((cell[:, 1], cell[:, 0], block[:, 1], block[:, 0]))  # stable: items ascend
+        members = order.astype(np.int64)
+        cell_start = _run_starts(cell[members])
+        cell_box = _boxes(lo[members], hi[members], cell_start)
+        block_start = _run_starts(block[members][cell_start])
+        block_box = (
+            np.stack(
+                [
+                    np.minimum.reduceat(cell_box[:, 0], block_start),
+                    np.maximum.reduceat(cell_box[:, 1], block_start),
+                ],
+                axis=1,
+            )
+            if len(cell_start)
+            else np.zeros((0, 2, 3))
+        )
+        return cls(
+            members,
+            np.append(cell_start, len(members)),
+            cell_box,
+            np.append(block_start, len(cell_start)),
+            block_box,
+        )
+
+    def select(self, planes: np.ndarray) -> np.ndarray:
+        """Ascending indices of the items in cells not wholly outside one of ``planes``: rows (a, d) with
+        a point X outside where a . X + d > 0 (a margin keeps rounding from rejecting a touching box)."""
+        blocks = np.flatnonzero(_inside(self.block_box, planes))
+        cells = _ranges(self.block_offsets, blocks)
+        cells = cells[_inside(self.cell_box[cells], planes)]
+        return np.sort(self.members[_ranges(self.cell_offsets, cells)])
+
+
+def _run_starts(keys: np.ndarray) -> np.ndarray:
+    """Where each run of equal rows of sorted (N, 2) ``keys`` starts."""
+    if not len(keys):
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.concatenate([[True], (keys[1:] != keys[:-1]).any(axis=1)]))
+
+
+def _boxes(lo: np.ndarray, hi: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    if not len(starts):
+        return np.zeros((0, 2, 3))
+    return np.stack([np.minimum.reduceat(lo, starts), np.maximum.reduceat(hi, starts)], axis=1)
+
+
+def _inside(box: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Boxes (B, 2, 3) not wholly outside any of ``planes``."""
+    centre, half = (box[:, 0] + box[:, 1]) / 2, (box[:, 1] - box[:, 0]) / 2
+    normal = planes[:, :3]
+    nearest = centre @ normal.T + planes[:, 3] - half @ np.abs(normal).T  # each box's lowest plane value
+    return ~(nearest > CULL_MARGIN_M * np.linalg.norm(normal, axis=1)).any(axis=1)
+
+
+def _ranges(offsets: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """The concatenated index ranges offsets[c]:offsets[c + 1] of the ``chosen`` c."""
+    counts = offsets[chosen + 1] - offsets[chosen]
+    first = np.repeat(offsets[chosen] - np.cumsum(counts) + counts, counts)
+    return first + np.arange(int(counts.sum()))
+
+
+@dataclass(frozen=True)
+class Cells:
+    parts: CellIndex
+    trees: CellIndex
+
+
+def cells(world: World) -> Cells:
+    """The world's cell indices of building parts and tree crowns (built on first use, then cached)."""
+    cached = getattr(world, "_cells", None)
+    if cached is None:
+        cached = Cells(_part_cells(world.prisms), _tree_cells(world.trees))
+        world._cells = cached
+    return cached
+
+
+def _part_cells(prisms: S.Prisms) -> CellIndex:
+    if not len(prisms):
+        return CellIndex.build(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 3)))
+    starts = prisms.start[:-1]
+    lo = np.column_stack([np.minimum.reduceat(prisms.verts, starts, axis=0), prisms.z0])
+    hi = np.column_stack([np.maximum.reduceat(prisms.verts, starts, axis=0), prisms.z1])
+    return CellIndex.build(prisms.verts[starts], lo, hi)
+
+
+def _tree_cells(trees: S.Trees) -> CellIndex:
+    centre = np.column_stack([trees.xy, trees.top - trees.radius])
+    r = trees.radius[:, None]
+    return CellIndex.build(trees.xy, centre - r, centre + r)
+
+
+def view_planes(camera: Camera) -> np.ndarray:
+    """(k, 4) planes bounding what the exact tests can keep: beyond each image edge (a part there has all
+    its vertices, a crown all of its sphere, past it) and, for perspective views, nearer than ``NEAR_M``
+    or farther than ``FAR_M``. Pixel u = h0 / h2 with h = P X, so u >= size is h0 - size * h2 >= 0."""
+    r0, r1, r2 = camera.P
+    n = camera.size
+    planes = [r0 - n * r2, -r0, r1 - n * r2, -r1]
+    if not camera.ortho:
+        unit = np.array([0.0, 0.0, 0.0, 1.0])
+        planes += [r2 - FAR_M * unit, NEAR_M * unit - r2]
+    return np.array(planes)
+
+
+def _part_subset(prisms: S.Prisms, geo: Geometry, parts: np.ndarray) -> tuple[S.Prisms, Geometry]:
+    """The prisms ``parts`` (ascending) as a world of their own; groups keep their world-wide numbers."""
+    counts = np.diff(prisms.start)[parts]
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    part_of = np.repeat(np.arange(len(parts)), counts)
+    shift = (prisms.start[parts] - start[:-1])[part_of]
+    v = np.arange(int(start[-1])) + shift  # world vertex of every local vertex
+    sub = S.Prisms(
+        prisms.verts[v],
+        start,
+        prisms.z0[parts],
+        prisms.z1[parts],
+        prisms.group[parts],
+        prisms.roof[parts],
+        prisms.wall[parts],
+        prisms.ridge[parts],
+        prisms.hidden[v],
+    )
+    local = Geometry(
+        part_of, geo.following[v] - shift, geo.normals[v], geo.centre[parts], geo.group_centre, geo.group_top
+    )
+    return sub, local
+
+
+def _tree_subset(trees: S.Trees, index: np.ndarray) -> S.Trees:
+    return S.Trees(trees.xy[index], trees.radius[index], trees.top[index], trees.colour[index])
 
 
 def _geometry(prisms: S.Prisms) -> Geometry:
@@ -130,11 +286,13 @@ def draw_objects(
     Everything a view needs is computed for all visible parts, walls, windows and trees at once; the
     painter's loop then only issues the draw calls.
     """
-    prisms, trees = world.prisms, world.trees
-    if not len(prisms) and not len(trees):
+    if not len(world.prisms) and not len(world.trees):
         return
+    planes, grid = view_planes(camera), cells(world)
+    prisms, geo = _part_subset(world.prisms, geometry(world), grid.parts.select(planes))
+    trees = _tree_subset(world.trees, grid.trees.select(planes))
     painter, shading = _Painter(image, cover), _Shading(world, camera, look)
-    seen = _SeenPrisms.project(prisms, geometry(world), camera, shading)
+    seen = _SeenPrisms.project(prisms, geo, camera, shading)
     walls = {} if camera.ortho else _wall_calls(seen)
     roofs = _roof_calls(seen)
     crowns, crown_uv, crown_r = _visible_trees(trees, camera)
