@@ -120,11 +120,19 @@ def _river(rng: np.random.Generator, reach: float) -> tuple[np.ndarray, float]:
     return t[:, None] * d + side[:, None] * n, float(rng.uniform(22, 45))
 
 
-def distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+def distance_to_polyline(points: np.ndarray, line: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
+    """Distance of every point to the polyline, in chunks of points of about ``chunk`` point-segment pairs
+    (each point's distance is computed alone, so chunking changes no bit; memory stays bounded)."""
     a, b = line[:-1], line[1:]
     ab = b - a
-    t = np.clip(((points[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0, 1)
-    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(axis=1)
+    length2 = np.maximum((ab * ab).sum(-1), 1e-9)
+    step = max(1, chunk // max(len(a), 1))
+    out = np.empty(len(points))
+    for i in range(0, len(points), step):
+        p = points[i : i + step, None]
+        t = np.clip(((p - a) * ab).sum(-1) / length2, 0, 1)
+        out[i : i + step] = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1).min(axis=1)
+    return out
 
 
 def _near_river(points: np.ndarray, river: tuple[np.ndarray, float] | None) -> np.ndarray:

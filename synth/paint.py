@@ -15,6 +15,7 @@ from synth import scene as S
 from synth.city import CityPlan
 
 STRIP = 512
+BLUR = 1  # box-blur radius of the shadow cover, pixels
 NOISE, GRAIN = 201, 202
 MIX_LEVELS, FINE_LEVELS, GRAIN_LEVELS = 32, 16, 8  # quantisation of the palette lookup
 VEGETATION = (S.BASE, S.GRASS, S.LAWN, S.PITCH)
@@ -63,9 +64,10 @@ def paint_ground(plan: CityPlan, seed: int, res: float = S.TEXTURE_RES_M) -> Ima
     west, south, east, north = plan.extent
     size = (round((east - west) / res), round((north - south) / res))
     px = Pixels(west, north, res)
-    image = Image.fromarray(_colourise(_material_map(plan, size, px), seed, np.array(plan.vegetation)))
+    image = _colourise(_material_map(plan, size, px), seed, np.array(plan.vegetation))
     _overlays(plan, image, px)
-    return _shade(image, _shadow_mask(plan, size, px))
+    _shade(image, _shadow_mask(plan, size, px))
+    return image
 
 
 def _material_map(plan: CityPlan, size: tuple[int, int], px: Pixels) -> np.ndarray:
@@ -103,7 +105,7 @@ def shadow_offset(sun: tuple[float, float]) -> np.ndarray:
 
 
 def _shadow_mask(plan: CityPlan, size: tuple[int, int], px: Pixels) -> Image.Image:
-    """0-255 shadow cover: each prism swept from its base to its top, tree crowns and cars."""
+    """0-255 shadow cover, still unblurred: each prism swept from its base to its top, tree crowns, cars."""
     canvas = Image.new("L", size, 0)
     draw = ImageDraw.Draw(canvas)
     offset = shadow_offset(plan.sun)
@@ -120,7 +122,7 @@ def _shadow_mask(plan: CityPlan, size: tuple[int, int], px: Pixels) -> Image.Ima
         draw.polygon(xy, fill=255)
     for p in np.flatnonzero(prisms.z0 == 0):  # roofs stay lit (shadows fall on the ground only)
         draw.polygon(px(prisms.footprint(p)), fill=0)
-    return canvas.filter(ImageFilter.BoxBlur(1))  # soft penumbra
+    return canvas
 
 
 def _tree_shadows(plan: CityPlan, draw: ImageDraw.ImageDraw, offset: np.ndarray, px: Pixels) -> None:
@@ -167,12 +169,12 @@ def _palette(tint: np.ndarray) -> np.ndarray:
     return np.clip(table + 0.5, 0, 255).astype(np.uint8).reshape(-1, 3)
 
 
-def _colourise(materials: np.ndarray, seed: int, tint: np.ndarray) -> np.ndarray:
+def _colourise(materials: np.ndarray, seed: int, tint: np.ndarray) -> Image.Image:
     """Material map -> RGB through the palette table: two noise fields and grain index it per pixel."""
     palette = _palette(tint)
     height, width = materials.shape
     fields = _fields(seed, (width, height))
-    out = np.empty((height, width, 3), np.uint8)
+    out = Image.new("RGB", (width, height))  # filled strip by strip: no second full-size copy
     for strip, r0 in enumerate(range(0, height, STRIP)):
         r1 = min(r0 + STRIP, height)
         low, mottle, fine = (_noise_strip(f, c, width, r0, r1) for f, c in fields)
@@ -182,11 +184,20 @@ def _colourise(materials: np.ndarray, seed: int, tint: np.ndarray) -> np.ndarray
         grain = np.random.default_rng([seed, GRAIN, strip]).integers(
             0, GRAIN_LEVELS, (r1 - r0, width), np.uint8
         )
-        out[r0:r1] = palette[index * GRAIN_LEVELS + grain]
+        out.paste(Image.fromarray(palette[index * GRAIN_LEVELS + grain]), (0, r0))
     return out
 
 
-def _shade(image: Image.Image, shadows: Image.Image) -> Image.Image:
-    """Darken shadowed ground, markings and cars included (per-channel LUTs and a multiply, all in C)."""
-    factors = [shadows.point([round(255 * (1 - v / 255 * k)) for v in range(256)]) for k in SHADOW_RGB]
-    return ImageChops.multiply(image, Image.merge("RGB", factors))
+def _shade(image: Image.Image, shadows: Image.Image) -> None:
+    """Soften the shadow cover (a 1-pixel box blur: penumbra) and darken the shadowed ground with it, in
+    place, markings and cars included (per-channel LUTs and a multiply, all in C). Row strips bound the
+    memory; each blurs with a ``BLUR`` row margin, so every kept row is the whole raster's blur."""
+    luts = [[round(255 * (1 - v / 255 * k)) for v in range(256)] for k in SHADOW_RGB]
+    width, height = image.size
+    for r0 in range(0, height, STRIP):
+        r1 = min(r0 + STRIP, height)
+        a, b = max(r0 - BLUR, 0), min(r1 + BLUR, height)
+        soft = shadows.crop((0, a, width, b)).filter(ImageFilter.BoxBlur(BLUR))
+        soft = soft.crop((0, r0 - a, width, r1 - a))
+        factors = Image.merge("RGB", [soft.point(lut) for lut in luts])
+        image.paste(ImageChops.multiply(image.crop((0, r0, width, r1)), factors), (0, r0))
