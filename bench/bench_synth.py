@@ -3,7 +3,9 @@
 Each size runs `synth.writer.generate` in a fresh child process (so peak RSS is its own) with only training
 places, and reports wall time, places/s and the phases: building the world (city plan and ground raster),
 cutting ground patches, rendering views, JPEG encoding, and the rest (writing files, bookkeeping). Phases
-are timed in-process, so they are exact with one worker; with more they cover the parent only.
+are timed in-process, so they are exact with one worker; with more they cover the parent only. CPU seconds
+(the child's and its workers') are reported beside wall time: on a shared machine they are the steadier
+figure.
 
 Usage: python bench/bench_synth.py [--places 200 800 3200] [--views 2] [--size 160] [--workers 1]
        [--seed 0] [--json OUT]
@@ -74,14 +76,17 @@ def run_one(places: int, views: int, size: int, workers: int, seed: int) -> dict
         start = time.perf_counter()
         generate(config, progress=False)
         wall = time.perf_counter() - start
-    rss = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    cpu = sum(u.ru_utime + u.ru_stime for u in usage)  # less disturbed by other load than wall time
     phases = {name: round(totals[name], 3) for name in PHASES}
     phases["other"] = round(wall - sum(phases.values()), 3)
     return {
         "places": places,
         "wall_s": round(wall, 3),
         "places_per_s": round(places / wall, 3),
-        "peak_rss_mib": round(rss / 1024, 1),
+        "cpu_s": round(cpu, 3),
+        "places_per_cpu_s": round(places / cpu, 3),
+        "peak_rss_mib": round(max(u.ru_maxrss for u in usage) / 1024, 1),
         "phases_s": phases,
     }
 

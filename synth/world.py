@@ -21,7 +21,8 @@ from synth.scene import GroundPatch, Location, Prisms, SynthError, Trees
 if TYPE_CHECKING:
     from synth.raster import RasterSource
 
-MAX_ID = 10_000  # ids are 4-digit strings
+MAX_ID = 10_000  # ids are 4-digit strings for up to this many locations...
+MAX_LOCATIONS = 100_000  # ...and 5-digit ones beyond, up to this many
 IDS, ORIGIN = 401, 402
 # Rough boxes (lat_min, lat_max, lon_min, lon_max) over inhabited land, so origins look plausible.
 LAND = (
@@ -84,20 +85,23 @@ class World:
 
 def assign_ids(seed: int, n_train: int, n_test: int, n_distractors: int) -> list[tuple[str, str]]:
     """(id, split) per location: train ids 0000.. in order, then test and distractor ids interleaved and
-    scattered over a range twice their number (non-contiguous, like University-1652's)."""
+    scattered over a range twice their number (non-contiguous, like University-1652's). Ids have 4 digits,
+    5 in sets of more than ``MAX_ID`` locations (one width per set, so names sort like numbers)."""
     total = n_train + n_test + n_distractors
     if min(n_train, n_test, n_distractors) < 0:
         raise SynthError("location counts must be >= 0")
-    if total > MAX_ID:
-        raise SynthError(f"at most {MAX_ID} locations fit 4-digit ids, asked for {total}")
+    if total > MAX_LOCATIONS:
+        raise SynthError(f"at most {MAX_LOCATIONS} locations fit 5-digit ids, asked for {total}")
+    top, digits = (MAX_ID, 4) if total <= MAX_ID else (MAX_LOCATIONS, 5)
     rng = np.random.default_rng([seed, IDS])
     others = n_test + n_distractors
-    pool = np.arange(n_train, min(MAX_ID, n_train + 2 * others))
+    pool = np.arange(n_train, min(top, n_train + 2 * others))
     picked = np.sort(rng.choice(pool, others, replace=False)) if others else np.zeros(0, np.int64)
     is_test = np.zeros(others, bool)
     is_test[rng.permutation(others)[:n_test]] = True
-    ids = [(f"{i:04d}", "train") for i in range(n_train)]
-    return ids + [(f"{k:04d}", "test" if t else "distractor") for k, t in zip(picked, is_test, strict=True)]
+    ids = [(f"{i:0{digits}d}", "train") for i in range(n_train)]
+    split = ["test" if t else "distractor" for t in is_test]
+    return ids + [(f"{k:0{digits}d}", s) for k, s in zip(picked, split, strict=True)]
 
 
 def random_origin(seed: int) -> tuple[float, float]:

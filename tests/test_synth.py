@@ -123,6 +123,21 @@ def test_layout_is_exactly_university1652(set_a):
         assert (image.format, image.mode, image.size) == ("JPEG", "RGB", (SIZE, SIZE))
 
 
+def test_ids_take_five_digits_beyond_ten_thousand_locations():
+    from synth.scene import SynthError
+    from synth.world import assign_ids
+
+    small = assign_ids(SEED, 9000, 700, 300)
+    big = assign_ids(SEED, 12000, 500, 300)
+    for ids, digits, total in ((small, 4, 10_000), (big, 5, 12_800)):
+        names = [i for i, _ in ids]
+        assert len(set(names)) == total and {len(i) for i in names} == {digits}
+        assert sorted(names) == sorted(names, key=int)  # one width: names sort like numbers
+    assert [i for i, s in big if s == "train"][:2] == ["00000", "00001"]
+    with pytest.raises(SynthError, match="100000 locations"):
+        assign_ids(SEED, 100_000, 1, 0)
+
+
 def test_project_readers_read_it(set_a):
     rows = geotags(set_a)
     by_split = {
