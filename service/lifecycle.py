@@ -14,7 +14,8 @@ import warnings
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from fastapi import FastAPI
@@ -23,6 +24,7 @@ from PIL import Image
 from index.embed import Embedder
 from index.gallery import GalleryIndex
 from service.batching import BatchSettings, MicroBatcher
+from service.images import ImageLimits
 from service.metrics import ServiceMetrics
 from service.settings import ServiceSettings
 
@@ -51,7 +53,15 @@ class Loaded:
     drone: GalleryIndex | None
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
+    limits: ImageLimits
     ready: bool = False
+    model_info: dict[str, Any] = field(init=False)  # the answers' `model` member, the same for every query
+
+    def __post_init__(self) -> None:
+        self.model_info = {
+            "checkpoint_sha256": self.embedder.checkpoint_sha256,
+            **self.embedder.config.model_dump(),
+        }
 
     def indexes(self) -> list[tuple[str, GalleryIndex]]:
         """(view, index) of the indexes this server has."""
@@ -114,7 +124,8 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     satellite, drone = open_checked(settings, embedder)
     batcher = MicroBatcher(embedder, batch_settings(settings), metrics)
     decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
-    loaded = Loaded(embedder, satellite, drone, batcher, decoder)
+    limits = ImageLimits(settings.max_pixels, settings.min_side)
+    loaded = Loaded(embedder, satellite, drone, batcher, decoder, limits)
     for view, index in loaded.indexes():
         metrics.index_size.labels(view).set(len(index))
     for name in GAUGED_SETTINGS:

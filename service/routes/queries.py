@@ -20,7 +20,7 @@ from index.query import feature_collection
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
-from service.images import ImageLimits, decode_upload
+from service.images import decode_upload
 from service.lifecycle import Loaded
 from service.metrics import ServiceMetrics
 from service.problems import Problem
@@ -110,8 +110,7 @@ async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse
     started = time.perf_counter()
     data = await image_bytes(query.http, settings.max_body_bytes)
     received = time.perf_counter()
-    limits = ImageLimits(settings.max_pixels, settings.min_side)
-    tensor, allowed, stages = await prepare(loaded, index, data, limits, near)
+    tensor, allowed, stages = await prepare(loaded, index, data, near)
     for stage, seconds in stages.items():
         query.metrics.stage.labels(stage).observe(seconds)
     answer = await loaded.batcher.submit(tensor, index, query.top_k, allowed)
@@ -125,7 +124,7 @@ async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse
 
 
 async def prepare(
-    loaded: Loaded, index: GalleryIndex, data: bytes, limits: ImageLimits, near: Near | None
+    loaded: Loaded, index: GalleryIndex, data: bytes, near: Near | None
 ) -> tuple[torch.Tensor, list[int] | None, dict[str, float]]:
     """Off the event loop: the model's input tensor, the ids the prior allows (None: all) and the seconds
     spent decoding and preprocessing. While this runs the batcher may wait for it (`announce`)."""
@@ -133,7 +132,7 @@ async def prepare(
     size = loaded.embedder.config.img_size
     with loaded.batcher.announce():
         t0 = time.perf_counter()
-        image = await loop.run_in_executor(loaded.decoder, decode_upload, data, limits, size)
+        image = await loop.run_in_executor(loaded.decoder, decode_upload, data, loaded.limits, size)
         t1 = time.perf_counter()
         tensor = await loop.run_in_executor(loaded.decoder, loaded.embedder.preprocess, image)
         t2 = time.perf_counter()
@@ -151,7 +150,7 @@ def answer_body(loaded: Loaded, index: GalleryIndex, answer: Answer, timing_ms: 
     manifest = index.manifest
     return feature_collection(
         answer.hits,
-        model={"checkpoint_sha256": loaded.embedder.checkpoint_sha256, **loaded.embedder.config.model_dump()},
+        model=loaded.model_info,
         index={
             "view": manifest.view,
             "count": len(index),
