@@ -143,6 +143,9 @@ class LossConfig(Strict):
 class RunConfig(Strict):
     seed: int = 0
     amp: bool = Field(True, description="mixed precision (float16) when training on CUDA; ignored on CPU")
+    cpu_bf16: bool = Field(
+        False, description="bfloat16 autocast when training on CPU (fast on CPUs with AMX); off: float32"
+    )
     device: str = Field("auto", description="auto (cuda if available), cpu, cuda, cuda:N")
     checkpoint_every: int = Field(10, ge=1, description="epochs between numbered checkpoints")
     eval_every: int = Field(0, ge=0, description="epochs between evaluations on data.test_root (0: never)")

@@ -21,7 +21,7 @@ import json
 import random
 import sys
 import time
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -184,9 +184,15 @@ class Trainer:
     ema: WeightEma | None = None
     epoch: int = 0  # epochs completed
 
-    @property
-    def amp(self) -> bool:
-        return self.config.run.amp and self.processes.device.type == "cuda"
+    def autocast(self) -> AbstractContextManager:
+        """float16 autocast on CUDA (`run.amp`, with the grad scaler), bfloat16 on the CPU (`run.cpu_bf16`:
+        bfloat16 has float32's range, so no scaler), else none."""
+        device, run = self.processes.device.type, self.config.run
+        if device == "cuda" and run.amp:
+            return torch.autocast("cuda", dtype=torch.float16)
+        if device == "cpu" and run.cpu_bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return nullcontext()
 
     @property
     def saved_model(self) -> ASANet:
@@ -256,7 +262,7 @@ class Trainer:
         self.wrapped.train()
         self.sampler.set_epoch(self.epoch)
         device, loss_cfg = self.processes.device, self.config.loss
-        autocast = torch.autocast("cuda", dtype=torch.float16) if self.amp else nullcontext()
+        autocast = self.autocast()
         sums: dict[str, float] = {}
         steps, images, start = 0, 0, time.perf_counter()
         progress = tqdm(

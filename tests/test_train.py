@@ -180,3 +180,22 @@ def test_paper_config_keeps_every_lever_off_and_the_levers_config_turns_them_on(
     levers = load_config(REPO / "configs" / "demo-synth-levers.yaml")
     assert (levers.model.stem, levers.model.patch) == ("conv", 8) and levers.loss.infonce_weight > 0
     assert levers.optim.ema_decay and levers.data.geo_hard_negatives and levers.data.augment != Augment()
+
+
+@pytest.mark.parametrize("cpu_bf16", [False, True])
+def test_cpu_bf16_runs_the_forward_in_bfloat16_only_when_asked(train_root, tmp_path, monkeypatch, cpu_bf16):
+    seen: set[torch.dtype] = set()
+    original = ASANet.forward_view
+
+    def recording(self, images):
+        out = original(self, images)
+        seen.add(out.features.dtype)
+        return out
+
+    monkeypatch.setattr(ASANet, "forward_view", recording)
+    config = tiny_config(train_root, epochs=2, run={"cpu_bf16": cpu_bf16, "device": "cpu"})
+    model = train(config, tmp_path / "run")
+    assert seen == ({torch.bfloat16} if cpu_bf16 else {torch.float32})
+    assert next(model.parameters()).dtype == torch.float32  # the weights stay float32 either way
+    losses = [r["loss"]["total"] for r in read_log(tmp_path / "run")]
+    assert all(torch.isfinite(torch.tensor(losses)))
