@@ -53,7 +53,8 @@ class GalleryIndex:
 
         `mmap`: map the stored vectors and inverted lists from the file instead of copying them into memory:
         opening costs no full read, and worker processes share one copy through the page cache. The mapped
-        index is read-only (adding to it raises); `merge` opens its shards with mmap=False.
+        index must never be added to (FAISS refuses for flat storage, and an add to mapped IVF lists can abort
+        the process from inside its OpenMP loop): `merge` opens its shards with mmap=False.
         """
         path = Path(path)
         if not path.is_dir():

@@ -211,8 +211,11 @@ def test_memory_mapped_index_searches_like_one_read_into_memory(synth, tmp_path,
         assert [[(h.id, h.distance) for h in row] for row in got] == [
             [(h.id, h.distance) for h in row] for row in expected
         ]
-    with pytest.raises(RuntimeError):  # views of the file are read-only: an add fails, it cannot corrupt
-        mapped.index.add(queries)
+    if not factory.startswith("IVF"):  # flat storage is a read-only view: FAISS refuses the add up front
+        with pytest.raises(RuntimeError):
+            mapped.index.add(queries)
+    # (an add to mapped IVF lists throws inside FAISS's OpenMP loop and can abort the process, so the
+    # project never adds to a mapped index: build writes a new one, merge opens its shards with mmap=False)
 
 
 def random_points(rng: np.random.Generator, n: int) -> list[tuple[float, float]]:
