@@ -199,3 +199,9 @@ def test_cpu_bf16_runs_the_forward_in_bfloat16_only_when_asked(train_root, tmp_p
     assert next(model.parameters()).dtype == torch.float32  # the weights stay float32 either way
     losses = [r["loss"]["total"] for r in read_log(tmp_path / "run")]
     assert all(torch.isfinite(torch.tensor(losses)))
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_validates(path):
+    config = load_config(path)  # strict: an unknown or misspelt key, or a bad value, fails here
+    assert config.optim.epochs >= 1 and config.model.backbone
