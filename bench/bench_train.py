@@ -76,16 +76,21 @@ def bench(preset: str, size: int, batch: int, classes: int, steps: int, rounds: 
     }  # fmt: skip
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def training_parser(description: str, size: int, classes: int, steps: int) -> argparse.ArgumentParser:
+    """The options of the training-step benchmarks (this one and bench_train_precision.py)."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--preset", default="vit_micro")
-    parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--size", type=int, default=size)
     parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--classes", type=int, default=160)
-    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--classes", type=int, default=classes)
+    parser.add_argument("--steps", type=int, default=steps)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", type=Path)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = training_parser(__doc__.splitlines()[0], size=128, classes=160, steps=10).parse_args()
     run = bench(args.preset, args.size, args.batch, args.classes, args.steps, args.rounds)
     print(f"{args.preset} {args.size}px batch {args.batch}: full {run['full_images_per_s']:.1f} img/s, "
           f"bare {run['bare_images_per_s']:.1f} img/s, ratio {run['ratio']:.3f}")  # fmt: skip

@@ -10,13 +10,11 @@ Usage: python bench/bench_train_precision.py [--preset vit_micro --size 320 --ba
 
 from __future__ import annotations
 
-import argparse
 import statistics
 from contextlib import nullcontext
-from pathlib import Path
 
 import torch
-from bench_train import step_fn, timed
+from bench_train import step_fn, timed, training_parser
 from common import machine, report
 
 from model.config import ModelConfig
@@ -29,19 +27,16 @@ def bench(preset: str, size: int, batch: int, classes: int, steps: int, rounds: 
     satellite, drone = torch.randn(batch, 3, size, size), torch.randn(batch, 3, size, size)
     labels = torch.arange(batch) // 2 % classes
     model = ASANet(ModelConfig(backbone=preset, img_size=size, num_classes=classes)).train()
+    precisions = {"float32": nullcontext, "bfloat16": lambda: torch.autocast("cpu", dtype=torch.bfloat16)}
 
-    def loss(precision):
-        def fn(s, d, y):
+    def step_in(precision):
+        def loss(s, d, y):
             with precision():
                 return asa_loss(model(s, d), y).total
 
-        return fn
+        return step_fn(model, loss, (satellite, drone, labels))
 
-    bf16 = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
-    steps_by = {
-        "float32": step_fn(model, loss(nullcontext), (satellite, drone, labels)),
-        "bfloat16": step_fn(model, loss(bf16), (satellite, drone, labels)),
-    }
+    steps_by = {name: step_in(precision) for name, precision in precisions.items()}
     for step in steps_by.values():
         step()  # warm-up
     times: dict[str, list[float]] = {name: [] for name in steps_by}
@@ -57,15 +52,7 @@ def bench(preset: str, size: int, batch: int, classes: int, steps: int, rounds: 
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="vit_micro")
-    parser.add_argument("--size", type=int, default=320)
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--classes", type=int, default=3200)
-    parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--json", type=Path)
-    args = parser.parse_args()
+    args = training_parser(__doc__.splitlines()[0], size=320, classes=3200, steps=5).parse_args()
     run = bench(args.preset, args.size, args.batch, args.classes, args.steps, args.rounds)
     print(f"{args.preset} {args.size}px batch {args.batch}: float32 {run['float32_images_per_s']:.1f} img/s, "
           f"bfloat16 {run['bfloat16_images_per_s']:.1f} img/s, speedup {run['speedup']:.2f}x")  # fmt: skip

@@ -18,13 +18,14 @@ import sys
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from model.checkpoint import load_checkpoint  # noqa: E402
 from model.data import University1652Test  # noqa: E402
-from model.evaluate import extract_descriptors, retrieval_metrics, select_gallery  # noqa: E402
+from model.evaluate import describe_dataset, retrieval_metrics, select_gallery  # noqa: E402
 from model.transforms import EvalTransform  # noqa: E402
 from synth.camera import RINGS, view_rings  # noqa: E402
 
@@ -35,13 +36,9 @@ def view_ring_of_files(paths: list[Path], views: int) -> list[int]:
     return [rings[int(path.stem.split("-")[-1]) - 1] for path in paths]
 
 
-def _descriptors(
-    model: torch.nn.Module, data: Path, split: str
-) -> tuple[list[Path], torch.Tensor, torch.Tensor]:
+def _descriptors(model: torch.nn.Module, data: Path, split: str) -> tuple[list[Path], Tensor, Tensor]:
     dataset = University1652Test(data, split, transform=EvalTransform.for_model(model.config))
-    loader = torch.utils.data.DataLoader(dataset, batch_size=64, num_workers=2)
-    features, labels = extract_descriptors(model, loader, torch.device("cpu"), desc=split)
-    return dataset.paths, features, labels
+    return dataset.paths, *describe_dataset(model, dataset, desc=split)
 
 
 def per_ring_metrics(checkpoint: Path, data: Path, gallery: str) -> dict[str, dict[str, float | int]]:

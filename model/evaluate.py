@@ -229,6 +229,22 @@ def extract_descriptors(
     return torch.cat(features), torch.cat(labels)
 
 
+def describe_dataset(
+    model: torch.nn.Module,
+    dataset: torch.utils.data.Dataset,
+    batch_size: int = 64,
+    workers: int = 2,
+    flip: bool = True,
+    desc: str = "describe",
+) -> tuple[Tensor, Tensor]:
+    """`extract_descriptors` of an (image, label) dataset, batched on the model's device."""
+    device = next(model.parameters()).device
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
+    )
+    return extract_descriptors(model, loader, device, desc=desc, flip=flip)
+
+
 DIRECTIONS = {
     "drone->satellite": ("query_drone", "gallery_satellite"),
     "satellite->drone": ("query_satellite", "gallery_drone"),
@@ -300,19 +316,16 @@ def evaluate_model(
     from model.transforms import EvalTransform
 
     check_gallery_protocol(gallery)  # before any inference
-    device = next(model.parameters()).device
     transform = EvalTransform.for_model(model.config)  # the input the checkpoint was trained on
     splits = {
         split: University1652Test(data_root, split, transform=transform)
         for pair in DIRECTIONS.values()
         for split in pair
     }  # opened up front: a missing split fails before any inference
-    descriptors = {}
-    for split, dataset in splits.items():
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
-        )
-        descriptors[split] = extract_descriptors(model, loader, device, desc=split, flip=flip)
+    descriptors = {
+        split: describe_dataset(model, dataset, batch_size, workers, flip, desc=split)
+        for split, dataset in splits.items()
+    }
     results = {}
     for name, (query, target) in DIRECTIONS.items():
         if gallery == "query-only" and not torch.isin(descriptors[target][1], descriptors[query][1]).any():
