@@ -160,11 +160,17 @@ def test_index_build_and_evaluation_accept_the_stripped_demo_model(synth, satell
     from model.evaluate import evaluate_checkpoint
     from tests.support.index import gallery_sources, vectors_of
 
+    # The committed model is itself inference-only: give it (random) classifier layers, as training has.
+    demo = load_checkpoint(DEMO_CHECKPOINT)
+    with_heads = ASANet(demo.config)
+    missing, unexpected = with_heads.load_state_dict(demo.state_dict(), strict=False)
+    assert not unexpected and missing and all(".classifier." in key for key in missing)
+    trained = save_checkpoint(tmp_path / "demo-training.safetensors", with_heads.eval())
     stripped = tmp_path / "demo-inference.safetensors"
-    assert strip_main([str(DEMO_CHECKPOINT), str(stripped)]) == 0
-    assert stripped.stat().st_size < 0.3 * DEMO_CHECKPOINT.stat().st_size
+    assert strip_main([str(trained), str(stripped)]) == 0
+    assert stripped.stat().st_size < 0.3 * trained.stat().st_size
     options = BuildOptions(view="satellite", workers=0, batch_size=4)
     build_index(tmp_path / "index", gallery_sources(synth), stripped, options, device="cpu", progress=False)
     assert np.array_equal(vectors_of(tmp_path / "index"), vectors_of(satellite_index))
-    full = evaluate_checkpoint(DEMO_CHECKPOINT, synth, workers=0, device="cpu")
+    full = evaluate_checkpoint(trained, synth, workers=0, device="cpu")
     assert evaluate_checkpoint(stripped, synth, workers=0, device="cpu") == full

@@ -96,7 +96,5 @@ def test_checkpoint_saved_before_normalisation_was_recorded_reads_todays_values(
     save_file(state, str(tmp_path / "older.safetensors"), metadata=metadata)
     config, _ = read_metadata(tmp_path / "older.safetensors")
     assert (config.mean, config.std) == (IMAGENET_MEAN, IMAGENET_STD) and config.resize == "squash-bicubic"
-    with safe_open(str(DEMO_CHECKPOINT), framework="pt") as f:  # the committed model is such a checkpoint
-        assert "mean" not in json.loads(f.metadata()["model_config"])
-    demo, _ = read_metadata(DEMO_CHECKPOINT)
+    demo, _ = read_metadata(DEMO_CHECKPOINT)  # trained with the default normalisation, which it records
     assert (demo.mean, demo.std) == (IMAGENET_MEAN, IMAGENET_STD)

@@ -14,12 +14,13 @@ def test_demo_checkpoint_loads_with_the_documented_config():
     config = model.config
     assert (config.backbone, config.img_size, config.num_parts, config.strategy) == (
         "vit_micro",
-        128,
+        320,
         2,
         "soft",
     )
     assert DEMO_CHECKPOINT.stat().st_size < 25 * 2**20
-    descriptors = model.describe(torch.randn(2, 3, 128, 128))
+    assert model.inference_only  # committed without the training-only classifier layers
+    descriptors = model.describe(torch.randn(2, 3, 320, 320))
     assert descriptors.shape == (2, 1536)
 
 
@@ -55,5 +56,5 @@ def test_demo_model_beats_chance_by_far_on_an_unseen_world(tmp_path):
         eval_main(["--data", str(root), "--workers", "0", "--json", str(out)]) == 0
     )  # the default checkpoint
     d2s = json.loads(out.read_text())["drone->satellite"]
-    # 30 gallery tiles: chance is 3.3%. Measured with the committed model: 82.5% (stage 1 alone: 75%).
-    assert d2s["R@1"] > 40, d2s
+    # 30 gallery tiles: chance is 3.3%. Measured with the committed model: 91.25% (the stage-2 model: 82.5%).
+    assert d2s["R@1"] > 70, d2s

@@ -1,9 +1,9 @@
 """End to end, as `make demo` does it: generate a small region, index it with the committed demo model,
 start asa-serve on a free loopback port, and localize held-out drone views of known locations.
 
-On this region (seed 99, 12 query locations + 6 distractors, 3 views each) the demo model places 97.2% of
-the 36 views at rank 1 (`asa-eval`); the test requires at least two thirds, so it checks the system, not
-one lucky image."""
+On this region (seed 99, 12 query locations + 6 distractors, 3 views each) the demo model places all 36
+views at rank 1 (`asa-eval`); the test requires at least five in six, so it checks the system, not one
+lucky image."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def test_demo_localizes_held_out_views(tmp_path):
             assert response.status_code == 200
             top = response.json()["features"][0]["properties"]
             right += top["name"] == view.parent.name
-        assert right >= 24, f"only {right} of 36 held-out views localized at rank 1"
+        assert right >= 30, f"only {right} of 36 held-out views localized at rank 1"
     finally:
         server.terminate()
         server.wait(timeout=30)
