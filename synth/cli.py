@@ -35,6 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", type=int, default=d.views, metavar="V", help="drone views per location")
     p.add_argument("--size", type=int, default=d.size, metavar="PX", help="image side in pixels")
     p.add_argument("--world", metavar="GEOTIFF", help="RGB(A) GeoTIFF as flat ground instead of a city")
+    p.add_argument(
+        "--export-world",
+        type=Path,
+        metavar="PATH.tif",
+        help="also write the whole world as a north-up RGB GeoTIFF at the tiles' ground resolution",
+    )
     p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="render processes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing asa-synth set in ROOT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -55,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         world=args.world,
         workers=args.workers,
         overwrite=args.overwrite,
+        export_world=args.export_world,
     )
     try:
         generate(config, progress=not args.quiet)

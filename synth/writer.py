@@ -49,6 +49,7 @@ class SynthConfig:
     world: str | None = None
     workers: int = 1
     overwrite: bool = False
+    export_world: Path | None = None  # also write the whole world as a GeoTIFF orthomosaic here
 
     @property
     def ground_resolution_m(self) -> float:
@@ -68,6 +69,11 @@ class SynthConfig:
             raise SynthError(f"--size must be >= {MIN_SIZE} pixels, got {self.size}")
         if self.workers < 1:
             raise SynthError(f"--workers must be >= 1, got {self.workers}")
+        if self.export_world is not None:
+            if self.world is not None:
+                raise SynthError("--export-world: the world is already a GeoTIFF (--world); index that one")
+            if Path(self.export_world).suffix.lower() not in (".tif", ".tiff"):
+                raise SynthError(f"--export-world {self.export_world}: the name must end in .tif or .tiff")
 
 
 def load_world(config: SynthConfig) -> World:
@@ -92,6 +98,10 @@ def generate(config: SynthConfig, progress: bool = True) -> dict[str, Any]:
     (out / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
     _render_all(world, config, out, progress)
     _write_geotags(world, out / "geotags.csv")
+    if config.export_world is not None:
+        from synth.export import export_world  # rasterio only when asked for
+
+        export_world(world, config.export_world, config.ground_resolution_m, progress)
     return meta
 
 
@@ -123,7 +133,7 @@ def _clear_out(out: Path) -> None:
 def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
     """The content of synth.json: the generator, its parameters, sizes and the world's metadata."""
     params = asdict(config)
-    for key in ("out", "workers", "overwrite", "world"):
+    for key in ("out", "workers", "overwrite", "world", "export_world"):
         params.pop(key)
     return {
         "generator": "asa-synth",
