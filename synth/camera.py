@@ -78,6 +78,28 @@ def look_at(
     forward = (target - position) / np.linalg.norm(target - position)
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
+    return _pinhole(position, forward, right, fov_deg, size, roll_deg)
+
+
+def heading_camera(
+    position: np.ndarray, heading_deg: float, pitch_deg: float, fov_deg: float, size: int
+) -> Camera:
+    """Pinhole camera looking along ``heading_deg`` (clockwise from north), tilted ``pitch_deg`` below the
+    horizon (90 = nadir, the image top then pointing along the heading); square ``size`` pixels."""
+    h, p = math.radians(heading_deg), math.radians(pitch_deg)
+    forward = np.array([math.sin(h) * math.cos(p), math.cos(h) * math.cos(p), -math.sin(p)])
+    right = np.array([math.cos(h), -math.sin(h), 0.0])  # also defined at nadir, unlike forward x up
+    return _pinhole(position, forward, right, fov_deg, size)
+
+
+def _pinhole(
+    position: np.ndarray,
+    forward: np.ndarray,
+    right: np.ndarray,
+    fov_deg: float,
+    size: int,
+    roll_deg: float = 0.0,
+) -> Camera:
     down = np.cross(forward, right)
     c, s = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
     R = np.stack([c * right + s * down, -s * right + c * down, forward])

@@ -52,12 +52,16 @@ class Grid:
     angle: float
 
 
-def plan_city(seed: int, n_locations: int, height_scale: float = 1.0) -> CityPlan:
-    """The whole vector plan of a procedural world with ``n_locations`` location blocks."""
+def plan_city(seed: int, n_locations: int, height_scale: float = 1.0, min_half_m: float = 0.0) -> CityPlan:
+    """The whole vector plan of a procedural world with ``n_locations`` location blocks, grown (more
+    candidate blocks, the locations drawn among them) until its edges lie ``min_half_m`` from the origin."""
     rng = np.random.default_rng([seed, WORLD])
     sun = (float(rng.uniform(0, 360)), float(rng.uniform(35, 65)))
     vegetation = np.array([rng.uniform(0.85, 1.2), rng.uniform(0.9, 1.1), rng.uniform(0.8, 1.1)])
-    need = max(n_locations, 1)
+    # Blocks are at least PITCH_M[0] apart, so this many nearest ones reach past min_half_m (edge = their
+    # half side + a tile + the margin).
+    grown = math.ceil(max(0.0, 2 * (min_half_m - S.TILE_FOOTPRINT_M / 2 - MARGIN_M)) / PITCH_M[0]) ** 2
+    need = max(n_locations, 1, grown)
     reach = 0.75 * (1.4 * math.ceil(math.sqrt(need)) * PITCH_M[1] + S.TILE_FOOTPRINT_M + 2 * MARGIN_M)
     grid = _grid(rng, reach + PITCH_M[1])
     river = _river(rng, reach) if rng.random() < 0.6 else None

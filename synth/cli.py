@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import NoReturn
 
+from synth.flight import FlightSpec
 from synth.scene import SynthError
 from synth.writer import SynthConfig, default_workers, generate
 
@@ -41,6 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH.tif",
         help="also write the whole world as a north-up RGB GeoTIFF at the tiles' ground resolution",
     )
+    f = FlightSpec()
+    p.add_argument("--flights", type=int, default=f.count, metavar="N", help="UAV flights to render")
+    p.add_argument("--flight-length-m", type=float, default=f.length_m, metavar="M", help="path length")
+    p.add_argument("--frame-spacing-m", type=float, default=f.spacing_m, metavar="M", help="between frames")
+    p.add_argument("--altitude-m", type=float, default=f.altitude_m, metavar="M", help="flight altitude")
+    p.add_argument(
+        "--pitch-deg", type=float, default=f.pitch_deg, metavar="DEG", help="below the horizon; 90 = nadir"
+    )
+    p.add_argument("--speed-m-s", type=float, default=f.speed_m_s, metavar="V", help="ground speed (times)")
     p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="render processes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing asa-synth set in ROOT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -62,6 +72,14 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
         overwrite=args.overwrite,
         export_world=args.export_world,
+        flights=FlightSpec(
+            count=args.flights,
+            length_m=args.flight_length_m,
+            spacing_m=args.frame_spacing_m,
+            altitude_m=args.altitude_m,
+            pitch_deg=args.pitch_deg,
+            speed_m_s=args.speed_m_s,
+        ),
     )
     try:
         generate(config, progress=not args.quiet)

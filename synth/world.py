@@ -112,11 +112,18 @@ def random_origin(seed: int) -> tuple[float, float]:
 
 
 def build_world(
-    seed: int, n_train: int, n_test: int, n_distractors: int, *, height_scale: float = 1.0
+    seed: int,
+    n_train: int,
+    n_test: int,
+    n_distractors: int,
+    *,
+    height_scale: float = 1.0,
+    min_half_m: float = 0.0,
 ) -> World:
-    """The procedural world of ``seed`` with its locations (``height_scale`` 0 gives a flat city)."""
+    """The procedural world of ``seed`` with its locations (``height_scale`` 0 gives a flat city), at least
+    ``min_half_m`` metres from its origin to each edge (room for flights; the locations spread over it)."""
     ids = assign_ids(seed, n_train, n_test, n_distractors)
-    plan = plan_city(seed, len(ids), height_scale)
+    plan = plan_city(seed, len(ids), height_scale, min_half_m)
     west, _, _, north = plan.extent
     ground = GroundPatch.from_image(paint_ground(plan, seed), west, north, S.TEXTURE_RES_M)
     locations = [

@@ -14,7 +14,7 @@ import os
 import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ from tqdm import tqdm
 from model.geotags import COLUMNS as GEOTAG_COLUMNS
 from synth import scene as S
 from synth.camera import RINGS, drone_views, satellite_view
+from synth.flight import FlightSpec, flights_metadata
 from synth.geo import footprint_geojson
 from synth.render import SUPERSAMPLE, render_view
 from synth.scene import Location, SynthError
@@ -31,7 +32,7 @@ from synth.world import World, build_world
 
 VERSION = 1
 JPEG_QUALITY = 90
-OUTPUTS = ("train", "test", "geotags.csv", "synth.json")
+OUTPUTS = ("train", "test", "flights", "geotags.csv", "synth.json")
 MIN_SIZE = 32
 
 
@@ -50,6 +51,7 @@ class SynthConfig:
     workers: int = 1
     overwrite: bool = False
     export_world: Path | None = None  # also write the whole world as a GeoTIFF orthomosaic here
+    flights: FlightSpec = field(default_factory=FlightSpec)  # UAV flights over the world (count 0: none)
 
     @property
     def ground_resolution_m(self) -> float:
@@ -61,14 +63,17 @@ class SynthConfig:
         for flag, value in counts.items():
             if value < 0:
                 raise SynthError(f"{flag} must be >= 0, got {value}")
-        if sum(counts.values()) == 0:
-            raise SynthError("nothing to generate: all location counts are 0")
+        if sum(counts.values()) == 0 and not self.flights.count:
+            raise SynthError("nothing to generate: all location counts are 0 and no --flights")
         if self.views < 1:
             raise SynthError(f"--views must be >= 1, got {self.views}")
         if self.size < MIN_SIZE:
             raise SynthError(f"--size must be >= {MIN_SIZE} pixels, got {self.size}")
         if self.workers < 1:
             raise SynthError(f"--workers must be >= 1, got {self.workers}")
+        self.flights.validate()
+        if self.flights.count and self.world is not None:
+            raise SynthError("--flights: flights over a --world GeoTIFF are not supported yet")
         if self.export_world is not None:
             if self.world is not None:
                 raise SynthError("--export-world: the world is already a GeoTIFF (--world); index that one")
@@ -80,7 +85,7 @@ def load_world(config: SynthConfig) -> World:
     """The procedural world of the seed, or the ``--world`` raster's."""
     counts = (config.train_locations, config.test_locations, config.distractors)
     if config.world is None:
-        return build_world(config.seed, *counts)
+        return build_world(config.seed, *counts, min_half_m=config.flights.world_half_m())
     from synth.raster import raster_world  # rasterio only when asked for
 
     return raster_world(config.world, config.seed, *counts)
@@ -98,6 +103,10 @@ def generate(config: SynthConfig, progress: bool = True) -> dict[str, Any]:
     (out / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
     _render_all(world, config, out, progress)
     _write_geotags(world, out / "geotags.csv")
+    if config.flights.count:
+        from synth.flight import write_flights
+
+        write_flights(world, config.seed, config.flights, config.size, out, progress)
     if config.export_world is not None:
         from synth.export import export_world  # rasterio only when asked for
 
@@ -133,7 +142,7 @@ def _clear_out(out: Path) -> None:
 def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
     """The content of synth.json: the generator, its parameters, sizes and the world's metadata."""
     params = asdict(config)
-    for key in ("out", "workers", "overwrite", "world", "export_world"):
+    for key in ("out", "workers", "overwrite", "world", "export_world", "flights"):
         params.pop(key)
     return {
         "generator": "asa-synth",
@@ -144,13 +153,13 @@ def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
         "jpeg_quality": JPEG_QUALITY,
         "drone": {"rings_altitude_radius_m": [list(r) for r in RINGS], "supersample": SUPERSAMPLE},
         "world": world.metadata(),
-    }
+    } | ({"flights": flights_metadata(config.flights)} if config.flights.count else {})
 
 
 # --------------------------------------------------------------------------- rendering and files
 
 
-def _jpeg(image: Image.Image) -> bytes:
+def jpeg_bytes(image: Image.Image) -> bytes:
     buffer = io.BytesIO()
     image.save(buffer, "JPEG", quality=JPEG_QUALITY)
     return buffer.getvalue()
@@ -160,9 +169,9 @@ def location_files(world: World, location: Location, config: SynthConfig) -> dic
     """Relative path -> JPEG bytes of every file of one location."""
     patch = world.patch(location)
     sat_view = satellite_view(config.seed, location, config.size, config.ground_resolution_m)
-    satellite = _jpeg(render_view(world, patch, sat_view))
+    satellite = jpeg_bytes(render_view(world, patch, sat_view))
     views = drone_views(config.seed, location, config.views, config.size)
-    drones = [_jpeg(render_view(world, patch, v)) for v in views]
+    drones = [jpeg_bytes(render_view(world, patch, v)) for v in views]
     i = location.id
     sat_dirs = {"train": ["train/satellite"], "test": ["test/query_satellite", "test/gallery_satellite"]}
     drone_dirs = {"train": ["train/drone"], "test": ["test/query_drone", "test/gallery_drone"]}

@@ -1,0 +1,210 @@
+"""Synthetic UAV flights over a world (`asa-synth --flights N`): smooth paths with turns, and frames along
+them that look ahead along the path (not at a target, unlike the benchmark's orbiting views), with the
+ground truth a tracker is measured against.
+
+A path is integrated in 5 m steps: straight legs and turns of 150-400 m radius alternate, and a path that
+leaves its box turns back towards the box's centre at the tightest radius. Frames are taken every
+`spacing_m` along the path at a constant altitude, speed and pitch. Everything is seeded per flight.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from synth.camera import Look, View, heading_camera
+from synth.scene import SynthError
+
+if TYPE_CHECKING:
+    from synth.world import World
+
+FLIGHTS = 303  # seed-sequence purpose
+STEP_M = 5.0  # integration step of a path
+TURN_RADIUS_M = (150.0, 400.0)  # tightest and widest turn
+LEG_M = (100.0, 300.0)  # length of a straight leg or a turn
+FOV_DEG = 55.0
+EDGE_MARGIN_M = 120.0  # painted ground kept between a frame's centre ground point and the world's edge
+POSE_COLUMNS = (
+    "file", "time_s", "lat", "lon", "altitude_m", "heading_deg", "pitch_deg", "centre_lat", "centre_lon",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FlightSpec:
+    """How many flights to render and how (pitch: degrees below the horizon, 90 = nadir)."""
+
+    count: int = 0
+    length_m: float = 1000.0
+    spacing_m: float = 30.0
+    altitude_m: float = 120.0
+    pitch_deg: float = 45.0
+    speed_m_s: float = 10.0
+
+    def validate(self) -> None:
+        if self.count < 0:
+            raise SynthError(f"--flights must be >= 0, got {self.count}")
+        if not self.count:
+            return
+        checks = {
+            "--flight-length-m": (self.length_m, self.length_m >= 50),
+            "--frame-spacing-m": (self.spacing_m, 1 <= self.spacing_m <= self.length_m),
+            "--altitude-m": (self.altitude_m, 10 <= self.altitude_m <= 1000),
+            "--pitch-deg": (self.pitch_deg, 20 <= self.pitch_deg <= 90),
+            "--speed-m-s": (self.speed_m_s, 0 < self.speed_m_s <= 100),
+        }
+        limits = {
+            "--flight-length-m": ">= 50",
+            "--frame-spacing-m": "in [1, flight length]",
+            "--altitude-m": "in [10, 1000]",
+            "--pitch-deg": "in [20, 90] (90 = nadir)",
+            "--speed-m-s": "in (0, 100]",
+        }
+        for flag, (value, ok) in checks.items():
+            if not ok:
+                raise SynthError(f"{flag} must be {limits[flag]}, got {value:g}")
+
+    @property
+    def look_ahead_m(self) -> float:
+        """Horizontal distance from the camera to the ground point at the image centre."""
+        return self.altitude_m / math.tan(math.radians(self.pitch_deg))
+
+    @property
+    def box_half_m(self) -> float:
+        """Half side of the square (centred on the world's origin) that the paths stay in."""
+        return max(self.length_m / 4, 200.0)
+
+    def world_half_m(self) -> float:
+        """Half side the world needs so that every frame's centre ground point keeps painted ground around."""
+        return self.box_half_m + self.look_ahead_m + EDGE_MARGIN_M if self.count else 0.0
+
+
+@dataclass(frozen=True)
+class Frame:
+    file: str
+    time_s: float
+    east: float
+    north: float
+    altitude_m: float
+    heading_deg: float
+    pitch_deg: float
+
+    def centre_ground(self, look_ahead_m: float) -> tuple[float, float]:
+        """(east, north) of the flat-ground point at the image centre."""
+        h = math.radians(self.heading_deg)
+        return self.east + look_ahead_m * math.sin(h), self.north + look_ahead_m * math.cos(h)
+
+
+def flight_path(seed: int, flight: int, spec: FlightSpec, box_half: float) -> np.ndarray:
+    """[n, 3] (east, north, heading in degrees) every STEP_M metres over `spec.length_m`."""
+    rng = np.random.default_rng([seed, FLIGHTS, flight])
+    east, north = rng.uniform(-0.5 * box_half, 0.5 * box_half, 2)
+    heading = rng.uniform(0, 2 * math.pi)
+    leg_left, turn = 0.0, 0.0  # metres left in the current leg; turn rate in rad per metre
+    samples = [(east, north, heading)]
+    for _ in range(round(spec.length_m / STEP_M)):
+        if leg_left <= 0:
+            leg_left = rng.uniform(*LEG_M)
+            turn = 0.0 if rng.random() < 0.4 else rng.choice([-1, 1]) / rng.uniform(*TURN_RADIUS_M)
+        if max(abs(east), abs(north)) > box_half:  # steer home at the tightest radius
+            bearing = math.atan2(-east, -north)
+            off = (bearing - heading + math.pi) % (2 * math.pi) - math.pi
+            turn, leg_left = math.copysign(1 / TURN_RADIUS_M[0], off), STEP_M
+        heading = (heading + turn * STEP_M) % (2 * math.pi)
+        east, north = east + STEP_M * math.sin(heading), north + STEP_M * math.cos(heading)
+        leg_left -= STEP_M
+        samples.append((east, north, heading))
+    path = np.array(samples)
+    path[:, 2] = np.degrees(path[:, 2])
+    return path
+
+
+def flight_frames(seed: int, flight: int, spec: FlightSpec, box_half: float) -> list[Frame]:
+    """The frames of one flight: every `spacing_m` along its path (interpolated), first at the start."""
+    path = flight_path(seed, flight, spec, box_half)
+    count = int(spec.length_m // spec.spacing_m) + 1
+    frames = []
+    for k in range(count):
+        at = k * spec.spacing_m / STEP_M
+        i = min(int(at), len(path) - 2)
+        east, north = path[i, :2] + (at - i) * (path[i + 1, :2] - path[i, :2])
+        heading = math.degrees(math.atan2(*(path[i + 1, :2] - path[i, :2]))) % 360  # the chord's direction
+        frames.append(
+            Frame(f"frame-{k + 1:04d}.jpeg", round(k * spec.spacing_m / spec.speed_m_s, 3), float(east),
+                  float(north), spec.altitude_m, heading, spec.pitch_deg)
+        )  # fmt: skip
+    return frames
+
+
+def frame_view(seed: int, flight: int, index: int, frame: Frame, size: int) -> View:
+    """The camera of a frame and a photometric look: one per flight, with per-frame sensor noise."""
+    rng = np.random.default_rng([seed, FLIGHTS, flight, 0])
+    position = np.array([frame.east, frame.north, frame.altitude_m])
+    camera = heading_camera(position, frame.heading_deg, frame.pitch_deg, FOV_DEG, size)
+    look = Look(
+        gain=rng.uniform(0.85, 1.12),
+        gamma=rng.uniform(0.92, 1.08),
+        warmth=rng.uniform(-0.05, 0.05),
+        saturation=rng.uniform(0.88, 1.08),
+        blur=rng.uniform(0.0, 0.5) * size / 256,
+        noise=rng.uniform(0.004, 0.012),
+        vignette=rng.uniform(0.0, 0.2),
+        haze=rng.uniform(0.15, 0.35),
+        haze_rgb=tuple(int(v) for v in rng.integers(185, 225, 3)),
+        seed=(seed, FLIGHTS, flight, index + 1),
+    )
+    return View(camera, look)
+
+
+def paths_box(world: World, spec: FlightSpec) -> float:
+    """The half side of the paths' box in this world: the spec's, or less when the world is smaller."""
+    west, south, east, north = world.info["extent_m"]
+    edge = min(-west, -south, east, north)
+    box = min(spec.box_half_m, edge - spec.look_ahead_m - EDGE_MARGIN_M)
+    if box < 50:
+        raise SynthError(f"the world ({2 * edge:.0f} m across) is too small for these flights")
+    return box
+
+
+def write_flights(world: World, seed: int, spec: FlightSpec, size: int, out: Path, progress: bool) -> None:
+    """Render every flight into OUT/flights/flight-NN/ (frames and poses.csv)."""
+    from tqdm import tqdm
+
+    from synth.render import render_view
+    from synth.writer import jpeg_bytes
+
+    box = paths_box(world, spec)
+    plans = [(k, flight_frames(seed, k, spec, box)) for k in range(spec.count)]
+    bar = tqdm(total=sum(len(f) for _, f in plans), desc="flights", unit="frame", disable=not progress)
+    for k, frames in plans:
+        folder = out / "flights" / f"flight-{k + 1:02d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for index, frame in enumerate(frames):
+            view = frame_view(seed, k, index, frame, size)
+            (folder / frame.file).write_bytes(jpeg_bytes(render_view(world, world.ground, view)))
+            rows.append(_pose_row(world, frame, spec.look_ahead_m))
+            bar.update()
+        with (folder / "poses.csv").open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(POSE_COLUMNS)
+            writer.writerows(rows)
+    bar.close()
+
+
+def _pose_row(world: World, frame: Frame, look_ahead_m: float) -> list[str]:
+    centre = frame.centre_ground(look_ahead_m)
+    lon, lat = world.frame.to_lonlat(np.array([frame.east, centre[0]]), np.array([frame.north, centre[1]]))
+    return [
+        frame.file, f"{frame.time_s:.3f}", f"{lat[0]:.8f}", f"{lon[0]:.8f}", f"{frame.altitude_m:.2f}",
+        f"{frame.heading_deg:.3f}", f"{frame.pitch_deg:.3f}", f"{lat[1]:.8f}", f"{lon[1]:.8f}",
+    ]  # fmt: skip
+
+
+def flights_metadata(spec: FlightSpec) -> dict:
+    """The `flights` entry of synth.json."""
+    return asdict(spec) | {"fov_deg": FOV_DEG, "look_ahead_m": round(spec.look_ahead_m, 3)}
