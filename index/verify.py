@@ -1,0 +1,76 @@
+"""Geometric verification of a candidate: local features of the query matched to the candidate's orthophoto
+and a RANSAC homography between them (OpenCV: SIFT, Lowe's ratio test, `findHomography`).
+
+The inlier count says how well the query's layout agrees with the candidate (it re-ranks candidates), and the
+homography maps the query's image centre into the orthophoto, hence to a ground position. OpenCV is an
+optional dependency (`pip install "asa-geoloc[refine]"`); without it, verification reports that it is missing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from index.errors import IndexConfigError
+
+MIN_INLIERS = 12  # fewer RANSAC inliers than this is no verification (a homography needs 4; noise finds ~8)
+RATIO = 0.8  # Lowe's ratio test
+RANSAC_PX = 5.0  # reprojection threshold in reference pixels
+MAX_FEATURES = 2000
+
+
+@dataclass(frozen=True)
+class Verification:
+    inliers: int
+    matches: int  # ratio-test survivors the homography was fitted to
+    homography: np.ndarray | None  # [3, 3] query pixels -> reference pixels; None when it failed
+
+    @property
+    def succeeded(self) -> bool:
+        return self.homography is not None and self.inliers >= MIN_INLIERS
+
+    def map(self, x: float, y: float) -> tuple[float, float]:
+        """A query pixel (x right, y down; OpenCV's convention: pixel centres at integers, so the centre of
+        a W x H image is ((W - 1) / 2, (H - 1) / 2)) in reference pixels."""
+        if self.homography is None:
+            raise ValueError("no homography to map with")
+        u, v, w = self.homography @ np.array([x, y, 1.0])
+        return float(u / w), float(v / w)
+
+
+def _cv2():
+    try:
+        import cv2
+    except ImportError as exc:  # the optional extra is not installed
+        raise IndexConfigError(
+            'geometric verification needs OpenCV: pip install "asa-geoloc[refine]" (opencv-python-headless)'
+        ) from exc
+    return cv2
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim == 3:
+        image = (image[..., :3].astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)).round()
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def verify(query: np.ndarray, reference: np.ndarray) -> Verification:
+    """Match an RGB (or grey) query image against a reference orthophoto window, both uint8 arrays."""
+    cv2 = _cv2()
+    sift = cv2.SIFT_create(nfeatures=MAX_FEATURES)
+    kq, dq = sift.detectAndCompute(_grey(query), None)
+    kr, dr = sift.detectAndCompute(_grey(reference), None)
+    if dq is None or dr is None or len(kq) < 4 or len(kr) < 4:
+        return Verification(0, 0, None)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dq, dr, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < RATIO * p[1].distance]
+    if len(good) < 4:
+        return Verification(0, len(good), None)
+    src = np.float32([kq[m.queryIdx].pt for m in good]).reshape(-1, 1, 2)
+    dst = np.float32([kr[m.trainIdx].pt for m in good]).reshape(-1, 1, 2)
+    homography, mask = cv2.findHomography(src, dst, cv2.RANSAC, RANSAC_PX)
+    if homography is None:
+        return Verification(0, len(good), None)
+    return Verification(int(mask.sum()), len(good), homography)
