@@ -1,0 +1,150 @@
+"""Fusing the frames of a flight: a grid filter (an HMM whose states are the gallery's positions).
+
+- Emissions: each frame's descriptor scores over the gallery, as `exp((s - max s) / temperature)`, mixed
+  with a uniform share (`outlier_p`) so that one wrong frame cannot pull the track away.
+- Transitions: from state i to j with weight 1 within the reach of the time step (maximum speed x dt, or
+  the autopilot's displacement when given, plus `sigma_m`), falling off as a Gaussian of `sigma_m` beyond
+  it; a small uniform share (`restart_p`) lets the track recover after a gap or a run of wrong states.
+- Online forward filtering (`TrackFilter.step`) and forward-backward smoothing of a recorded flight
+  (`smooth`). Transitions are applied in blocks of states, never as a stored N x N matrix, so memory stays
+  O(N x block) whatever the gallery size.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from index.locate import R95
+
+BLOCK = 2048  # states per block of the transition
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    max_speed_m_s: float = 20.0
+    sigma_m: float = 25.0  # position noise on top of the reach of a step
+    outlier_p: float = 0.1  # share of a frame's evidence that is assumed uninformative
+    restart_p: float = 0.01  # share of the belief spread uniformly at each step
+
+    def __post_init__(self) -> None:
+        if not (self.max_speed_m_s > 0 and self.sigma_m > 0):
+            raise ValueError("max_speed_m_s and sigma_m must be > 0")
+        if not (0 <= self.outlier_p < 1 and 0 <= self.restart_p < 1):
+            raise ValueError("outlier_p and restart_p must lie in [0, 1)")
+
+
+@dataclass(frozen=True)
+class Fix:
+    east: float
+    north: float
+    radius_m: float  # ~95% of the belief within this distance
+    confidence: float  # belief mass within 50 m of the fix
+
+
+def emission(scores: np.ndarray, temperature: float, outlier_p: float) -> np.ndarray:
+    """Per-state likelihood of one frame from its scores against every state."""
+    likelihood = np.exp((np.asarray(scores, np.float64) - np.max(scores)) / temperature)
+    return (1 - outlier_p) * likelihood / likelihood.sum() + outlier_p / len(likelihood)
+
+
+class Transition:
+    """The motion model over fixed positions [N, 2] (metres in a local plane)."""
+
+    def __init__(self, positions: np.ndarray, motion: MotionModel) -> None:
+        self.positions = np.asarray(positions, dtype=np.float64)
+        self.motion = motion
+
+    def _kernel(self, rows: slice, dt_s: float, displacement: tuple[float, float] | None) -> np.ndarray:
+        """Unnormalised weights [len(rows), N] from the states `rows` to every state."""
+        start = self.positions[rows]
+        if displacement is None:
+            reach = self.motion.max_speed_m_s * dt_s
+        else:
+            start, reach = start + np.asarray(displacement, dtype=np.float64), 0.0
+        d = np.linalg.norm(start[:, None, :] - self.positions[None, :, :], axis=2)
+        excess = np.maximum(d - reach, 0.0) / self.motion.sigma_m
+        return np.exp(-0.5 * excess**2)
+
+    def _blocks(self) -> list[slice]:
+        n = len(self.positions)
+        return [slice(i, min(i + BLOCK, n)) for i in range(0, n, BLOCK)]
+
+    def predict(self, belief: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
+        """Sum_i belief_i T_ij: where the belief moves in one step."""
+        out = np.zeros(len(self.positions))
+        for rows in self._blocks():
+            kernel = self._kernel(rows, dt_s, displacement)
+            out += (belief[rows] / kernel.sum(axis=1)) @ kernel
+        restart = self.motion.restart_p
+        return (1 - restart) * out + restart * belief.sum() / len(out)
+
+    def pull(self, message: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
+        """Sum_j T_ij message_j: the backward message through one step."""
+        out = np.empty(len(self.positions))
+        for rows in self._blocks():
+            kernel = self._kernel(rows, dt_s, displacement)
+            out[rows] = (kernel @ message) / kernel.sum(axis=1)
+        restart = self.motion.restart_p
+        return (1 - restart) * out + restart * message.mean()
+
+
+def fix(positions: np.ndarray, belief: np.ndarray) -> Fix:
+    """The belief's mean position, its 95% radius and the mass within 50 m of it."""
+    belief = belief / belief.sum()
+    centre = belief @ positions
+    d = np.linalg.norm(positions - centre, axis=1)
+    radius = R95 * math.sqrt(float(belief @ d**2))
+    return Fix(float(centre[0]), float(centre[1]), radius, float(belief[d <= 50.0].sum()))
+
+
+class TrackFilter:
+    """Online forward filter: `step` one frame at a time, memory O(N)."""
+
+    def __init__(self, positions: np.ndarray, motion: MotionModel, temperature: float) -> None:
+        self.transition = Transition(positions, motion)
+        self.temperature = temperature
+        self.belief = np.full(len(positions), 1 / len(positions))
+        self.frames = 0
+
+    def step(self, scores: np.ndarray, dt_s: float | None = None, displacement=None) -> Fix:
+        """Fold in one frame's scores, `dt_s` after the previous frame (ignored for the first one)."""
+        prior = self.belief
+        if self.frames and dt_s is not None:
+            prior = self.transition.predict(self.belief, dt_s, displacement)
+        posterior = prior * emission(scores, self.temperature, self.transition.motion.outlier_p)
+        self.belief = posterior / posterior.sum()
+        self.frames += 1
+        return fix(self.transition.positions, self.belief)
+
+
+def smooth(
+    positions: np.ndarray,
+    scores: Sequence[np.ndarray],
+    dts: Sequence[float],
+    motion: MotionModel,
+    temperature: float,
+    displacements: Sequence[tuple[float, float] | None] | None = None,
+) -> list[Fix]:
+    """Forward-backward smoothing of a recorded flight: `dts[t]` is the time from frame t-1 to t
+    (`dts[0]` is unused), `displacements[t]` the autopilot's (east, north) move over it when known."""
+    transition = Transition(positions, motion)
+    moves = list(displacements) if displacements is not None else [None] * len(scores)
+    likelihoods = [emission(s, temperature, motion.outlier_p) for s in scores]
+    alphas = []
+    alpha = np.full(len(positions), 1 / len(positions))
+    for t, likelihood in enumerate(likelihoods):
+        prior = alpha if t == 0 else transition.predict(alpha, dts[t], moves[t])
+        alpha = prior * likelihood
+        alpha /= alpha.sum()
+        alphas.append(alpha)
+    beta = np.ones(len(positions))
+    fixes = [fix(positions, alphas[-1])]
+    for t in range(len(likelihoods) - 2, -1, -1):
+        beta = transition.pull(likelihoods[t + 1] * beta, dts[t + 1], moves[t + 1])
+        beta /= beta.sum()
+        fixes.append(fix(positions, alphas[t] * beta))
+    return fixes[::-1]

@@ -1,0 +1,87 @@
+"""index.track: the grid filter on scripted score sequences (outliers, a gap, smoothing, boundedness)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from index.track import MotionModel, TrackFilter, Transition, smooth
+
+STRIDE, SPEED, DT = 35.0, 10.0, 3.0
+GRID = np.arange(-490, 491, STRIDE)
+POSITIONS = np.stack([v.ravel() for v in np.meshgrid(GRID, GRID)], axis=1)  # 29 x 29 states
+TEMPERATURE = 0.02
+MOTION = MotionModel(max_speed_m_s=15.0, sigma_m=25.0)
+
+
+def truth_path(frames: int) -> np.ndarray:
+    """A turning path at SPEED, a frame every DT seconds: a circle of 300 m radius inside the grid."""
+    heading = np.cumsum(np.full(frames, 0.1))
+    steps = SPEED * DT * np.stack([np.sin(heading), np.cos(heading)], axis=1)
+    return np.array([-300.0, 0.0]) + np.cumsum(steps, axis=0)
+
+
+def scores_at(point: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Descriptor-like scores: a bump of ~60 m at `point` over a noisy floor."""
+    d = np.linalg.norm(POSITIONS - point, axis=1)
+    return 0.6 + 0.25 * np.exp(-((d / 60) ** 2)) + rng.normal(0, 0.02, len(POSITIONS))
+
+
+def error(fix, point) -> float:
+    return math.hypot(fix.east - point[0], fix.north - point[1])
+
+
+def test_the_filter_beats_single_frames_and_ignores_outlier_frames():
+    rng = np.random.default_rng(1)
+    path = truth_path(40)
+    outliers = {8, 17, 26}  # frames that look like somewhere 600 m away
+    scores = [scores_at(p + (600.0 if t in outliers else 0.0), rng) for t, p in enumerate(path)]
+    track = TrackFilter(POSITIONS, MOTION, TEMPERATURE)
+    filtered = [error(track.step(s, DT), p) for s, p in zip(scores, path, strict=True)]
+    single = [np.linalg.norm(POSITIONS[np.argmax(s)] - p) for s, p in zip(scores, path, strict=True)]
+    assert max(single[t] for t in outliers) > 500  # the outlier frames alone are far off ...
+    assert max(filtered[t] for t in outliers) < 60, [filtered[t] for t in outliers]  # ... the track is not
+    assert np.median(filtered[3:]) < np.median(single[3:])
+    assert abs(track.belief.sum() - 1) < 1e-9 and np.isfinite(track.belief).all()
+
+
+def test_the_track_recovers_after_a_gap_and_after_a_wrong_start():
+    rng = np.random.default_rng(2)
+    path = truth_path(40)
+    track = TrackFilter(POSITIONS, MOTION, TEMPERATURE)
+    for t in range(3):  # a wrong start: three frames that look like elsewhere
+        track.step(scores_at(path[t] + 500.0, rng), DT)
+    errors = [error(track.step(scores_at(path[t], rng), DT), path[t]) for t in range(3, 20)]
+    assert max(errors[3:]) < 60, errors  # recovered within three frames
+    gap = 10  # no frames for 30 s
+    errors = [error(track.step(scores_at(path[20 + gap], rng), DT * (gap + 1)), path[20 + gap])]
+    errors += [error(track.step(scores_at(path[t], rng), DT), path[t]) for t in range(21 + gap, 40)]
+    assert max(errors[2:]) < 60, errors
+
+
+def test_smoothing_is_at_least_as_good_as_filtering_on_a_recorded_flight():
+    rng = np.random.default_rng(3)
+    path = truth_path(30)
+    scores = [scores_at(p + (600.0 if t == 12 else 0.0), rng) for t, p in enumerate(path)]
+    track = TrackFilter(POSITIONS, MOTION, TEMPERATURE)
+    filtered = [error(track.step(s, DT), p) for s, p in zip(scores, path, strict=True)]
+    fixes = smooth(POSITIONS, scores, [DT] * len(scores), MOTION, TEMPERATURE)
+    smoothed = [error(f, p) for f, p in zip(fixes, path, strict=True)]
+    assert len(fixes) == len(path)
+    assert np.mean(smoothed) <= np.mean(filtered)
+    assert smoothed[0] < filtered[0]  # the first frame profits from the ones after it
+    assert all(f.radius_m > 0 and 0 < f.confidence <= 1 for f in fixes)
+
+
+def test_a_known_displacement_moves_the_belief_by_it():
+    transition = Transition(POSITIONS, MotionModel(sigma_m=10.0, restart_p=0.0))
+    belief = np.zeros(len(POSITIONS))
+    start = np.argmin(np.linalg.norm(POSITIONS, axis=1))  # the state at the origin
+    belief[start] = 1.0
+    moved = transition.predict(belief, DT, displacement=(70.0, -35.0))
+    assert moved.sum() == pytest.approx(1.0)
+    assert POSITIONS[np.argmax(moved)] == pytest.approx([70.0, -35.0])
+    pulled = transition.pull(moved, DT, displacement=(70.0, -35.0))
+    assert np.argmax(pulled) == start  # the backward message points back to where it came from
