@@ -36,7 +36,7 @@ def posterior(scores: np.ndarray, temperature: float) -> np.ndarray:
     return z / z.sum(axis=-1, keepdims=True)
 
 
-def _plane(lat: float, lon: float) -> tuple[Transformer, Transformer]:
+def local_plane(lat: float, lon: float) -> tuple[Transformer, Transformer]:
     """Forward (lon, lat -> x, y metres) and inverse transformers of the plane centred on (lat, lon)."""
     aeqd = f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +datum=WGS84 +units=m +no_defs"
     return (
@@ -53,7 +53,7 @@ def weighted_position(
     if not (len(lats) == len(lons) == len(weights) > 0):
         raise ValueError("need as many latitudes, longitudes and weights, at least one")
     weights = weights / weights.sum()
-    forward, inverse = _plane(float(lats[0]), float(lons[0]))
+    forward, inverse = local_plane(float(lats[0]), float(lons[0]))
     x, y = forward.transform(lons, lats)
     cx, cy = float(weights @ x), float(weights @ y)
     spread = (np.asarray(x) - cx) ** 2 + (np.asarray(y) - cy) ** 2

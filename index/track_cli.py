@@ -1,0 +1,114 @@
+"""`asa-track INDEX_DIR FLIGHT_DIR`: localize a recorded flight frame by frame, refine and fuse the estimates.
+
+Example (a synthetic flight, with its ground truth):
+    asa-track indexes/region data/region/flights/flight-01 --truth data/region/flights/flight-01/poses.csv \\
+              --json track.json
+Bad arguments end with one `asa-track: error: ...` line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from model.checkpoint import DEMO_CHECKPOINT
+
+PROG = "asa-track"
+DEFAULT_TEMPERATURE = 0.02  # cosine units; fit one on a flight with ground truth (--fit-temperature)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[1])
+    parser.add_argument("index", type=Path, help="a satellite index directory (asa-index build)")
+    parser.add_argument("flight", type=Path, help="a folder of frames (name order; poses.csv gives times)")
+    parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
+    parser.add_argument(
+        "--truth", type=Path, help="poses.csv with centre_lat / centre_lon: adds metre errors"
+    )
+    parser.add_argument(
+        "--temperature", type=float, default=DEFAULT_TEMPERATURE, help="softmax temperature of the scores"
+    )
+    parser.add_argument(
+        "--fit-temperature", action="store_true", help="fit the temperature on --truth and report it"
+    )
+    parser.add_argument("--max-speed-m-s", type=float, default=20.0, help="motion model bound")
+    parser.add_argument("--top-k", type=int, default=10, help="candidates of the refined estimate")
+    parser.add_argument("--frame-interval-s", type=float, default=1.0, help="when no poses.csv gives times")
+    parser.add_argument("--device", default="auto", help="cpu, cuda, ... (default: cuda if available)")
+    parser.add_argument("--json", type=Path, help="write the estimates (and metrics) here")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from index.embed import Embedder
+    from index.errors import IndexConfigError
+    from index.gallery import GalleryIndex
+    from index.track import MotionModel
+    from index.tracking import error_metrics, fit_temperature, frame_scores, read_flight, track_flight
+
+    if args.fit_temperature and args.truth is None:
+        raise IndexConfigError("--fit-temperature needs --truth")
+    if not (args.temperature > 0 and args.top_k >= 1 and args.frame_interval_s > 0):
+        raise IndexConfigError("need --temperature > 0, --top-k >= 1 and --frame-interval-s > 0")
+    flight = read_flight(args.flight, args.truth, args.frame_interval_s)
+    embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
+    index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
+    try:
+        latlon, scores = frame_scores(embedder, index, flight)
+    finally:
+        index.close()
+    temperature = args.temperature
+    if args.fit_temperature:
+        temperature = fit_temperature(scores, latlon, flight.truth, args.top_k)
+    motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
+    estimates = track_flight(latlon, scores, flight.times_s, temperature, motion, args.top_k)
+    report = {"temperature": temperature, "frames": _frames(flight, estimates)}
+    if flight.truth is not None:
+        report["metrics"] = {
+            name: error_metrics(estimates[name], flight.truth) for name in ("per_frame", "refined", "fused")
+        }
+        for name, row in report["metrics"].items():
+            print(
+                f"{name:<10} median {row['median_m']:7.1f} m  mean {row['mean_m']:7.1f} m  "
+                f"p95 {row['p95_m']:7.1f} m  within 25 m {row['within_25m']:5.1f}%  "
+                f"50 m {row['within_50m']:5.1f}%"
+            )
+    print(f"{len(flight.paths)} frames, temperature {temperature:g}", file=sys.stderr)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _frames(flight, estimates: dict[str, np.ndarray]) -> list[dict]:
+    rows = []
+    for k, path in enumerate(flight.paths):
+        row = {"file": path.name, "time_s": float(flight.times_s[k])}
+        row["per_frame"] = [float(v) for v in estimates["per_frame"][k]]
+        for name in ("refined", "fused"):
+            lat, lon = estimates[name][k]
+            row[name] = {
+                "lat": float(lat),
+                "lon": float(lon),
+                "radius_m": float(estimates[f"{name}_radius_m"][k]),
+            }
+        rows.append(row)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    from index.errors import USER_ERRORS
+
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except USER_ERRORS as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

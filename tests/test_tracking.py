@@ -1,0 +1,113 @@
+"""index.tracking and `asa-track`: a recorded flight localized per frame, refined and fused, in metres."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pyproj import Geod
+
+from index.errors import IndexConfigError
+from index.track import MotionModel
+from index.track_cli import main as track_main
+from index.tracking import error_metrics, read_flight, track_flight
+
+GEOD = Geod(ellps="WGS84")
+LAT0, LON0 = 35.0, 139.0
+
+
+def moved(lat: float, lon: float, east: float, north: float) -> tuple[float, float]:
+    lon2, lat2, _ = GEOD.fwd(lon, lat, math.degrees(math.atan2(east, north)), math.hypot(east, north))
+    return lat2, lon2
+
+
+def test_error_metrics_in_metres():
+    truth = np.array([[LAT0, LON0]] * 4)
+    estimates = np.array([moved(LAT0, LON0, 0, d) for d in (10, 20, 40, 100)])
+    metrics = error_metrics(estimates, truth)
+    assert metrics["frames"] == 4
+    assert metrics["median_m"] == pytest.approx(30, abs=0.01)
+    assert metrics["mean_m"] == pytest.approx(42.5, abs=0.01)
+    assert (metrics["within_25m"], metrics["within_50m"]) == (50.0, 75.0)
+    assert 40 < metrics["p95_m"] <= 100
+
+
+def write_flight(folder: Path, names: list[str], times: list[float] | None) -> None:
+    folder.mkdir()
+    for name in names:
+        (folder / name).write_bytes(b"")
+    if times is not None:
+        with (folder / "poses.csv").open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["file", "time_s", "centre_lat", "centre_lon"])
+            for name, t in zip(names, times, strict=True):
+                writer.writerow([name, t, LAT0, LON0])
+
+
+def test_a_flight_folder_gives_its_frames_in_order_with_times_and_truth(tmp_path):
+    write_flight(tmp_path / "f", ["frame-0002.jpeg", "frame-0001.jpeg", "notes.txt"], None)
+    flight = read_flight(tmp_path / "f", frame_interval_s=2.0)
+    assert [p.name for p in flight.paths] == ["frame-0001.jpeg", "frame-0002.jpeg"]
+    assert flight.times_s.tolist() == [0.0, 2.0] and flight.truth is None
+    write_flight(tmp_path / "g", ["a.jpg", "b.jpg"], [0.0, 3.5])
+    flight = read_flight(tmp_path / "g", tmp_path / "g" / "poses.csv")
+    assert flight.times_s.tolist() == [0.0, 3.5] and flight.truth.shape == (2, 2)
+    (tmp_path / "g" / "c.jpg").write_bytes(b"")
+    with pytest.raises(IndexConfigError, match=r"no pose for c\.jpg"):
+        read_flight(tmp_path / "g")
+    with pytest.raises(IndexConfigError, match="not a folder"):
+        read_flight(tmp_path / "f" / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(IndexConfigError, match=r"no \.jpg"):
+        read_flight(tmp_path / "empty")
+
+
+def test_fusing_scripted_scores_beats_the_top1_tile():
+    rng = np.random.default_rng(4)
+    grid = np.arange(-350, 351, 35.0)
+    east, north = (v.ravel() for v in np.meshgrid(grid, grid))
+    latlon = np.array([moved(LAT0, LON0, e, n) for e, n in zip(east, north, strict=True)])
+    heading = np.cumsum(np.full(30, 0.1))
+    path = np.array([-250.0, 0.0]) + np.cumsum(30 * np.stack([np.sin(heading), np.cos(heading)], 1), 0)
+    scores = []
+    for t, (pe, pn) in enumerate(path):
+        d = np.hypot(east - pe - (500 if t % 7 == 3 else 0), north - pn)  # every 7th frame looks elsewhere
+        scores.append(0.6 + 0.25 * np.exp(-((d / 60) ** 2)) + rng.normal(0, 0.03, len(d)))
+    truth = np.array([moved(LAT0, LON0, pe, pn) for pe, pn in path])
+    estimates = track_flight(latlon, np.array(scores), np.arange(30) * 3.0, 0.02, MotionModel(15.0))
+    per_frame, fused = (error_metrics(estimates[k], truth) for k in ("per_frame", "fused"))
+    assert fused["median_m"] < per_frame["median_m"] and fused["p95_m"] < per_frame["p95_m"] / 2
+    assert estimates["fused_radius_m"].shape == estimates["refined_radius_m"].shape == (30,)
+
+
+def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
+    from index.cli import main as index_main
+    from synth.cli import main as synth_main
+
+    region = tmp_path / "region"
+    synth = ["--out", str(region), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
+    synth += ["--distractors", "0", "--views", "1", "--size", "64", "--flights", "1", "--quiet"]
+    synth += ["--flight-length-m", "150", "--frame-spacing-m", "50", "--export-world", str(region / "w.tif")]
+    assert synth_main(synth) == 0
+    build = ["build", "--view", "satellite", "--out", str(tmp_path / "index"), "--no-progress"]
+    build += ["--geotiff", str(region / "w.tif"), "--tile-size-m", "140", "--stride-m", "140"]
+    assert index_main(build) == 0
+    flight = region / "flights" / "flight-01"
+    out = tmp_path / "track.json"
+    args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--json", str(out)]
+    assert track_main(args) == 0
+    report = json.loads(out.read_text())
+    assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(0.02)
+    assert set(report["metrics"]) == {"per_frame", "refined", "fused"}
+    assert all(row["frames"] == 4 for row in report["metrics"].values())
+    assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
+
+
+def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
+    assert track_main([str(tmp_path), str(tmp_path), "--fit-temperature"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("asa-track: error: --fit-temperature needs --truth") and err.count("\n") == 1
