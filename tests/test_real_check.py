@@ -54,9 +54,13 @@ def test_ranks_of_the_true_tile_among_few_distractors(run, tmp_path):
     assert result["median_rank"] == (ranks[3] + ranks[4]) / 2
     assert all(1 <= r <= 6 for r in result["control"]["photos"].values())
     assert f"/{6}" in done.stdout and "median rank" in done.stdout  # the printed table
-    # Deterministic: a second run gives the same ranks and scores.
+    # Deterministic: a second run gives the same ranks and, up to float32 rounding (oneDNN may pick
+    # another kernel for a differently aligned buffer), the same scores.
     again = run("--data", str(SHARED_DATA), "--distractors", "5", "--json", str(tmp_path / "again.json"))
-    assert json.loads((tmp_path / "again.json").read_text())["photos"] == result["photos"], again.stderr
+    repeated = json.loads((tmp_path / "again.json").read_text())["photos"]
+    assert [p["rank"] for p in repeated] == [p["rank"] for p in result["photos"]], again.stderr
+    for first, second in zip(result["photos"], repeated, strict=True):
+        assert second["scores"] == pytest.approx(first["scores"], abs=1e-6)
 
 
 def test_without_the_shared_data_it_says_so_in_one_line(run, tmp_path):
