@@ -1,6 +1,6 @@
 """Fusing the frames of a flight: a grid filter (an HMM whose states are the gallery's positions).
 
-- Emissions: each frame's descriptor scores over the gallery, as `exp((s - max s) / temperature)`, mixed
+- Emissions: each frame's descriptor scores over the gallery, as their softmax at `temperature`, mixed
   with a uniform share (`outlier_p`) so that one wrong frame cannot pull the track away.
 - Transitions: from state i to j with weight 1 within the reach of the time step (maximum speed x dt, or
   the autopilot's displacement when given, plus `sigma_m`), falling off as a Gaussian of `sigma_m` beyond
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from index.locate import R95
+from index.locate import R95, posterior
 
 BLOCK = 2048  # states per block of the transition
 
@@ -47,8 +47,7 @@ class Fix:
 
 def emission(scores: np.ndarray, temperature: float, outlier_p: float) -> np.ndarray:
     """Per-state likelihood of one frame from its scores against every state."""
-    likelihood = np.exp((np.asarray(scores, np.float64) - np.max(scores)) / temperature)
-    return (1 - outlier_p) * likelihood / likelihood.sum() + outlier_p / len(likelihood)
+    return (1 - outlier_p) * posterior(scores, temperature) + outlier_p / len(scores)
 
 
 class Transition:

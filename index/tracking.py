@@ -20,7 +20,7 @@ from pyproj import Geod
 from index.embed import Embedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
-from index.locate import local_plane, weighted_position
+from index.locate import local_plane, posterior, weighted_position
 from index.query import describe_files
 from index.track import MotionModel, smooth
 
@@ -106,7 +106,7 @@ def track_flight(
     the refined and fused ones."""
     order = np.argsort(-scores, axis=1, kind="stable")[:, :top_k]
     refined = [
-        weighted_position(latlon[top, 0], latlon[top, 1], np.exp((row[top] - row[top[0]]) / temperature))
+        weighted_position(latlon[top, 0], latlon[top, 1], posterior(row[top], temperature))
         for row, top in zip(scores, order, strict=True)
     ]
     forward, inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))

@@ -133,7 +133,12 @@ def _drone_view(seed: int, location: Location, k: int, ring: int, heading: float
         [location.east + rng.normal(0, 2), location.north + rng.normal(0, 2), 0.35 * location.target_top]
     )
     camera = look_at(position, target, rng.uniform(52, 58), size, rng.normal(0, 1.5))
-    look = Look(
+    return View(camera, drone_look(rng, size, (seed, VIEWS, int(location.id), k + 1, 1)))
+
+
+def drone_look(rng: np.random.Generator, size: int, noise_seed: tuple[int, ...]) -> Look:
+    """A drone photo's photometric variation, drawn from `rng` (exposure, optics, sensor, haze)."""
+    return Look(
         gain=rng.uniform(0.82, 1.15),
         gamma=rng.uniform(0.9, 1.1),
         warmth=rng.uniform(-0.06, 0.06),
@@ -143,9 +148,8 @@ def _drone_view(seed: int, location: Location, k: int, ring: int, heading: float
         vignette=rng.uniform(0.0, 0.25),
         haze=rng.uniform(0.15, 0.45),
         haze_rgb=tuple(int(v) for v in rng.integers(185, 225, 3)),
-        seed=(seed, VIEWS, int(location.id), k + 1, 1),
+        seed=noise_seed,
     )
-    return View(camera, look)
 
 
 def satellite_view(seed: int, location: Location, size: int, gsd: float) -> View:

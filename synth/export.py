@@ -29,6 +29,15 @@ def world_grid(world: World, gsd: float) -> tuple[float, float, int, int]:
     return west, north, math.ceil((east - west) / gsd), math.ceil((north - south) / gsd)
 
 
+def check_export(path: str | Path, from_raster: bool) -> None:
+    """SynthError unless `path` names a GeoTIFF and the world is a procedural one (a --world raster is
+    already an orthomosaic)."""
+    if from_raster:
+        raise SynthError("--export-world: the world is already a GeoTIFF (--world); index that one")
+    if Path(path).suffix.lower() not in (".tif", ".tiff"):
+        raise SynthError(f"--export-world {path}: the name must end in .tif or .tiff")
+
+
 def export_world(world: World, path: str | Path, gsd: float, progress: bool = True) -> Path:
     """Write `world` as a tiled, deflate-compressed 3-band GeoTIFF at `gsd` m/px; returns the path."""
     import rasterio
@@ -36,11 +45,8 @@ def export_world(world: World, path: str | Path, gsd: float, progress: bool = Tr
     from rasterio.transform import from_origin
     from rasterio.windows import Window
 
-    if world.ground is None:
-        raise SynthError("--export-world: the world is already a GeoTIFF (--world); index that one")
+    check_export(path, from_raster=world.ground is None)
     path = Path(path)
-    if path.suffix.lower() not in (".tif", ".tiff"):
-        raise SynthError(f"--export-world {path}: the name must end in .tif or .tiff")
     west, north, width, height = world_grid(world, gsd)
     profile = {
         "driver": "GTiff", "width": width, "height": height, "count": 3, "dtype": "uint8",

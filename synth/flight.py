@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from synth.camera import Look, View, heading_camera
+from synth.camera import View, drone_look, heading_camera
 from synth.scene import SynthError
 
 if TYPE_CHECKING:
@@ -50,23 +50,20 @@ class FlightSpec:
             raise SynthError(f"--flights must be >= 0, got {self.count}")
         if not self.count:
             return
-        checks = {
-            "--flight-length-m": (self.length_m, self.length_m >= 50),
-            "--frame-spacing-m": (self.spacing_m, 1 <= self.spacing_m <= self.length_m),
-            "--altitude-m": (self.altitude_m, 10 <= self.altitude_m <= 1000),
-            "--pitch-deg": (self.pitch_deg, 20 <= self.pitch_deg <= 90),
-            "--speed-m-s": (self.speed_m_s, 0 < self.speed_m_s <= 100),
+        checks = {  # flag: (value, within its range, the range in words)
+            "--flight-length-m": (self.length_m, self.length_m >= 50, ">= 50"),
+            "--frame-spacing-m": (
+                self.spacing_m,
+                1 <= self.spacing_m <= self.length_m,
+                "in [1, flight length]",
+            ),
+            "--altitude-m": (self.altitude_m, 10 <= self.altitude_m <= 1000, "in [10, 1000]"),
+            "--pitch-deg": (self.pitch_deg, 20 <= self.pitch_deg <= 90, "in [20, 90] (90 = nadir)"),
+            "--speed-m-s": (self.speed_m_s, 0 < self.speed_m_s <= 100, "in (0, 100]"),
         }
-        limits = {
-            "--flight-length-m": ">= 50",
-            "--frame-spacing-m": "in [1, flight length]",
-            "--altitude-m": "in [10, 1000]",
-            "--pitch-deg": "in [20, 90] (90 = nadir)",
-            "--speed-m-s": "in (0, 100]",
-        }
-        for flag, (value, ok) in checks.items():
+        for flag, (value, ok, limit) in checks.items():
             if not ok:
-                raise SynthError(f"{flag} must be {limits[flag]}, got {value:g}")
+                raise SynthError(f"{flag} must be {limit}, got {value:g}")
 
     @property
     def look_ahead_m(self) -> float:
@@ -145,19 +142,7 @@ def frame_view(seed: int, flight: int, index: int, frame: Frame, size: int) -> V
     rng = np.random.default_rng([seed, FLIGHTS, flight, 0])
     position = np.array([frame.east, frame.north, frame.altitude_m])
     camera = heading_camera(position, frame.heading_deg, frame.pitch_deg, FOV_DEG, size)
-    look = Look(
-        gain=rng.uniform(0.85, 1.12),
-        gamma=rng.uniform(0.92, 1.08),
-        warmth=rng.uniform(-0.05, 0.05),
-        saturation=rng.uniform(0.88, 1.08),
-        blur=rng.uniform(0.0, 0.5) * size / 256,
-        noise=rng.uniform(0.004, 0.012),
-        vignette=rng.uniform(0.0, 0.2),
-        haze=rng.uniform(0.15, 0.35),
-        haze_rgb=tuple(int(v) for v in rng.integers(185, 225, 3)),
-        seed=(seed, FLIGHTS, flight, index + 1),
-    )
-    return View(camera, look)
+    return View(camera, drone_look(rng, size, (seed, FLIGHTS, flight, index + 1)))
 
 
 def paths_box(world: World, spec: FlightSpec) -> float:

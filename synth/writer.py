@@ -24,6 +24,7 @@ from tqdm import tqdm
 from model.geotags import COLUMNS as GEOTAG_COLUMNS
 from synth import scene as S
 from synth.camera import RINGS, drone_views, satellite_view
+from synth.export import check_export, export_world  # rasterio is imported only when exporting
 from synth.flight import FlightSpec, flights_metadata
 from synth.geo import footprint_geojson
 from synth.render import SUPERSAMPLE, render_view
@@ -75,10 +76,7 @@ class SynthConfig:
         if self.flights.count and self.world is not None:
             raise SynthError("--flights: flights over a --world GeoTIFF are not supported yet")
         if self.export_world is not None:
-            if self.world is not None:
-                raise SynthError("--export-world: the world is already a GeoTIFF (--world); index that one")
-            if Path(self.export_world).suffix.lower() not in (".tif", ".tiff"):
-                raise SynthError(f"--export-world {self.export_world}: the name must end in .tif or .tiff")
+            check_export(self.export_world, from_raster=self.world is not None)
 
 
 def load_world(config: SynthConfig) -> World:
@@ -108,8 +106,6 @@ def generate(config: SynthConfig, progress: bool = True) -> dict[str, Any]:
 
         write_flights(world, config.seed, config.flights, config.size, out, progress)
     if config.export_world is not None:
-        from synth.export import export_world  # rasterio only when asked for
-
         export_world(world, config.export_world, config.ground_resolution_m, progress)
     return meta
 

@@ -1,20 +1,15 @@
 """bench/descriptor_variants.py: test-time variants of the descriptor (input size, multi-scale gallery)."""
 
-import importlib.util
-
 import pytest
 import torch
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint
-from tests.support import REPO
+from tests.support.bench import load_bench_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("variants", REPO / "bench" / "descriptor_variants.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench_script("descriptor_variants")
 
 
 @pytest.fixture(scope="module")
@@ -45,10 +40,7 @@ def test_variants_partition_rings_and_the_base_row_without_crops_is_the_plain_de
     size = load_checkpoint(DEMO_CHECKPOINT).config.img_size
     base, zoomed = rows[f"{size} px"], rows[f"{size} px + gallery crop 0.6"]
     assert set(base) == {"150 m", "70 m", "all"}
-    per_altitude = importlib.util.spec_from_file_location("pa", REPO / "bench" / "per_altitude.py")
-    module = importlib.util.module_from_spec(per_altitude)
-    per_altitude.loader.exec_module(module)
-    expected = module.per_ring_metrics(DEMO_CHECKPOINT, synth, "full")
+    expected = load_bench_script("per_altitude").per_ring_metrics(DEMO_CHECKPOINT, synth, "full")
     for ring in base:
         assert base[ring]["R@1"] == pytest.approx(expected[ring]["R@1"])
         assert base[ring]["AP"] == pytest.approx(expected[ring]["AP"], abs=1e-6)

@@ -1,6 +1,5 @@
 """bench/per_altitude.py: drone -> satellite metrics per altitude ring of an asa-synth test set."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -9,15 +8,12 @@ from model.checkpoint import DEMO_CHECKPOINT
 from model.evaluate import evaluate_checkpoint
 from synth.camera import RINGS, drone_views
 from synth.scene import Location
-from tests.support import REPO
+from tests.support.bench import load_bench_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("per_altitude", REPO / "bench" / "per_altitude.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench_script("per_altitude")
 
 
 @pytest.mark.parametrize("views", [1, 2, 3, 12, 16])

@@ -1,23 +1,17 @@
 """bench/real_check_sues200.py on the shared SUES-200 samples and GeoTIFFs (skipped without them)."""
 
-import importlib.util
 import json
 from types import SimpleNamespace
 
 import pytest
 
-from tests.support import REPO
+from tests.support.bench import load_bench_script
 from tests.support.shared_data import SHARED_DATA, shared_path
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location(
-        "real_check_sues200", REPO / "bench" / "real_check_sues200.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench_script("real_check_sues200")
 
 
 @pytest.fixture

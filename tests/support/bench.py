@@ -1,0 +1,14 @@
+"""Loading a script of bench/ (not a package) as a module, for the tests of its functions."""
+
+import importlib.util
+from types import ModuleType
+
+from tests.support import REPO
+
+
+def load_bench_script(name: str) -> ModuleType:
+    """bench/<name>.py, executed as a fresh module named `name`."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
