@@ -30,6 +30,7 @@ import threading
 import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,7 @@ import rasterio.windows
 from PIL import Image
 from rasterio.enums import ColorInterp, MaskFlags, Resampling
 from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioError
+from rasterio.transform import Affine
 
 from index.records import GalleryRecord, Window
 
@@ -103,6 +105,43 @@ def read_tile(path: str | os.PathLike[str], window: Window, size: int | None = N
     if size is not None and size <= 0:
         raise GeoTiffError(f"{path}: tile size must be positive, got {size}")
     return _reader(Path(path).resolve()).read(window, size)
+
+
+@dataclass(frozen=True)
+class GroundPatch:
+    """Pixels of a piece of ground and where each lies: `lonlat` maps pixel coordinates (x right, y down,
+    pixel centres at integers: OpenCV's convention) to WGS-84 (lon, lat)."""
+
+    image: np.ndarray  # [H, W, 3] uint8
+    transform: Any  # affine: (col, row) of pixel corners -> the CRS
+    to_wgs84: pyproj.Transformer
+
+    def lonlat(self, x: float, y: float) -> tuple[float, float]:
+        east, north = self.transform @ (x + 0.5, y + 0.5)
+        lon, lat = self.to_wgs84.transform(east, north)
+        return float(lon), float(lat)
+
+
+def read_ground(path: str | os.PathLike[str], lat: float, lon: float, half_m: float) -> GroundPatch:
+    """The raster's pixels within `half_m` ground metres of (lat, lon), clipped to the raster (a square
+    window in pixels of the raster's own grid)."""
+    raster = _reader(Path(path).resolve())
+    src = raster.src
+    crs = pyproj.CRS(src.crs.to_wkt())
+    east, north = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(lon, lat)
+    col, row = ~src.transform @ (east, north)
+    t = src.transform
+    unit = float(src.crs.linear_units_factor[1])
+    half_cols = half_m / (math.hypot(t.a, t.d) * unit)
+    half_rows = half_m / (math.hypot(t.b, t.e) * unit)
+    c0, r0 = max(0, _round(col - half_cols)), max(0, _round(row - half_rows))
+    c1, r1 = min(src.width, _round(col + half_cols)), min(src.height, _round(row + half_rows))
+    if c1 - c0 < 2 or r1 - r0 < 2:
+        raise GeoTiffError(f"{path}: ({lat:.6f}, {lon:.6f}) is outside the raster")
+    window = Window(c0, r0, c1 - c0, r1 - r0)
+    image = np.asarray(raster.read(window, None))
+    to_wgs84 = pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+    return GroundPatch(image, src.transform @ Affine.translation(c0, r0), to_wgs84)
 
 
 def close_rasters() -> None:

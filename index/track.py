@@ -50,6 +50,14 @@ def emission(scores: np.ndarray, temperature: float, outlier_p: float) -> np.nda
     return (1 - outlier_p) * posterior(scores, temperature) + outlier_p / len(scores)
 
 
+def point_evidence(positions: np.ndarray, point: np.ndarray, sigma_m: float, outlier_p: float) -> np.ndarray:
+    """Per-state likelihood of a position fix (a verified frame): a Gaussian of `sigma_m` around `point`,
+    mixed with the same uninformative share as the scores, so a false fix cannot pull the track alone."""
+    d2 = np.sum((np.asarray(positions) - np.asarray(point)) ** 2, axis=1)
+    gauss = np.exp(-0.5 * (d2 - d2.min()) / sigma_m**2)
+    return (1 - outlier_p) * gauss / gauss.sum() + outlier_p / len(positions)
+
+
 class Transition:
     """The motion model over fixed positions [N, 2] (metres in a local plane)."""
 
@@ -109,15 +117,32 @@ class TrackFilter:
         self.belief = np.full(len(positions), 1 / len(positions))
         self.frames = 0
 
-    def step(self, scores: np.ndarray, dt_s: float | None = None, displacement=None) -> Fix:
-        """Fold in one frame's scores, `dt_s` after the previous frame (ignored for the first one)."""
-        prior = self.belief
-        if self.frames and dt_s is not None:
-            prior = self.transition.predict(self.belief, dt_s, displacement)
+    def predict(self, dt_s: float | None, displacement=None) -> Fix:
+        """Where the next frame is expected, `dt_s` after the last one (its verification looks there)."""
+        belief = self._prior(dt_s, displacement)
+        return fix(self.transition.positions, belief)
+
+    def step(
+        self,
+        scores: np.ndarray,
+        dt_s: float | None = None,
+        displacement=None,
+        evidence: np.ndarray | None = None,
+    ) -> Fix:
+        """Fold in one frame's scores, `dt_s` after the previous frame (ignored for the first one), and
+        optional extra per-state evidence (`point_evidence` of a verified fix)."""
+        prior = self._prior(dt_s, displacement)
         posterior = prior * emission(scores, self.temperature, self.transition.motion.outlier_p)
+        if evidence is not None:
+            posterior = posterior * evidence
         self.belief = posterior / posterior.sum()
         self.frames += 1
         return fix(self.transition.positions, self.belief)
+
+    def _prior(self, dt_s: float | None, displacement) -> np.ndarray:
+        if self.frames and dt_s is not None:
+            return self.transition.predict(self.belief, dt_s, displacement)
+        return self.belief
 
 
 def smooth(
@@ -127,12 +152,17 @@ def smooth(
     motion: MotionModel,
     temperature: float,
     displacements: Sequence[tuple[float, float] | None] | None = None,
+    evidence: Sequence[np.ndarray | None] | None = None,
 ) -> list[Fix]:
     """Forward-backward smoothing of a recorded flight: `dts[t]` is the time from frame t-1 to t
-    (`dts[0]` is unused), `displacements[t]` the autopilot's (east, north) move over it when known."""
+    (`dts[0]` is unused), `displacements[t]` the autopilot's (east, north) move over it when known,
+    `evidence[t]` extra per-state likelihood of frame t (`point_evidence`) when known."""
     transition = Transition(positions, motion)
     moves = list(displacements) if displacements is not None else [None] * len(scores)
     likelihoods = [emission(s, temperature, motion.outlier_p) for s in scores]
+    for t, extra in enumerate(evidence or []):
+        if extra is not None:
+            likelihoods[t] = likelihoods[t] * extra
     alphas = []
     alpha = np.full(len(positions), 1 / len(positions))
     for t, likelihood in enumerate(likelihoods):

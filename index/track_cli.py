@@ -37,6 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--max-speed-m-s", type=float, default=20.0, help="motion model bound")
     parser.add_argument("--top-k", type=int, default=10, help="candidates of the refined estimate")
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="verify frames against the gallery's pixels (SIFT + RANSAC; needs the [refine] extra)",
+    )
     parser.add_argument("--frame-interval-s", type=float, default=1.0, help="when no poses.csv gives times")
     parser.add_argument("--device", default="auto", help="cpu, cuda, ... (default: cuda if available)")
     parser.add_argument("--json", type=Path, help="write the estimates (and metrics) here")
@@ -48,25 +53,41 @@ def run(args: argparse.Namespace) -> int:
     from index.errors import IndexConfigError
     from index.gallery import GalleryIndex
     from index.track import MotionModel
-    from index.tracking import error_metrics, fit_temperature, frame_scores, read_flight, track_flight
+    from index.tracking import (
+        FrameVerifier,
+        error_metrics,
+        fit_temperature,
+        frame_scores,
+        read_flight,
+        track_flight,
+    )
+    from index.verify import require_opencv
 
     if args.fit_temperature and args.truth is None:
         raise IndexConfigError("--fit-temperature needs --truth")
     if not (args.temperature > 0 and args.top_k >= 1 and args.frame_interval_s > 0):
         raise IndexConfigError("need --temperature > 0, --top-k >= 1 and --frame-interval-s > 0")
+    if args.refine:
+        require_opencv()
     flight = read_flight(args.flight, args.truth, args.frame_interval_s)
     embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
     index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
     try:
-        latlon, scores = frame_scores(embedder, index, flight)
+        states = frame_scores(embedder, index, flight)
+        temperature = args.temperature
+        if args.fit_temperature:
+            temperature = fit_temperature(states.scores, states.latlon, flight.truth, args.top_k)
+        motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
+        verifier = FrameVerifier(index, flight, states) if args.refine else None
+        estimates = track_flight(
+            states.latlon, states.scores, flight.times_s, temperature, motion, args.top_k, verifier
+        )
     finally:
         index.close()
-    temperature = args.temperature
-    if args.fit_temperature:
-        temperature = fit_temperature(scores, latlon, flight.truth, args.top_k)
-    motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
-    estimates = track_flight(latlon, scores, flight.times_s, temperature, motion, args.top_k)
-    report = {"temperature": temperature, "frames": _frames(flight, estimates)}
+    report = {"temperature": temperature, "refine": args.refine, "frames": _frames(flight, estimates)}
+    if verifier is not None:
+        report["verification"] = _verification(estimates, verifier, states.latlon, flight.truth)
+        print(_verification_line(report["verification"]))
     if flight.truth is not None:
         report["metrics"] = {
             name: error_metrics(estimates[name], flight.truth) for name in ("per_frame", "refined", "fused")
@@ -95,8 +116,37 @@ def _frames(flight, estimates: dict[str, np.ndarray]) -> list[dict]:
                 "lon": float(lon),
                 "radius_m": float(estimates[f"{name}_radius_m"][k]),
             }
+            if f"{name}_verified" in estimates:
+                row[name]["verified"] = bool(estimates[f"{name}_verified"][k])
         rows.append(row)
     return rows
+
+
+def _verification(estimates: dict[str, np.ndarray], verifier, latlon: np.ndarray, truth) -> dict:
+    """How often verification succeeded (the top candidates; the flight's frames around their estimates,
+    every attempt counted) and, with the truth, R@1 before and after the re-ranking."""
+    out = {
+        "refined_verified_percent": float(100 * estimates["refined_verified"].mean()),
+        "fused_verified_percent": float(100 * estimates["fused_verified"].mean()),
+        "attempts": verifier.attempts,
+        "successes": verifier.successes,
+    }
+    if truth is not None:
+        from index.tracking import recall_at_1
+
+        out["recall_at_1"] = recall_at_1(estimates["top1"], latlon, truth)
+        out["recall_at_1_reranked"] = recall_at_1(estimates["reranked_top1"], latlon, truth)
+    return out
+
+
+def _verification_line(v: dict) -> str:
+    line = (
+        f"verified: {v['refined_verified_percent']:.1f}% of frames by their top candidates, "
+        f"{v['fused_verified_percent']:.1f}% in the fused track"
+    )
+    if "recall_at_1" in v:
+        line += f"; R@1 {v['recall_at_1']:.1f}% -> {v['recall_at_1_reranked']:.1f}% after re-ranking"
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,8 +2,14 @@
 
 Three estimates per frame of the image-centre ground point:
 - `per_frame`: the centre of the top-1 gallery item (what retrieval alone gives);
-- `refined`: the posterior-weighted centre of the top-k items (`index.locate`);
+- `refined`: the posterior-weighted centre of the top-k items (`index.locate`); with verification
+  (`refine=True`, `index.refine`), where the homography to the best verified of the top candidates puts the
+  frame's centre, else the top-1 item's centre;
 - `fused`: the forward-backward smoothed grid filter over every positioned gallery item (`index.track`).
+  With verification, each frame is also verified against the orthophoto around its fused estimate; the
+  verified fixes enter the grid filter as sharp evidence (`VERIFY_ROUNDS` times, so a corrected track
+  lets more frames verify), and a constant-velocity Kalman smoother (`index.kalman`) through the verified
+  fixes and the grid filter's positions of the other frames gives the final track in metres.
 Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it) or from the
 file order at `frame_interval_s`.
 """
@@ -15,19 +21,26 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 from pyproj import Geod
 
 from index.embed import Embedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
-from index.locate import local_plane, posterior, weighted_position
+from index.kalman import kalman_track
+from index.locate import R95, local_plane, posterior, weighted_position
 from index.query import describe_files
-from index.track import MotionModel, smooth
+from index.records import GalleryRecord
+from index.refine import VERIFIED_SIGMA_M, VerifiedFix, reference_around, refine_candidates, verified_fix
+from index.track import Fix, MotionModel, point_evidence, smooth
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_STATES = 50_000  # the filter holds every positioned gallery vector in memory (50k x 1536-d: 300 MB)
 BATCH = 32
 THRESHOLDS_M = (25, 50)
+VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around its estimate
+VERIFY_ROUNDS = 2
+STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
 
 @dataclass(frozen=True)
@@ -82,16 +95,50 @@ def gallery_states(index: GalleryIndex) -> tuple[np.ndarray, np.ndarray, np.ndar
     return ids, latlon, index.index.reconstruct_batch(ids)
 
 
-def frame_scores(
-    embedder: Embedder, index: GalleryIndex, flight: FlightFrames
-) -> tuple[np.ndarray, np.ndarray]:
-    """([N, 2] lat/lon of the positioned gallery items, [frames, N] cosine scores of every frame)."""
-    _, latlon, vectors = gallery_states(index)
+@dataclass(frozen=True)
+class FlightScores:
+    ids: np.ndarray  # [N] gallery ids of the positioned items (the filter's states)
+    latlon: np.ndarray  # [N, 2]
+    scores: np.ndarray  # [frames, N] cosine scores of every frame against every state
+
+
+def frame_scores(embedder: Embedder, index: GalleryIndex, flight: FlightFrames) -> FlightScores:
+    """Every frame's scores against every positioned gallery item."""
+    ids, latlon, vectors = gallery_states(index)
     paths = [str(p) for p in flight.paths]
     descriptors = np.concatenate(
         [describe_files(embedder, paths[i : i + BATCH]) for i in range(0, len(paths), BATCH)]
     )
-    return latlon, descriptors @ vectors.T  # both unit-norm
+    return FlightScores(ids, latlon, descriptors @ vectors.T)  # both unit-norm
+
+
+class FrameVerifier:
+    """Verifies a flight's frames against the gallery's pixels: a frame's top candidates, or the
+    orthophoto around a position (`index.refine`). Frames are read from disk at full resolution."""
+
+    def __init__(self, index: GalleryIndex, flight: FlightFrames, states: FlightScores) -> None:
+        self.records: dict[int, GalleryRecord] = index.table.records([int(i) for i in states.ids])
+        self.ids, self.latlon, self.paths = states.ids, states.latlon, flight.paths
+        self.attempts = 0
+        self.successes = 0
+
+    def image(self, t: int) -> np.ndarray:
+        with Image.open(self.paths[t]) as image:
+            return np.asarray(image.convert("RGB"))
+
+    def candidates(self, t: int, order: np.ndarray, scores: np.ndarray, temperature: float):
+        """`index.refine.refine_candidates` of frame t over its ranked states `order`."""
+        records = [self.records[int(self.ids[i])] for i in order]
+        return refine_candidates(self.image(t), records, [float(scores[i]) for i in order], temperature)
+
+    def around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
+        """Frame t verified against the gallery's pixels around (lat, lon)."""
+        nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # in degrees: a locale
+        reference = reference_around(self.records[int(self.ids[nearest])], lat, lon, VERIFY_HALF_M)
+        self.attempts += 1
+        found = verified_fix(self.image(t), reference) if reference is not None else None
+        self.successes += found is not None
+        return found
 
 
 def track_flight(
@@ -101,26 +148,73 @@ def track_flight(
     temperature: float,
     motion: MotionModel,
     top_k: int = 10,
+    verifier: FrameVerifier | None = None,
 ) -> dict[str, np.ndarray]:
-    """Per-frame, refined and fused (lat, lon) estimates [frames, 2], and `<name>_radius_m` [frames] for
-    the refined and fused ones."""
+    """Per-frame, refined and fused (lat, lon) estimates [frames, 2], `<name>_radius_m` [frames] for the
+    refined and fused ones, `top1` [frames] (the state ranked first) and, with a `verifier`,
+    `refined_verified` / `fused_verified` [frames] bool and `reranked_top1` (first after verification)."""
     order = np.argsort(-scores, axis=1, kind="stable")[:, :top_k]
-    refined = [
-        weighted_position(latlon[top, 0], latlon[top, 1], posterior(row[top], temperature))
-        for row, top in zip(scores, order, strict=True)
-    ]
-    forward, inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
-    plane = np.stack(forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)
+    out = {"per_frame": latlon[order[:, 0]], "top1": order[:, 0]}
+    if verifier is None:
+        refined = [
+            weighted_position(latlon[top, 0], latlon[top, 1], posterior(row[top], temperature))
+            for row, top in zip(scores, order, strict=True)
+        ]
+    else:
+        refined = [verifier.candidates(t, top, scores[t], temperature) for t, top in enumerate(order)]
+        out["refined_verified"] = np.array([r.verified for r in refined])
+        out["reranked_top1"] = np.array([top[r.order[0]] for r, top in zip(refined, order, strict=True)])
+    out["refined"] = np.array([(e.lat, e.lon) for e in refined])
+    out["refined_radius_m"] = np.array([e.radius_m for e in refined])
+    plane = Plane(latlon)
     dts = np.diff(times_s, prepend=times_s[0])
-    fixes = smooth(plane, list(scores), list(dts), motion, temperature)
-    lon, lat = inverse.transform([f.east for f in fixes], [f.north for f in fixes])
-    return {
-        "per_frame": latlon[order[:, 0]],
-        "refined": np.array([(e.lat, e.lon) for e in refined]),
-        "refined_radius_m": np.array([e.radius_m for e in refined]),
-        "fused": np.stack([np.asarray(lat), np.asarray(lon)], axis=1),
-        "fused_radius_m": np.array([f.radius_m for f in fixes]),
-    }
+    fixes = smooth(plane.states, list(scores), list(dts), motion, temperature)
+    if verifier is None:
+        out["fused"] = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
+        out["fused_radius_m"] = np.array([f.radius_m for f in fixes])
+        return out
+    verified: dict[int, np.ndarray] = {}
+    for _ in range(VERIFY_ROUNDS):
+        estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
+        for t in range(len(fixes)):
+            if t not in verified and (found := verifier.around(t, *estimates[t])) is not None:
+                verified[t] = plane.from_latlon(np.array([[found.lat, found.lon]]))[0]
+        evidence = [
+            point_evidence(plane.states, verified[t], STATE_SIGMA_M, motion.outlier_p)
+            if t in verified
+            else None
+            for t in range(len(fixes))
+        ]
+        fixes = smooth(plane.states, list(scores), list(dts), motion, temperature, evidence=evidence)
+    track = _continuous(fixes, verified, times_s)
+    out["fused"] = plane.to_latlon(track.positions)
+    out["fused_radius_m"] = track.radii_m
+    out["fused_verified"] = np.array([t in verified and bool(track.used[t]) for t in range(len(fixes))])
+    return out
+
+
+def _continuous(fixes: list[Fix], verified: dict[int, np.ndarray], times_s: np.ndarray):
+    """The Kalman smoother through the verified fixes and the grid filter's other positions."""
+    points = np.array([verified.get(t, (f.east, f.north)) for t, f in enumerate(fixes)], dtype=np.float64)
+    sigmas = np.array(
+        [VERIFIED_SIGMA_M if t in verified else f.radius_m / (R95 * np.sqrt(2)) for t, f in enumerate(fixes)]
+    )
+    return kalman_track(times_s, points, np.maximum(sigmas, VERIFIED_SIGMA_M))
+
+
+class Plane:
+    """A local azimuthal-equidistant plane (metres) around the gallery's states."""
+
+    def __init__(self, latlon: np.ndarray) -> None:
+        self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
+        self.states = self.from_latlon(latlon)
+
+    def from_latlon(self, latlon: np.ndarray) -> np.ndarray:
+        return np.stack(self._forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)
+
+    def to_latlon(self, points: np.ndarray) -> np.ndarray:
+        lon, lat = self._inverse.transform(points[:, 0], points[:, 1])
+        return np.stack([np.asarray(lat), np.asarray(lon)], axis=1)
 
 
 def error_metrics(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float | int]:
@@ -134,6 +228,14 @@ def error_metrics(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float |
         **{f"within_{k}m": float(100 * (metres <= k).mean()) for k in THRESHOLDS_M},
         "frames": len(metres),
     }
+
+
+def recall_at_1(top1: np.ndarray, latlon: np.ndarray, truth: np.ndarray) -> float:
+    """Percent of frames whose first-ranked state is the state nearest their true centre."""
+    plane = Plane(latlon)
+    truth_xy = plane.from_latlon(truth)
+    nearest = np.argmin(((truth_xy[:, None, :] - plane.states[None]) ** 2).sum(axis=2), axis=1)
+    return float(100 * (np.asarray(top1) == nearest).mean())
 
 
 def fit_temperature(scores: np.ndarray, latlon: np.ndarray, truth: np.ndarray, top_k: int = 10) -> float:

@@ -2,8 +2,13 @@
 and a RANSAC homography between them (OpenCV: SIFT, Lowe's ratio test, `findHomography`).
 
 The inlier count says how well the query's layout agrees with the candidate (it re-ranks candidates), and the
-homography maps the query's image centre into the orthophoto, hence to a ground position. OpenCV is an
-optional dependency (`pip install "asa-geoloc[refine]"`); without it, verification reports that it is missing.
+homography maps the query's image centre into the orthophoto, hence to a ground position. A homography
+counts only when it is one a camera over flat ground can produce: the whole query in front of its horizon
+(the projective denominator keeps one sign over the image), orientation kept (a photo is not a mirror
+image) and a local stretch at the centre below `MAX_STRETCH` (a view no flatter than ~10 deg above the
+ground). RANSAC fits on look-alike texture fail these far more often than the inlier count alone shows.
+OpenCV is an optional dependency (`pip install "asa-geoloc[refine]"`); without it, verification reports
+that it is missing.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ MIN_INLIERS = 12  # fewer RANSAC inliers than this is no verification (a homogra
 RATIO = 0.8  # Lowe's ratio test
 RANSAC_PX = 5.0  # reprojection threshold in reference pixels
 MAX_FEATURES = 2000
+MAX_STRETCH = 6.0  # ratio of the centre Jacobian's singular values (1 / sin(elevation) for a tilted view)
 
 
 @dataclass(frozen=True)
@@ -25,10 +31,36 @@ class Verification:
     inliers: int
     matches: int  # ratio-test survivors the homography was fitted to
     homography: np.ndarray | None  # [3, 3] query pixels -> reference pixels; None when it failed
+    width: int = 0  # the query's size, for the plausibility check
+    height: int = 0
 
     @property
     def succeeded(self) -> bool:
-        return self.homography is not None and self.inliers >= MIN_INLIERS
+        return self.homography is not None and self.inliers >= MIN_INLIERS and self.plausible
+
+    @property
+    def plausible(self) -> bool:
+        """Whether a camera over flat ground could give this homography (see the module docstring)."""
+        if self.homography is None:
+            return False
+        right, bottom = self.width - 1, self.height - 1
+        corners = np.array([[0, 0, 1], [right, 0, 1], [0, bottom, 1], [right, bottom, 1]], np.float64)
+        w = corners @ self.homography[2]
+        if not (np.all(w > 0) or np.all(w < 0)):
+            return False
+        jacobian = self.jacobian()
+        singular = np.linalg.svd(jacobian, compute_uv=False)
+        return bool(np.linalg.det(jacobian) > 0 and singular[1] > singular[0] / MAX_STRETCH)
+
+    def jacobian(self) -> np.ndarray:
+        """d(reference pixel) / d(query pixel) at the query's centre, [2, 2]."""
+        if self.homography is None:
+            raise ValueError("no homography to differentiate")
+        x, y = (self.width - 1) / 2, (self.height - 1) / 2
+        h = self.homography
+        w = h[2] @ np.array([x, y, 1.0])
+        u, v = (h[:2] @ np.array([x, y, 1.0])) / w
+        return (h[:2, :2] - np.outer([u, v], h[2, :2])) / w
 
     def map(self, x: float, y: float) -> tuple[float, float]:
         """A query pixel (x right, y down; OpenCV's convention: pixel centres at integers, so the centre of
@@ -37,6 +69,11 @@ class Verification:
             raise ValueError("no homography to map with")
         u, v, w = self.homography @ np.array([x, y, 1.0])
         return float(u / w), float(v / w)
+
+
+def require_opencv() -> None:
+    """Raise the user-facing error up front when the optional extra is missing."""
+    _cv2()
 
 
 def _cv2():
@@ -60,6 +97,8 @@ def verify(query: np.ndarray, reference: np.ndarray) -> Verification:
     """Match an RGB (or grey) query image against a reference orthophoto window, both uint8 arrays."""
     cv2 = _cv2()
     sift = cv2.SIFT_create(nfeatures=MAX_FEATURES)
+    query = np.asarray(query)
+    height, width = query.shape[:2]
     kq, dq = sift.detectAndCompute(_grey(query), None)
     kr, dr = sift.detectAndCompute(_grey(reference), None)
     if dq is None or dr is None or len(kq) < 4 or len(kr) < 4:
@@ -72,5 +111,5 @@ def verify(query: np.ndarray, reference: np.ndarray) -> Verification:
     dst = np.float32([kr[m.trainIdx].pt for m in good]).reshape(-1, 1, 2)
     homography, mask = cv2.findHomography(src, dst, cv2.RANSAC, RANSAC_PX)
     if homography is None:
-        return Verification(0, len(good), None)
-    return Verification(int(mask.sum()), len(good), homography)
+        return Verification(0, len(good), None, width, height)
+    return Verification(int(mask.sum()), len(good), homography, width, height)

@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--pitch-deg", type=float, default=f.pitch_deg, metavar="DEG", help="below the horizon; 90 = nadir"
     )
     p.add_argument("--speed-m-s", type=float, default=f.speed_m_s, metavar="V", help="ground speed (times)")
+    p.add_argument(
+        "--flight-size", type=int, default=f.size_px, metavar="PX", help="flight frame side (default: --size)"
+    )
     p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="render processes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing asa-synth set in ROOT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             altitude_m=args.altitude_m,
             pitch_deg=args.pitch_deg,
             speed_m_s=args.speed_m_s,
+            size_px=args.flight_size,
         ),
     )
     try:

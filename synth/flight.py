@@ -28,7 +28,8 @@ STEP_M = 5.0  # integration step of a path
 TURN_RADIUS_M = (150.0, 400.0)  # tightest and widest turn
 LEG_M = (100.0, 300.0)  # length of a straight leg or a turn
 FOV_DEG = 55.0
-EDGE_MARGIN_M = 120.0  # painted ground kept between a frame's centre ground point and the world's edge
+EDGE_MARGIN_M = 60.0  # painted ground kept beyond the farthest ground a frame sees
+FAR_ELEVATION_DEG = 10.0  # the far reach of an oblique frame is taken at no flatter a ray than this
 POSE_COLUMNS = (
     "file", "time_s", "lat", "lon", "altitude_m", "heading_deg", "pitch_deg", "centre_lat", "centre_lon",
 )  # fmt: skip
@@ -44,6 +45,7 @@ class FlightSpec:
     altitude_m: float = 120.0
     pitch_deg: float = 45.0
     speed_m_s: float = 10.0
+    size_px: int = 0  # frame side; 0: the set's --size (a real camera's frames are larger than its tiles)
 
     def validate(self) -> None:
         if self.count < 0:
@@ -60,6 +62,7 @@ class FlightSpec:
             "--altitude-m": (self.altitude_m, 10 <= self.altitude_m <= 1000, "in [10, 1000]"),
             "--pitch-deg": (self.pitch_deg, 20 <= self.pitch_deg <= 90, "in [20, 90] (90 = nadir)"),
             "--speed-m-s": (self.speed_m_s, 0 < self.speed_m_s <= 100, "in (0, 100]"),
+            "--flight-size": (self.size_px, self.size_px == 0 or 32 <= self.size_px <= 2048, "in [32, 2048]"),
         }
         for flag, (value, ok, limit) in checks.items():
             if not ok:
@@ -75,9 +78,19 @@ class FlightSpec:
         """Half side of the square (centred on the world's origin) that the paths stay in."""
         return max(self.length_m / 4, 200.0)
 
+    @property
+    def reach_m(self) -> float:
+        """Horizontal distance from the camera to the farthest ground its frame shows: the top edge's ray
+        (pitch - FOV / 2 below the horizon, at least `FAR_ELEVATION_DEG`), or the half footprint of a
+        nadir frame's corner, whichever is farther."""
+        top = math.radians(max(self.pitch_deg - FOV_DEG / 2, FAR_ELEVATION_DEG))
+        corner = self.altitude_m * math.tan(math.radians(FOV_DEG / 2)) * math.sqrt(2)
+        return max(self.altitude_m / math.tan(top), corner)
+
     def world_half_m(self) -> float:
-        """Half side the world needs so that every frame's centre ground point keeps painted ground around."""
-        return self.box_half_m + self.look_ahead_m + EDGE_MARGIN_M if self.count else 0.0
+        """Half side the world needs so that all the ground every frame shows is painted (a frame that sees
+        past the world's edge is one no real flight has)."""
+        return self.box_half_m + self.reach_m + EDGE_MARGIN_M if self.count else 0.0
 
 
 @dataclass(frozen=True)
@@ -149,20 +162,22 @@ def paths_box(world: World, spec: FlightSpec) -> float:
     """The half side of the paths' box in this world: the spec's, or less when the world is smaller."""
     west, south, east, north = world.info["extent_m"]
     edge = min(-west, -south, east, north)
-    box = min(spec.box_half_m, edge - spec.look_ahead_m - EDGE_MARGIN_M)
+    box = min(spec.box_half_m, edge - spec.reach_m - EDGE_MARGIN_M)
     if box < 50:
         raise SynthError(f"the world ({2 * edge:.0f} m across) is too small for these flights")
     return box
 
 
 def write_flights(world: World, seed: int, spec: FlightSpec, size: int, out: Path, progress: bool) -> None:
-    """Render every flight into OUT/flights/flight-NN/ (frames and poses.csv)."""
+    """Render every flight into OUT/flights/flight-NN/ (frames and poses.csv); frames are `spec.size_px`
+    square, or `size` (the set's) when that is 0."""
     from tqdm import tqdm
 
     from synth.render import render_view
     from synth.writer import jpeg_bytes
 
     box = paths_box(world, spec)
+    size = spec.size_px or size
     plans = [(k, flight_frames(seed, k, spec, box)) for k in range(spec.count)]
     bar = tqdm(total=sum(len(f) for _, f in plans), desc="flights", unit="frame", disable=not progress)
     for k, frames in plans:

@@ -93,6 +93,11 @@ def test_paths_are_smooth_and_stay_inside_the_world(flown):
         centres = np.array([local(flown, float(r["centre_lat"]), float(r["centre_lon"])) for r in rows])
         assert (centres[:, 0] > west + 100).all() and (centres[:, 0] < east - 100).all()
         assert (centres[:, 1] > south + 100).all() and (centres[:, 1] < north - 100).all()
+        reach = FlightSpec(count=2, length_m=600, altitude_m=110, pitch_deg=40).reach_m
+        assert reach > 250  # the top edge of a 40-deg frame sees ~12.5 deg below the horizon: ~500 m ahead
+        far = points + reach * np.stack([np.sin(np.radians(headings)), np.cos(np.radians(headings))], axis=1)
+        assert (far[:, 0] > west).all() and (far[:, 0] < east).all()  # all the ground a frame shows is painted
+        assert (far[:, 1] > south).all() and (far[:, 1] < north).all()
 
 
 def test_flights_are_deterministic_and_differ_between_flights(flown, tmp_path):

@@ -1,0 +1,130 @@
+"""A position inside the retrieved tiles: geometric verification (`index.verify`) of the query against the
+gallery's own pixels, and the answer it gives in metres.
+
+References (`GroundPatch`: pixels and where each lies):
+- a GeoTIFF item: its window of the orthomosaic grown by `MARGIN` of the tile on each side (the query's
+  centre may lie near the tile's edge), or any square of the orthomosaic around a point (`reference_around`,
+  for the frames of a flight around their fused estimate);
+- a tile image with a footprint (asa-synth, University-1652-style folders): the image, assumed north-up, on
+  the footprint's bounding box in a local plane around the tile's centre.
+Items with neither (no footprint, flight records) cannot be verified; they keep their retrieval rank.
+
+`refine_candidates` verifies the top candidates, ranks the verified ones first (most inliers first), and
+gives the position where the homography maps the query's centre. When nothing verifies, the position is
+the top-1 item's (never worse than retrieval alone), with the posterior's radius.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image
+from rasterio.transform import Affine
+
+from index.geotiff import GroundPatch, read_ground
+from index.locate import R95, local_plane, posterior, weighted_position
+from index.records import GalleryRecord
+from index.verify import verify
+
+MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
+VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
+VERIFY_TOP = 5  # candidates verified per query
+
+
+@dataclass(frozen=True)
+class VerifiedFix:
+    lat: float
+    lon: float
+    inliers: int
+
+
+@dataclass(frozen=True)
+class Refinement:
+    lat: float
+    lon: float
+    radius_m: float  # ~95% within this distance
+    verified: bool  # whether a homography placed the query (else: the top-1 item's position)
+    inliers: int  # of the verified candidate; 0 when none verified
+    order: tuple[int, ...]  # the candidates re-ranked: indices into the list given, verified ones first
+
+
+def reference_of(record: GalleryRecord) -> GroundPatch | None:
+    """A candidate's pixels and their ground positions, or None when the item cannot be verified."""
+    if record.source == "geotiff" and record.has_position and "tile_size_m" in record.extra:
+        return _geotiff_window(record)
+    if record.source == "images" and record.footprint is not None and record.has_position:
+        return _north_up_tile(record)
+    return None
+
+
+def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: float) -> GroundPatch | None:
+    """The orthomosaic of a GeoTIFF item within `half_m` of (lat, lon); other items: their own pixels."""
+    if record.source == "geotiff":
+        return read_ground(record.path, lat, lon, half_m)
+    return reference_of(record)
+
+
+def verified_fix(query: np.ndarray, reference: GroundPatch) -> VerifiedFix | None:
+    """Where the query's image centre lies, when its homography to the reference verifies and the centre
+    falls on the reference."""
+    result = verify(query, reference.image)
+    if not result.succeeded:
+        return None
+    height, width = query.shape[:2]
+    x, y = result.map((width - 1) / 2, (height - 1) / 2)
+    rows, cols = reference.image.shape[:2]
+    if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
+        return None
+    lon, lat = reference.lonlat(x, y)
+    return VerifiedFix(lat, lon, result.inliers)
+
+
+def refine_candidates(
+    query: np.ndarray,
+    records: Sequence[GalleryRecord],
+    scores: Sequence[float],
+    temperature: float,
+    verify_top: int = VERIFY_TOP,
+) -> Refinement:
+    """Verify the first `verify_top` of the retrieved candidates (in rank order, positioned ones) against
+    their own pixels."""
+    if not records or len(records) != len(scores):
+        raise ValueError("need as many candidates as scores, at least one")
+    fixes: dict[int, VerifiedFix] = {}
+    for i, record in enumerate(records[:verify_top]):
+        reference = reference_of(record)
+        if reference is not None and (found := verified_fix(query, reference)) is not None:
+            fixes[i] = found
+    verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
+    order = (*verified, *(i for i in range(len(records)) if i not in fixes))
+    if verified:
+        best = fixes[verified[0]]
+        return Refinement(best.lat, best.lon, R95 * np.sqrt(2) * VERIFIED_SIGMA_M, True, best.inliers, order)
+    placed = [i for i, r in enumerate(records) if r.has_position]
+    if not placed:
+        raise ValueError("no candidate has a position")
+    weights = posterior(np.asarray([scores[i] for i in placed]), temperature)
+    spread = weighted_position(
+        np.array([records[i].lat for i in placed]), np.array([records[i].lon for i in placed]), weights
+    )
+    top = records[placed[0]]
+    return Refinement(float(top.lat), float(top.lon), spread.radius_m, False, 0, order)
+
+
+def _geotiff_window(record: GalleryRecord) -> GroundPatch:
+    """The tile's window of the orthomosaic and `MARGIN` of its side around it (clipped to the raster)."""
+    half_m = (1 + 2 * MARGIN) * float(record.extra["tile_size_m"]) / 2
+    return read_ground(record.path, float(record.lat), float(record.lon), half_m)
+
+
+def _north_up_tile(record: GalleryRecord) -> GroundPatch:
+    image = np.asarray(Image.open(record.path).convert("RGB"))
+    forward, inverse = local_plane(float(record.lat), float(record.lon))
+    ring = np.asarray(record.footprint["coordinates"][0], dtype=np.float64)
+    x, y = forward.transform(ring[:, 0], ring[:, 1])
+    rows, cols = image.shape[:2]
+    west, east, south, north = float(np.min(x)), float(np.max(x)), float(np.min(y)), float(np.max(y))
+    transform = Affine((east - west) / cols, 0.0, west, 0.0, -(north - south) / rows, north)
+    return GroundPatch(image, transform, inverse)
