@@ -95,8 +95,9 @@ def test_paths_are_smooth_and_stay_inside_the_world(flown):
         assert (centres[:, 1] > south + 100).all() and (centres[:, 1] < north - 100).all()
         reach = FlightSpec(count=2, length_m=600, altitude_m=110, pitch_deg=40).reach_m
         assert reach > 250  # the top edge of a 40-deg frame sees ~12.5 deg below the horizon: ~500 m ahead
+        # all the ground a frame shows is painted
         far = points + reach * np.stack([np.sin(np.radians(headings)), np.cos(np.radians(headings))], axis=1)
-        assert (far[:, 0] > west).all() and (far[:, 0] < east).all()  # all the ground a frame shows is painted
+        assert (far[:, 0] > west).all() and (far[:, 0] < east).all()
         assert (far[:, 1] > south).all() and (far[:, 1] < north).all()
 
 
