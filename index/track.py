@@ -21,6 +21,7 @@ import numpy as np
 from index.locate import R95, posterior
 
 BLOCK = 2048  # states per block of the transition
+MODE_M = 100.0  # a fix is the belief's mean within this distance of its most likely state
 
 
 @dataclass(frozen=True)
@@ -100,9 +101,13 @@ class Transition:
 
 
 def fix(positions: np.ndarray, belief: np.ndarray) -> Fix:
-    """The belief's mean position, its 95% radius and the mass within 50 m of it."""
+    """The belief's position: its mean over the states within `MODE_M` of its most likely state (the mean
+    of all of it would be pulled towards the middle of the map by the uninformative shares); the 95%
+    radius of all of it around that position, and the mass within 50 m of it."""
     belief = belief / belief.sum()
-    centre = belief @ positions
+    mode = positions[int(np.argmax(belief))]
+    near = np.linalg.norm(positions - mode, axis=1) <= MODE_M
+    centre = belief[near] @ positions[near] / belief[near].sum()
     d = np.linalg.norm(positions - centre, axis=1)
     radius = R95 * math.sqrt(float(belief @ d**2))
     return Fix(float(centre[0]), float(centre[1]), radius, float(belief[d <= 50.0].sum()))

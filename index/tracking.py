@@ -6,10 +6,11 @@ Three estimates per frame of the image-centre ground point:
   (`refine=True`, `index.refine`), where the homography to the best verified of the top candidates puts the
   frame's centre, else the top-1 item's centre;
 - `fused`: the forward-backward smoothed grid filter over every positioned gallery item (`index.track`).
-  With verification, each frame is also verified against the orthophoto around its fused estimate; the
-  verified fixes enter the grid filter as sharp evidence (`VERIFY_ROUNDS` times, so a corrected track
-  lets more frames verify), and a constant-velocity Kalman smoother (`index.kalman`) through the verified
-  fixes and the grid filter's positions of the other frames gives the final track in metres.
+  With verification, the frames their own candidates placed, and then each other frame verified against
+  the orthophoto around its fused estimate, are fixes; they enter the grid filter as sharp evidence
+  (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a constant-velocity Kalman
+  smoother (`index.kalman`) through the fixes and the grid filter's positions of the other frames gives
+  the final track in metres.
 Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it) or from the
 file order at `frame_interval_s`.
 """
@@ -173,7 +174,9 @@ def track_flight(
         out["fused"] = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
         out["fused_radius_m"] = np.array([f.radius_m for f in fixes])
         return out
-    verified: dict[int, np.ndarray] = {}
+    verified = {  # frames their own candidates placed, then frames verified around their estimates
+        t: plane.from_latlon(np.array([[r.lat, r.lon]]))[0] for t, r in enumerate(refined) if r.verified
+    }
     for _ in range(VERIFY_ROUNDS):
         estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
         for t in range(len(fixes)):

@@ -111,3 +111,30 @@ def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
     assert track_main([str(tmp_path), str(tmp_path), "--fit-temperature"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("asa-track: error: --fit-temperature needs --truth") and err.count("\n") == 1
+
+
+def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
+    pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+    from index.cli import main as index_main
+    from synth.cli import main as synth_main
+
+    region = tmp_path / "region"
+    synth = ["--out", str(region), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
+    synth += ["--distractors", "0", "--views", "1", "--size", "128", "--flights", "1", "--quiet"]
+    synth += ["--flight-length-m", "120", "--frame-spacing-m", "30", "--flight-size", "384", "--altitude-m", "80"]
+    synth += ["--export-world", str(region / "w.tif")]
+    assert synth_main(synth) == 0
+    build = ["build", "--view", "satellite", "--out", str(tmp_path / "index"), "--no-progress"]
+    build += ["--geotiff", str(region / "w.tif"), "--tile-size-m", "140", "--stride-m", "140"]
+    assert index_main(build) == 0
+    flight = region / "flights" / "flight-01"
+    out = tmp_path / "track.json"
+    args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--refine"]
+    assert track_main([*args, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["refine"] and report["verification"]["fused_verified_percent"] >= 40  # 2 of 5 frames
+    assert report["verification"]["recall_at_1_reranked"] >= report["verification"]["recall_at_1"]
+    metrics = report["metrics"]
+    assert metrics["fused"]["median_m"] < 10 and metrics["fused"]["within_50m"] == 100
+    assert metrics["refined"]["mean_m"] <= metrics["per_frame"]["mean_m"]
+    assert all("verified" in frame["fused"] for frame in report["frames"])
