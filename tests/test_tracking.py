@@ -121,8 +121,8 @@ def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
     region = tmp_path / "region"
     synth = ["--out", str(region), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
     synth += ["--distractors", "0", "--views", "1", "--size", "128", "--flights", "1", "--quiet"]
-    synth += ["--flight-length-m", "120", "--frame-spacing-m", "30", "--flight-size", "384", "--altitude-m", "80"]
-    synth += ["--export-world", str(region / "w.tif")]
+    synth += ["--flight-length-m", "120", "--frame-spacing-m", "30", "--altitude-m", "80"]
+    synth += ["--flight-size", "384", "--export-world", str(region / "w.tif")]
     assert synth_main(synth) == 0
     build = ["build", "--view", "satellite", "--out", str(tmp_path / "index"), "--no-progress"]
     build += ["--geotiff", str(region / "w.tif"), "--tile-size-m", "140", "--stride-m", "140"]
