@@ -13,9 +13,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pyproj import Transformer
+from pyproj import Geod, Transformer
 
 R95 = math.sqrt(-2 * math.log(0.05) / 2)  # radius of 95% mass of a 2-D Gaussian, per sqrt(E[d^2])
+GEOD = Geod(ellps="WGS84")
 TEMPERATURES = np.geomspace(1e-3, 1.0, 61)  # the calibration grid of softmax temperatures (cosine units)
 
 
@@ -78,3 +79,34 @@ def calibrate_temperature(scores: np.ndarray, truth: np.ndarray) -> float:
     rows = np.arange(len(truth))
     likelihood = [np.log(posterior(scores, t)[rows, truth] + 1e-300).mean() for t in TEMPERATURES]
     return float(TEMPERATURES[int(np.argmax(likelihood))])
+
+
+def camera_position(
+    lat: float, lon: float, altitude_m: float, heading_deg: float, pitch_deg: float
+) -> tuple[float, float]:
+    """Where a camera stands (lat, lon) that sees the ground point (lat, lon) at its image centre from
+    `altitude_m` above the ground, looking along `heading_deg` (clockwise from north), `pitch_deg` below
+    the horizon (90: straight down): `altitude / tan(pitch)` metres back along the heading."""
+    if not (altitude_m >= 0 and 0 < pitch_deg <= 90):
+        raise ValueError("need altitude_m >= 0 and 0 < pitch_deg <= 90")
+    back_m = altitude_m / math.tan(math.radians(pitch_deg)) if pitch_deg < 90 else 0.0
+    lon2, lat2, _ = GEOD.fwd(lon, lat, (heading_deg + 180.0) % 360.0, back_m)
+    return float(lat2), float(lon2)
+
+
+class Plane:
+    """A local azimuthal-equidistant plane (metres) around a set of positions [N, 2] (lat, lon), and
+    those positions in it (`states`, [N, 2] east, north)."""
+
+    def __init__(self, latlon: np.ndarray) -> None:
+        self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
+        self.states = self.from_latlon(latlon)
+
+    def from_latlon(self, latlon: np.ndarray) -> np.ndarray:
+        """[n, 2] (lat, lon) -> [n, 2] (east, north) metres."""
+        return np.stack(self._forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)
+
+    def to_latlon(self, points: np.ndarray) -> np.ndarray:
+        """[n, 2] (east, north) metres -> [n, 2] (lat, lon)."""
+        lon, lat = self._inverse.transform(points[:, 0], points[:, 1])
+        return np.stack([np.asarray(lat), np.asarray(lon)], axis=1)

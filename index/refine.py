@@ -16,6 +16,7 @@ the top-1 item's (never worse than retrieval alone), with the posterior's radius
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -31,6 +32,7 @@ from index.verify import verify
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
 VERIFY_TOP = 5  # candidates verified per query
+VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,38 @@ def refine_candidates(
     )
     top = records[placed[0]]
     return Refinement(float(top.lat), float(top.lon), spread.radius_m, False, 0, order)
+
+
+class GalleryVerifier:
+    """Verification against a gallery's pixels: a query's ranked candidates, or the orthophoto around a
+    position (a flight's frame around where its track puts it). Counts attempts and time spent."""
+
+    def __init__(self, records: dict[int, GalleryRecord], ids: np.ndarray, latlon: np.ndarray) -> None:
+        self.records, self.ids, self.latlon = records, ids, latlon  # ids / latlon: positioned items, aligned
+        self.attempts = 0  # verifications around a position, and how many placed the query
+        self.successes = 0
+        self.seconds = 0.0  # spent verifying (candidates and around positions)
+
+    def candidates(
+        self, image: np.ndarray, order: Sequence[int], scores: np.ndarray, temperature: float
+    ) -> Refinement:
+        """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
+        started = time.perf_counter()
+        records = [self.records[int(self.ids[i])] for i in order]
+        result = refine_candidates(image, records, [float(scores[i]) for i in order], temperature)
+        self.seconds += time.perf_counter() - started
+        return result
+
+    def around(self, image: np.ndarray, lat: float, lon: float) -> VerifiedFix | None:
+        """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon)."""
+        started = time.perf_counter()
+        nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # degrees: only nearby
+        reference = reference_around(self.records[int(self.ids[nearest])], lat, lon, VERIFY_HALF_M)
+        self.attempts += 1
+        found = verified_fix(image, reference) if reference is not None else None
+        self.successes += found is not None
+        self.seconds += time.perf_counter() - started
+        return found
 
 
 def _geotiff_window(record: GalleryRecord) -> GroundPatch:

@@ -29,17 +29,15 @@ from index.embed import Embedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.kalman import kalman_track
-from index.locate import R95, local_plane, posterior, weighted_position
+from index.locate import R95, Plane, posterior, weighted_position
 from index.query import describe_files
-from index.records import GalleryRecord
-from index.refine import VERIFIED_SIGMA_M, VerifiedFix, reference_around, refine_candidates, verified_fix
+from index.refine import VERIFIED_SIGMA_M, GalleryVerifier, VerifiedFix
 from index.track import Fix, MotionModel, point_evidence, smooth
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_STATES = 50_000  # the filter holds every positioned gallery vector in memory (50k x 1536-d: 300 MB)
 BATCH = 32
 THRESHOLDS_M = (25, 50)
-VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around its estimate
 VERIFY_ROUNDS = 2
 STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
@@ -113,33 +111,22 @@ def frame_scores(embedder: Embedder, index: GalleryIndex, flight: FlightFrames) 
     return FlightScores(ids, latlon, descriptors @ vectors.T)  # both unit-norm
 
 
-class FrameVerifier:
-    """Verifies a flight's frames against the gallery's pixels: a frame's top candidates, or the
-    orthophoto around a position (`index.refine`). Frames are read from disk at full resolution."""
+class FrameVerifier(GalleryVerifier):
+    """`GalleryVerifier` over a flight's frames by index, read from disk at full resolution."""
 
     def __init__(self, index: GalleryIndex, flight: FlightFrames, states: FlightScores) -> None:
-        self.records: dict[int, GalleryRecord] = index.table.records([int(i) for i in states.ids])
-        self.ids, self.latlon, self.paths = states.ids, states.latlon, flight.paths
-        self.attempts = 0
-        self.successes = 0
+        super().__init__(index.table.records([int(i) for i in states.ids]), states.ids, states.latlon)
+        self.paths = flight.paths
 
     def image(self, t: int) -> np.ndarray:
         with Image.open(self.paths[t]) as image:
             return np.asarray(image.convert("RGB"))
 
-    def candidates(self, t: int, order: np.ndarray, scores: np.ndarray, temperature: float):
-        """`index.refine.refine_candidates` of frame t over its ranked states `order`."""
-        records = [self.records[int(self.ids[i])] for i in order]
-        return refine_candidates(self.image(t), records, [float(scores[i]) for i in order], temperature)
+    def frame_candidates(self, t: int, order: np.ndarray, scores: np.ndarray, temperature: float):
+        return self.candidates(self.image(t), order, scores, temperature)
 
-    def around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
-        """Frame t verified against the gallery's pixels around (lat, lon)."""
-        nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # in degrees: a locale
-        reference = reference_around(self.records[int(self.ids[nearest])], lat, lon, VERIFY_HALF_M)
-        self.attempts += 1
-        found = verified_fix(self.image(t), reference) if reference is not None else None
-        self.successes += found is not None
-        return found
+    def frame_around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
+        return self.around(self.image(t), lat, lon)
 
 
 def track_flight(
@@ -162,7 +149,7 @@ def track_flight(
             for row, top in zip(scores, order, strict=True)
         ]
     else:
-        refined = [verifier.candidates(t, top, scores[t], temperature) for t, top in enumerate(order)]
+        refined = [verifier.frame_candidates(t, top, scores[t], temperature) for t, top in enumerate(order)]
         out["refined_verified"] = np.array([r.verified for r in refined])
         out["reranked_top1"] = np.array([top[r.order[0]] for r, top in zip(refined, order, strict=True)])
     out["refined"] = np.array([(e.lat, e.lon) for e in refined])
@@ -180,7 +167,7 @@ def track_flight(
     for _ in range(VERIFY_ROUNDS):
         estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
         for t in range(len(fixes)):
-            if t not in verified and (found := verifier.around(t, *estimates[t])) is not None:
+            if t not in verified and (found := verifier.frame_around(t, *estimates[t])) is not None:
                 verified[t] = plane.from_latlon(np.array([[found.lat, found.lon]]))[0]
         evidence = [
             point_evidence(plane.states, verified[t], STATE_SIGMA_M, motion.outlier_p)
@@ -203,21 +190,6 @@ def _continuous(fixes: list[Fix], verified: dict[int, np.ndarray], times_s: np.n
         [VERIFIED_SIGMA_M if t in verified else f.radius_m / (R95 * np.sqrt(2)) for t, f in enumerate(fixes)]
     )
     return kalman_track(times_s, points, np.maximum(sigmas, VERIFIED_SIGMA_M))
-
-
-class Plane:
-    """A local azimuthal-equidistant plane (metres) around the gallery's states."""
-
-    def __init__(self, latlon: np.ndarray) -> None:
-        self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
-        self.states = self.from_latlon(latlon)
-
-    def from_latlon(self, latlon: np.ndarray) -> np.ndarray:
-        return np.stack(self._forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)
-
-    def to_latlon(self, points: np.ndarray) -> np.ndarray:
-        lon, lat = self._inverse.transform(points[:, 0], points[:, 1])
-        return np.stack([np.asarray(lat), np.asarray(lon)], axis=1)
 
 
 def error_metrics(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float | int]:

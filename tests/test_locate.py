@@ -82,3 +82,26 @@ def test_calibration_recovers_the_temperature_that_generated_the_answers():
     assert true_temperature / step**2 <= fitted <= true_temperature * step**2
     with pytest.raises(ValueError, match="nothing to calibrate"):
         calibrate_temperature(scores[:3], np.array([-1, -1, -1]))
+
+
+def test_the_camera_stands_back_along_its_heading_as_the_synthetic_flights_record(tmp_path):
+    import csv
+
+    from index.locate import camera_position
+    from synth.cli import main as synth_main
+
+    args = ["--out", str(tmp_path), "--seed", "3", "--train-locations", "0", "--test-locations", "1"]
+    args += ["--distractors", "0", "--views", "1", "--size", "48", "--quiet", "--workers", "1"]
+    assert synth_main([*args, "--flights", "1", "--flight-length-m", "200", "--pitch-deg", "35"]) == 0
+    with (tmp_path / "flights" / "flight-01" / "poses.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    geod = Geod(ellps="WGS84")
+    for row in rows:
+        lat, lon = camera_position(
+            float(row["centre_lat"]), float(row["centre_lon"]), float(row["altitude_m"]),
+            float(row["heading_deg"]), float(row["pitch_deg"]),
+        )  # fmt: skip
+        assert geod.inv(lon, lat, float(row["lon"]), float(row["lat"]))[2] < 0.05
+    assert camera_position(10.0, 20.0, 120.0, 33.0, 90.0) == pytest.approx((10.0, 20.0))
+    with pytest.raises(ValueError, match="pitch"):
+        camera_position(10.0, 20.0, 120.0, 33.0, 0.0)

@@ -1,0 +1,214 @@
+"""Metres on synthetic flights (issue 14): per-frame vs refined vs fused errors, and the cost per frame.
+
+Three conditions over world seed `--seed` (one that training never saw), the committed demo model, and a
+gallery of the exported world cut into 140 m tiles every 35 m:
+- `oblique`: `--flights` flights of 1 km, a frame every 30 m at 120 m altitude, 45 deg below the horizon;
+- `nadir`: the same flights looking straight down (a world of its own: a nadir frame sees less ground);
+- `outliers`: the first oblique flight with every third frame replaced by a frame of another flight taken
+  at least 300 m away (the truth stays where the drone was: the filter must not follow the stranger).
+Frames are `--frame-size` px (a real camera's frames are larger than the model's input; the model
+resizes, verification uses them whole). Every estimate is reported with `asa-track`'s metrics; the cost
+per frame is split into describing a frame (the model + scoring every gallery item), verification and
+the filters.
+
+Usage: python bench/tracking.py --work DIR [--flights 4] [--seed 11] [--frame-size 480] [--json OUT]
+(DIR keeps the generated sets and indexes: a second run reuses them.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from index.cli import main as index_main  # noqa: E402
+from index.embed import Embedder  # noqa: E402
+from index.gallery import GalleryIndex  # noqa: E402
+from index.track import MotionModel  # noqa: E402
+from index.tracking import (  # noqa: E402
+    FrameVerifier,
+    error_metrics,
+    frame_scores,
+    read_flight,
+    recall_at_1,
+    track_flight,
+)
+from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
+from synth.cli import main as synth_main  # noqa: E402
+
+TEMPERATURE = 0.02
+ESTIMATES = ("per_frame", "refined", "fused")
+STRANGER_M = 300.0
+
+
+def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float) -> Path:
+    """An asa-synth set with flights and its world GeoTIFF, then its 140 m / 35 m gallery index."""
+    if not (root / "synth.json").is_file():
+        args = ["--out", str(root), "--seed", str(seed), "--train-locations", "0", "--test-locations", "4"]
+        args += ["--distractors", "0", "--views", "1", "--size", "160", "--flights", str(flights)]
+        args += ["--flight-size", str(frame_size), "--pitch-deg", f"{pitch:g}", "--quiet", "--overwrite"]
+        if synth_main([*args, "--export-world", str(root / "world.tif")]) != 0:
+            raise SystemExit(f"asa-synth failed for {root}")
+    index = root / "index"
+    if not (index / "manifest.json").is_file():
+        build = ["build", "--view", "satellite", "--out", str(index), "--geotiff", str(root / "world.tif")]
+        if index_main([*build, "--tile-size-m", "140", "--stride-m", "35", "--no-progress"]) != 0:
+            raise SystemExit(f"asa-index build failed for {root}")
+    return index
+
+
+def strangers_flight(root: Path) -> Path:
+    """flight-01 with every third frame replaced by a frame of another flight >= STRANGER_M away."""
+    out = root / "flights-outliers" / "flight-01"
+    if (out / "poses.csv").is_file():
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    own = _poses(root / "flights" / "flight-01")
+    others = [
+        (folder, row) for folder in sorted((root / "flights").iterdir()) if folder.name != "flight-01"
+        for row in _poses(folder)
+    ]  # fmt: skip
+    for k, row in enumerate(own):
+        source = root / "flights" / "flight-01" / row["file"]
+        if k % 3 == 2:
+            here = np.array([float(row["centre_lat"]), float(row["centre_lon"])])
+            folder, stranger = max(others, key=lambda o: _metres(here, o[1]))
+            if _metres(here, stranger) < STRANGER_M:
+                raise SystemExit("no frame of another flight is far enough: use more --flights")
+            source = folder / stranger["file"]
+        shutil.copyfile(source, out / row["file"])
+    shutil.copyfile(root / "flights" / "flight-01" / "poses.csv", out / "poses.csv")
+    return out
+
+
+def _poses(folder: Path) -> list[dict[str, str]]:
+    with (folder / "poses.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _metres(latlon: np.ndarray, row: dict[str, str]) -> float:
+    dlat = (float(row["centre_lat"]) - latlon[0]) * 111_320.0
+    dlon = (float(row["centre_lon"]) - latlon[1]) * 111_320.0 * np.cos(np.radians(latlon[0]))
+    return float(np.hypot(dlat, dlon))
+
+
+def run_flight(embedder: Embedder, index_dir: Path, folder: Path) -> dict:
+    flight = read_flight(folder, folder / "poses.csv")
+    index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
+    try:
+        started = time.perf_counter()
+        states = frame_scores(embedder, index, flight)
+        describe_s = time.perf_counter() - started
+        motion = MotionModel()
+        started = time.perf_counter()
+        plain = track_flight(states.latlon, states.scores, flight.times_s, TEMPERATURE, motion)
+        filter_s = time.perf_counter() - started
+        verifier = FrameVerifier(index, flight, states)
+        started = time.perf_counter()
+        refined = track_flight(
+            states.latlon, states.scores, flight.times_s, TEMPERATURE, motion, 10, verifier
+        )
+        refine_total_s = time.perf_counter() - started
+    finally:
+        index.close()
+    n = len(flight.paths)
+    row = {
+        "frames": n,
+        "retrieval_only": {k: error_metrics(plain[k], flight.truth) for k in ("refined", "fused")},
+        "metrics": {k: error_metrics(refined[k], flight.truth) for k in ESTIMATES},
+        "verified_percent": {
+            "candidates": float(100 * refined["refined_verified"].mean()),
+            "fused": float(100 * refined["fused_verified"].mean()),
+        },
+        "recall_at_1": recall_at_1(refined["top1"], states.latlon, flight.truth),
+        "recall_at_1_reranked": recall_at_1(refined["reranked_top1"], states.latlon, flight.truth),
+        "ms_per_frame": {
+            "describe": 1000 * describe_s / n,
+            "grid_filter": 1000 * filter_s / n,
+            "verification": 1000 * verifier.seconds / n,
+            "refined_filters": 1000 * (refine_total_s - verifier.seconds) / n,
+        },
+    }
+    return row
+
+
+def pooled(rows: list[dict]) -> dict:
+    """Frame-weighted means of the per-flight metrics (medians and p95 are per flight: see the rows)."""
+    total = sum(r["frames"] for r in rows)
+    out = {}
+    for k in ESTIMATES:
+        out[k] = {
+            m: sum(r["metrics"][k][m] * r["frames"] for r in rows) / total
+            for m in ("median_m", "mean_m", "p95_m", "within_25m", "within_50m")
+        }
+    return out
+
+
+def markdown(results: dict) -> str:
+    lines = [
+        "| condition | flight | estimate | median (m) | mean (m) | p95 (m) | within 25 m | within 50 m |"
+    ]
+    lines.append("|---|---|---|---|---|---|---|---|")
+    for condition, flights in results["conditions"].items():
+        for name, row in flights.items():
+            for k in ESTIMATES:
+                m = row["metrics"][k]
+                lines.append(
+                    f"| {condition} | {name} | {k} | {m['median_m']:.1f} | {m['mean_m']:.1f} | "
+                    f"{m['p95_m']:.1f} | {m['within_25m']:.1f} % | {m['within_50m']:.1f} % |"
+                )
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--work", type=Path, required=True, help="folder for the generated sets and indexes")
+    parser.add_argument("--flights", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--frame-size", type=int, default=480)
+    parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    if args.flights < 2:
+        parser.error("--flights must be >= 2 (the outlier flight borrows frames of another flight)")
+    oblique = args.work / "oblique"
+    nadir = args.work / "nadir"
+    indexes = {
+        "oblique": make_set(oblique, args.seed, args.flights, args.frame_size, 45.0),
+        "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0),
+    }
+    embedder = Embedder.from_checkpoint(args.checkpoint, "cpu")
+    conditions: dict[str, dict] = {"oblique": {}, "nadir": {}, "outliers": {}}
+    for condition, root in (("oblique", oblique), ("nadir", nadir)):
+        for folder in sorted((root / "flights").iterdir()):
+            conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder)
+            print(condition, folder.name, json.dumps(conditions[condition][folder.name]["metrics"]["fused"]))
+    conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], strangers_flight(oblique))
+    results = {
+        "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
+        "conditions": conditions,
+        "pooled": {c: pooled(list(rows.values())) for c, rows in conditions.items()},
+    }
+    print(markdown(results))
+    for condition, rows in conditions.items():
+        costs = {
+            k: np.mean([r["ms_per_frame"][k] for r in rows.values()])
+            for k in rows["flight-01"]["ms_per_frame"]
+        }
+        print(condition, "ms per frame:", {k: round(v, 1) for k, v in costs.items()})
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
