@@ -10,6 +10,7 @@ bad fix cannot drag the track.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,21 @@ class KalmanTrack:
     positions: np.ndarray  # [n, 2] east, north (m)
     radii_m: np.ndarray  # [n] ~95% of the position's probability within this distance
     used: np.ndarray  # [n] bool: whether each frame's fix was folded in (not gated out)
+    state: np.ndarray  # [4] the last frame's (east, north, v_east, v_north)
+    covariance: np.ndarray  # [4, 4] its covariance
+    accel_sigma: float
+
+    def predict(self, dt_s: float) -> tuple[np.ndarray, float]:
+        """Where the track is expected `dt_s` after its last frame, and the 95% radius there."""
+        f, q = _matrices(dt_s, self.accel_sigma)
+        p = f @ self.covariance @ f.T + q
+        return (f @ self.state)[:2], float(R95 * np.sqrt(max(float(np.trace(p[:2, :2])), 0.0)))
+
+
+def grid_fix_sigma(radius_m: float, spacing_m: float, floor_m: float) -> float:
+    """Per-axis standard deviation of a grid filter's fix as a Kalman measurement: its 95% radius as a
+    Gaussian's, plus the quantisation of states `spacing_m` apart (uniform within a cell: s^2 / 12)."""
+    return max(math.sqrt((radius_m / (R95 * math.sqrt(2))) ** 2 + spacing_m**2 / 12), floor_m)
 
 
 def _matrices(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -80,4 +96,4 @@ def kalman_track(
             covs[t] = covs[t] + gain @ (covs[t + 1] - p_pred) @ gain.T
     positions = np.array([m[:2] for m in means])
     radii = np.array([R95 * np.sqrt(max(float(np.trace(c[:2, :2])), 0.0)) for c in covs])
-    return KalmanTrack(positions, radii, used)
+    return KalmanTrack(positions, radii, used, means[-1], covs[-1], accel_sigma)

@@ -102,6 +102,16 @@ class Plane:
         self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
         self.states = self.from_latlon(latlon)
 
+    @property
+    def spacing_m(self) -> float:
+        """The median distance from a position to its nearest other one (the gallery's stride); 0 for one."""
+        if len(self.states) < 2:
+            return 0.0
+        sample = self.states[:: max(1, len(self.states) // 500)]  # 500 positions are enough for a median
+        d = np.linalg.norm(sample[:, None, :] - self.states[None, :, :], axis=2)
+        d[d == 0] = np.inf
+        return float(np.median(d.min(axis=1)))
+
     def from_latlon(self, latlon: np.ndarray) -> np.ndarray:
         """[n, 2] (lat, lon) -> [n, 2] (east, north) metres."""
         return np.stack(self._forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)

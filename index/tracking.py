@@ -28,8 +28,8 @@ from pyproj import Geod
 from index.embed import Embedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
-from index.kalman import kalman_track
-from index.locate import R95, Plane, posterior, weighted_position
+from index.kalman import grid_fix_sigma, kalman_track
+from index.locate import Plane, posterior, weighted_position
 from index.query import describe_files
 from index.refine import VERIFIED_SIGMA_M, GalleryVerifier, VerifiedFix
 from index.track import Fix, MotionModel, point_evidence, smooth
@@ -176,20 +176,23 @@ def track_flight(
             for t in range(len(fixes))
         ]
         fixes = smooth(plane.states, list(scores), list(dts), motion, temperature, evidence=evidence)
-    track = _continuous(fixes, verified, times_s)
+    track = _continuous(fixes, verified, times_s, plane.spacing_m)
     out["fused"] = plane.to_latlon(track.positions)
     out["fused_radius_m"] = track.radii_m
     out["fused_verified"] = np.array([t in verified and bool(track.used[t]) for t in range(len(fixes))])
     return out
 
 
-def _continuous(fixes: list[Fix], verified: dict[int, np.ndarray], times_s: np.ndarray):
+def _continuous(fixes: list[Fix], verified: dict[int, np.ndarray], times_s: np.ndarray, spacing_m: float):
     """The Kalman smoother through the verified fixes and the grid filter's other positions."""
     points = np.array([verified.get(t, (f.east, f.north)) for t, f in enumerate(fixes)], dtype=np.float64)
     sigmas = np.array(
-        [VERIFIED_SIGMA_M if t in verified else f.radius_m / (R95 * np.sqrt(2)) for t, f in enumerate(fixes)]
+        [
+            VERIFIED_SIGMA_M if t in verified else grid_fix_sigma(f.radius_m, spacing_m, VERIFIED_SIGMA_M)
+            for t, f in enumerate(fixes)
+        ]
     )
-    return kalman_track(times_s, points, np.maximum(sigmas, VERIFIED_SIGMA_M))
+    return kalman_track(times_s, points, sigmas)
 
 
 def error_metrics(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float | int]:

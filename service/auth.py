@@ -7,6 +7,7 @@ data: /healthz, /readyz, the page and its static files, and the API docs (/docs,
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 from typing import Annotated
 
@@ -50,3 +51,19 @@ async def require_api_key(
 
 
 API_KEY_REQUIRED = Depends(require_api_key)  # in a router's or a route's `dependencies`
+
+
+async def caller_identity(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+    header_key: Annotated[str | None, Depends(key_header)],
+) -> str | None:
+    """Who is calling, for resources bound to their creator (live tracks): a SHA-256 of the API key the
+    request carries (checked by `require_api_key`), or None when keys are off."""
+    if not request.app.state.api_keys:
+        return None
+    given = header_key or (credentials.credentials if credentials else "")
+    return hashlib.sha256(given.encode()).hexdigest()
+
+
+CallerDep = Annotated[str | None, Depends(caller_identity)]

@@ -43,6 +43,7 @@ class Answer:
     hits: list[SearchHit]
     timing_ms: dict[str, float]  # queue, inference (the batch's forward), search
     batch_size: int
+    descriptor: np.ndarray  # [dim] the query's unit descriptor (a live track scores it against every item)
 
 
 @dataclass(frozen=True)
@@ -179,8 +180,8 @@ class MicroBatcher:
         self.metrics.stage.labels("search").observe(searched - inferred)
         timing = {"inference": (inferred - started) * 1000, "search": (searched - inferred) * 1000}
         answers = []
-        for q, h in zip(batch, hits, strict=True):
+        for i, (q, h) in enumerate(zip(batch, hits, strict=True)):
             queued = (started - q.enqueued) * 1000
             self.metrics.stage.labels("queue").observe(queued / 1000)
-            answers.append(Answer(h, {"queue": queued, **timing}, len(batch)))
+            answers.append(Answer(h, {"queue": queued, **timing}, len(batch), descriptors[i].copy()))
         return answers

@@ -7,11 +7,13 @@ before any pixel is decoded (a decompression bomb is refused by its header, neve
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from model.images import upright_rgb, use_draft
+from model.images import resize_square, upright_rgb, use_draft
 from service.problems import Problem
 
 # The one table of accepted uploads: Pillow format -> (media type, name in messages).
@@ -35,6 +37,26 @@ class ImageLimits:
 
 def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
     """The upload as an upright RGB image of size x size, or a Problem (400 / 413 / 415)."""
+    with open_upload(data, limits) as image:
+        use_draft(image, size)
+        return _decoded(image, lambda im: upright_rgb(im, size))  # a multi-frame image: its first frame
+
+
+def decode_upload_pair(
+    data: bytes, limits: ImageLimits, size: int, keep_side: int
+) -> tuple[Image.Image, np.ndarray]:
+    """The model's size x size image and the upload's own pixels (upright RGB, longest side at most
+    `keep_side`, aspect kept) for geometric verification: one decode for both."""
+    with open_upload(data, limits) as image:
+        use_draft(image, keep_side)
+        full = _decoded(image, upright_rgb)
+    if max(full.size) > keep_side:
+        full.thumbnail((keep_side, keep_side), Image.Resampling.LANCZOS)
+    return resize_square(full, size), np.asarray(full)
+
+
+def open_upload(data: bytes, limits: ImageLimits) -> Image.Image:
+    """The upload opened (header only) and its format and size checked, or a Problem (400 / 413 / 415)."""
     if not data:
         raise Problem(400, "Empty image", "the request carried no image bytes")
     try:  # Pillow raises DecompressionBombError itself past 2x MAX_IMAGE_PIXELS (set from max_pixels)
@@ -49,13 +71,19 @@ def decode_upload(data: bytes, limits: ImageLimits, size: int) -> Image.Image:
         raise Problem(413, "Image too large", str(exc)) from exc
     except (OSError, SyntaxError, ValueError) as exc:  # a recognised format with a broken header
         raise Problem(400, "Corrupt image", f"the image header cannot be read: {exc}") from exc
-    with image:
+    try:
         check_dimensions(image, limits)
-        try:
-            use_draft(image, size)
-            return upright_rgb(image, size)  # the first frame of a multi-frame image
-        except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
-            raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
+    except Problem:
+        image.close()
+        raise
+    return image
+
+
+def _decoded(image: Image.Image, decode: Callable[[Image.Image], Image.Image]) -> Image.Image:
+    try:
+        return decode(image)
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:  # truncated or corrupt pixel data
+        raise Problem(400, "Corrupt image", f"the {image.format} data cannot be decoded: {exc}") from exc
 
 
 def signature(data: bytes) -> str | None:

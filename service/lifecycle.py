@@ -22,11 +22,14 @@ from fastapi import FastAPI
 from PIL import Image
 
 from index.embed import Embedder
+from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
+from index.live import LiveGallery
 from service.batching import BatchSettings, MicroBatcher
 from service.images import ImageLimits
 from service.metrics import ServiceMetrics
 from service.settings import ServiceSettings
+from service.tracks import TrackStore
 
 log = logging.getLogger("asa.service")
 GAUGED_SETTINGS = (  # published as asa_setting{name}
@@ -54,6 +57,7 @@ class Loaded:
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
     limits: ImageLimits
+    live: LiveGallery | None = None  # the satellite gallery as live tracks need it (None: not trackable)
     ready: bool = False
     model_info: dict[str, Any] = field(init=False)  # the answers' `model` member, the same for every query
 
@@ -125,12 +129,22 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     batcher = MicroBatcher(embedder, batch_settings(settings), metrics)
     decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
     limits = ImageLimits(settings.max_pixels, settings.min_side)
-    loaded = Loaded(embedder, satellite, drone, batcher, decoder, limits)
+    loaded = Loaded(embedder, satellite, drone, batcher, decoder, limits, live_gallery(satellite))
     for view, index in loaded.indexes():
         metrics.index_size.labels(view).set(len(index))
     for name in GAUGED_SETTINGS:
         metrics.setting.labels(name).set(float(getattr(settings, name)))
     return loaded
+
+
+def live_gallery(satellite: GalleryIndex) -> LiveGallery | None:
+    """Every positioned satellite item for the live tracks, loaded once; None (and /tracks answers 501)
+    when the gallery has no positions or more than the grid filter holds."""
+    try:
+        return LiveGallery(satellite)
+    except IndexConfigError as exc:
+        log.warning("live tracks are off: %s", exc)
+        return None
 
 
 async def warm_up(loaded: Loaded) -> None:
@@ -155,6 +169,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     metrics: ServiceMetrics = app.state.metrics
     loaded = await asyncio.to_thread(load_everything, settings, metrics)
     app.state.loaded = loaded
+    app.state.tracks = TrackStore(loaded.live, settings) if loaded.live is not None else None
     loaded.batcher.start()
     await warm_up(loaded)
     loaded.ready = True

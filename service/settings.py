@@ -55,6 +55,16 @@ class ServiceSettings(BaseSettings):
     )
     api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")
+    temperature: float = Field(
+        0.02, gt=0, le=1, description="softmax temperature of the scores (refined positions and tracks)"
+    )
+    verify_max_side: int = Field(
+        1024, ge=64, le=8192, description="refine and tracks: longest side an upload is verified at (pixels)"
+    )
+    max_tracks: int = Field(100, ge=1, description="live tracks kept at once; beyond: 429")
+    track_max_frames: int = Field(1000, ge=1, description="frames a live track keeps (older ones drop)")
+    track_ttl_s: float = Field(600.0, gt=0, description="a live track idle this long is deleted (then 410)")
+    track_max_speed_m_s: float = Field(30.0, gt=0, description="live tracks: the motion model's top speed")
 
     @model_validator(mode="after")
     def _paths_exist(self) -> ServiceSettings:

@@ -11,18 +11,23 @@ import time
 from dataclasses import dataclass
 from typing import Annotated
 
+import numpy as np
 import torch
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 
+from index.errors import IndexConfigError
 from index.gallery import GalleryIndex, Near
 from index.query import feature_collection
+from index.refine import refine_candidates
+from index.verify import require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
-from service.images import decode_upload
+from service.images import decode_upload, decode_upload_pair
 from service.lifecycle import Loaded
 from service.metrics import ServiceMetrics
+from service.params import Altitude, CameraPose, Heading, Pitch
 from service.problems import Problem
 from service.schemas import FeatureCollection
 from service.settings import ServiceSettings
@@ -33,6 +38,13 @@ TopK = Annotated[int, Query(ge=1, le=MAX_TOP_K, description="results to return")
 Lat = Annotated[float | None, Query(ge=-90, le=90, description="prior: latitude (WGS-84)")]
 Lon = Annotated[float | None, Query(ge=-180, le=180, description="prior: longitude (WGS-84)")]
 Radius = Annotated[float | None, Query(gt=0, le=20_037_508, description="prior: radius in metres")]
+Refine = Annotated[
+    bool,
+    Query(
+        description="also place the image in metres: its top candidates verified against their own pixels "
+        "(SIFT + RANSAC homography; needs the [refine] extra)"
+    ),
+]
 
 
 class GeoJSONResponse(JSONResponse):
@@ -60,6 +72,8 @@ class QueryRequest:
     lat: float | None
     lon: float | None
     radius_m: float | None
+    refine: bool
+    pose: CameraPose
 
     def near(self) -> Near | None:
         given = [v is not None for v in (self.lat, self.lon, self.radius_m)]
@@ -79,8 +93,13 @@ async def query_request(
     lat: Lat = None,
     lon: Lon = None,
     radius_m: Radius = None,
+    refine: Refine = False,
+    altitude_m: Altitude = None,
+    heading_deg: Heading = None,
+    pitch_deg: Pitch = None,
 ) -> QueryRequest:
-    return QueryRequest(request, loaded, settings, metrics, top_k, lat, lon, radius_m)
+    pose = CameraPose(altitude_m, heading_deg, pitch_deg)
+    return QueryRequest(request, loaded, settings, metrics, top_k, lat, lon, radius_m, refine, pose)
 
 
 QueryDep = Annotated[QueryRequest, Depends(query_request)]
@@ -99,6 +118,8 @@ async def localize(query: QueryDep) -> GeoJSONResponse:
     "/navigate", summary="Which flight-record images show this satellite tile? (GeoJSON)", **QUERY_ROUTE
 )
 async def navigate(query: QueryDep) -> GeoJSONResponse:
+    if query.refine or query.pose.given():
+        raise Problem(422, "Invalid request", "refine and the camera pose are for /localize")
     if query.loaded.drone is None:
         raise Problem(404, "No drone index", "this server was started without --drone-index")
     return await run_query(query, query.loaded.drone)
@@ -106,11 +127,16 @@ async def navigate(query: QueryDep) -> GeoJSONResponse:
 
 async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse:
     near = query.near()
+    if query.pose.given() and not query.refine:
+        raise Problem(422, "Invalid request", "altitude_m, heading_deg and pitch_deg go with refine=true")
+    if query.refine:
+        require_refinement()
     loaded, settings = query.loaded, query.settings
     started = time.perf_counter()
     data = await image_bytes(query.http, settings.max_body_bytes)
     received = time.perf_counter()
-    tensor, allowed, stages = await prepare(loaded, index, data, near)
+    keep_side = settings.verify_max_side if query.refine else None
+    tensor, pixels, allowed, stages = await prepare(loaded, index, data, near, keep_side)
     for stage, seconds in stages.items():
         query.metrics.stage.labels(stage).observe(seconds)
     answer = await loaded.batcher.submit(tensor, index, query.top_k, allowed)
@@ -118,21 +144,63 @@ async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse
         "receive": (received - started) * 1000,
         **{stage: seconds * 1000 for stage, seconds in stages.items()},
         **answer.timing_ms,
-        "total": (time.perf_counter() - started) * 1000,
     }
-    return GeoJSONResponse(answer_body(loaded, index, answer, timing_ms))
+    position = None
+    if query.refine and answer.hits:
+        refined_at = time.perf_counter()
+        loop = asyncio.get_running_loop()
+        position = await loop.run_in_executor(
+            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose
+        )
+        timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
+    timing_ms["total"] = (time.perf_counter() - started) * 1000
+    body = answer_body(loaded, index, answer, timing_ms)
+    if query.refine:
+        body["position"] = position
+    return GeoJSONResponse(body)
+
+
+def require_refinement() -> None:
+    """501 when the optional OpenCV extra is not installed on this server."""
+    try:
+        require_opencv()
+    except IndexConfigError as exc:
+        raise Problem(501, "Refinement unavailable", str(exc)) from None
+
+
+def refined_position(pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose) -> dict | None:
+    """The `position` member of a refined answer: the top candidates verified against their pixels."""
+    placed = [h for h in answer.hits if h.record.has_position]
+    if not placed:
+        return None
+    result = refine_candidates(pixels, [h.record for h in placed], [h.score for h in placed], temperature)
+    return {
+        "ground": {"type": "Point", "coordinates": [result.lon, result.lat]},
+        "radius_m": round(result.radius_m, 2),
+        "verified": result.verified,
+        "inliers": result.inliers,
+        "reranked": [placed[i].id for i in result.order],
+        "camera": pose.camera_point(result.lat, result.lon),
+    }
 
 
 async def prepare(
-    loaded: Loaded, index: GalleryIndex, data: bytes, near: Near | None
-) -> tuple[torch.Tensor, list[int] | None, dict[str, float]]:
-    """Off the event loop: the model's input tensor, the ids the prior allows (None: all) and the seconds
-    spent decoding and preprocessing. While this runs the batcher may wait for it (`announce`)."""
+    loaded: Loaded, index: GalleryIndex, data: bytes, near: Near | None, keep_side: int | None = None
+) -> tuple[torch.Tensor, np.ndarray | None, list[int] | None, dict[str, float]]:
+    """Off the event loop: the model's input tensor, the upload's pixels when `keep_side` asks for them
+    (for verification), the ids the prior allows (None: all) and the seconds spent decoding and
+    preprocessing. While this runs the batcher may wait for it (`announce`)."""
     loop = asyncio.get_running_loop()
     size = loaded.embedder.config.img_size
+    pixels = None
     with loaded.batcher.announce():
         t0 = time.perf_counter()
-        image = await loop.run_in_executor(loaded.decoder, decode_upload, data, loaded.limits, size)
+        if keep_side is None:
+            image = await loop.run_in_executor(loaded.decoder, decode_upload, data, loaded.limits, size)
+        else:
+            image, pixels = await loop.run_in_executor(
+                loaded.decoder, decode_upload_pair, data, loaded.limits, size, keep_side
+            )
         t1 = time.perf_counter()
         tensor = await loop.run_in_executor(loaded.decoder, loaded.embedder.preprocess, image)
         t2 = time.perf_counter()
@@ -142,7 +210,7 @@ async def prepare(
             allowed = await loop.run_in_executor(
                 loaded.decoder, index.table.ids_near, near.lat, near.lon, near.radius_m
             )
-    return tensor, allowed, {"decode": t1 - t0, "preprocess": t2 - t1}
+    return tensor, pixels, allowed, {"decode": t1 - t0, "preprocess": t2 - t1}
 
 
 def answer_body(loaded: Loaded, index: GalleryIndex, answer: Answer, timing_ms: dict[str, float]) -> dict:

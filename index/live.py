@@ -1,0 +1,136 @@
+"""A live flight, one frame at a time (the service's `/tracks`): the online grid filter (`index.track`),
+each frame verified where the filter expects it (`index.refine`), and a forward Kalman filter
+(`index.kalman`) through the recent fixes for a position in metres.
+
+Per frame:
+1. scores of the frame's descriptor against every positioned gallery item (`LiveGallery`, loaded once);
+2. verification: around the filter's prediction when it is sure enough (`PREDICTION_RADIUS_M`), else
+   against the frame's own top candidates; a verified fix becomes sharp evidence for the grid filter;
+3. the grid filter's step, then the Kalman filter over the last `KALMAN_FRAMES` fixes (verified fixes
+   with their small spread, the grid filter's positions with theirs).
+Memory per track: one belief over the gallery's items and a bounded history.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from index.errors import IndexConfigError
+from index.gallery import GalleryIndex
+from index.kalman import KalmanTrack, grid_fix_sigma, kalman_track
+from index.locate import Plane
+from index.records import GalleryRecord
+from index.refine import VERIFIED_SIGMA_M, GalleryVerifier
+from index.track import MotionModel, TrackFilter, point_evidence
+from index.tracking import STATE_SIGMA_M, gallery_states
+
+KALMAN_FRAMES = 30  # fixes the live Kalman filter runs over (its memory)
+PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
+CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
+
+
+class LiveGallery:
+    """What every live track shares: the positioned gallery items, their vectors and a verifier."""
+
+    def __init__(self, index: GalleryIndex) -> None:
+        ids, latlon, vectors = gallery_states(index)
+        self.ids, self.latlon, self.vectors = ids, latlon, np.ascontiguousarray(vectors, dtype=np.float32)
+        self.plane = Plane(latlon)
+        self.spacing_m = self.plane.spacing_m
+        self.records: dict[int, GalleryRecord] = index.table.records([int(i) for i in ids])
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def verifier(self) -> GalleryVerifier:
+        return GalleryVerifier(self.records, self.ids, self.latlon)
+
+
+@dataclass(frozen=True)
+class LiveFix:
+    frame: int  # 1-based, in arrival order
+    time_s: float
+    lat: float
+    lon: float
+    radius_m: float  # ~95% within this distance
+    confidence: float  # the grid filter's belief mass within 50 m
+    verified: bool  # whether a homography placed this frame
+    candidates: tuple[int, ...]  # gallery ids of the frame's own top items, best first
+    scores: tuple[float, ...]
+
+
+class LiveTrack:
+    """One flight's online estimate. Not thread-safe: the caller steps one frame at a time."""
+
+    def __init__(
+        self, gallery: LiveGallery, motion: MotionModel, temperature: float, max_frames: int, top_k: int = 5
+    ) -> None:
+        self.gallery, self.motion, self.top_k = gallery, motion, top_k
+        self.filter = TrackFilter(gallery.plane.states, motion, temperature)
+        self.verifier = gallery.verifier()
+        self.history: deque[LiveFix] = deque(maxlen=max_frames)
+        self._recent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=KALMAN_FRAMES)
+        self._kalman: KalmanTrack | None = None
+        self.frames = 0
+
+    @property
+    def last_time_s(self) -> float | None:
+        return self.history[-1].time_s if self.history else None
+
+    def step(self, descriptor: np.ndarray, image: np.ndarray | None, time_s: float) -> LiveFix:
+        """Fold in one frame: its unit descriptor [dim], its pixels (None: no verification), its time."""
+        last = self.last_time_s
+        if last is not None and time_s < last:
+            raise IndexConfigError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
+        dt = None if last is None else time_s - last
+        scores = self.gallery.vectors @ np.asarray(descriptor, dtype=np.float32)
+        order = np.argsort(-scores, kind="stable")[: self.top_k]
+        point = self._verify(image, scores, order, dt) if image is not None else None
+        evidence = None
+        if point is not None:
+            evidence = point_evidence(self.gallery.plane.states, point, STATE_SIGMA_M, self.motion.outlier_p)
+        fix = self.filter.step(scores, dt, evidence=evidence)
+        if point is not None:
+            self._recent.append((time_s, point, VERIFIED_SIGMA_M))
+        else:
+            sigma = grid_fix_sigma(fix.radius_m, self.gallery.spacing_m, VERIFIED_SIGMA_M)
+            self._recent.append((time_s, np.array([fix.east, fix.north]), sigma))
+        times, points, sigmas = (np.array(v) for v in zip(*self._recent, strict=True))
+        track = self._kalman = kalman_track(times, points, sigmas, smooth=False)
+        lat, lon = self.gallery.plane.to_latlon(track.positions[-1:])[0]
+        self.frames += 1
+        live = LiveFix(
+            frame=self.frames,
+            time_s=time_s,
+            lat=float(lat),
+            lon=float(lon),
+            radius_m=float(track.radii_m[-1]),
+            confidence=fix.confidence,
+            verified=point is not None and bool(track.used[-1]),
+            candidates=tuple(int(self.gallery.ids[i]) for i in order),
+            scores=tuple(float(scores[i]) for i in order),
+        )
+        self.history.append(live)
+        return live
+
+    def _verify(self, image: np.ndarray, scores: np.ndarray, order: np.ndarray, dt: float | None):
+        """The frame's verified position in the plane, or None: looked for around the Kalman filter's
+        prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
+        plane = self.gallery.plane
+        if self._kalman is not None and dt is not None:
+            ahead, radius = self._kalman.predict(dt)
+            if radius > PREDICTION_RADIUS_M:
+                grid = self.filter.predict(dt)
+                ahead, radius = np.array([grid.east, grid.north]), grid.radius_m
+            if radius <= PREDICTION_RADIUS_M:
+                lat, lon = plane.to_latlon(ahead[None])[0]
+                found = self.verifier.around(image, float(lat), float(lon))
+                if found is not None:
+                    return plane.from_latlon(np.array([[found.lat, found.lon]]))[0]
+        refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.filter.temperature)
+        if not refined.verified:
+            return None
+        return plane.from_latlon(np.array([[refined.lat, refined.lon]]))[0]

@@ -1,0 +1,180 @@
+"""Live tracks: a flight localized frame by frame (`index.live`), as a GPS substitute.
+
+`POST /tracks` opens one; `POST /tracks/{id}/frames` folds in a frame (image body; optional time,
+altitude, heading, pitch) and answers the filtered position as a GeoJSON Point Feature with its radius and
+the frame's candidates; `GET /tracks/{id}` is the trajectory (a LineString and a Point per kept frame);
+`GET /tracks/{id}/nmea` the latest fix as NMEA 0183 GGA + RMC; `DELETE /tracks/{id}` closes it.
+Limits and ownership: `service.tracks`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from datetime import UTC, datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi import Path as PathParam
+
+from index.errors import IndexConfigError
+from index.live import LiveFix, LiveTrack
+from service.auth import API_KEY_REQUIRED, CallerDep
+from service.dependencies import LoadedDep, SettingsDep
+from service.lifecycle import Loaded
+from service.nmea import NmeaFix, sentences
+from service.params import Altitude, CameraPose, Heading, Pitch
+from service.problems import Problem
+from service.routes.queries import GeoJSONResponse, prepare, require_refinement
+from service.tracks import TrackStore
+from service.uploads import IMAGE_BODY, image_bytes
+
+router = APIRouter(tags=["tracks"], dependencies=[API_KEY_REQUIRED])
+TrackId = Annotated[str, PathParam(min_length=1, max_length=64, description="the id POST /tracks gave")]
+FrameTime = Annotated[
+    float | None,
+    Query(
+        ge=0,
+        le=1e10,
+        description="the frame's time in seconds (any origin, increasing); default: seconds since the "
+        "track was opened, at receipt (give it for every frame or for none)",
+    ),
+]
+Verify = Annotated[bool, Query(description="verify the frame against the gallery's pixels (needs OpenCV)")]
+
+
+def store(request: Request) -> TrackStore:
+    tracks: TrackStore | None = getattr(request.app.state, "tracks", None)
+    if tracks is None:
+        raise Problem(501, "Tracks unavailable", "the satellite gallery has no positions to track over")
+    return tracks
+
+
+@router.post("/tracks", status_code=201, summary="Open a live track")
+async def open_track(request: Request, loaded: LoadedDep, caller: CallerDep) -> dict:
+    entry = store(request).create(caller, datetime.now(UTC))
+    return {"id": entry.id, "created": entry.created.isoformat(), "frames": 0, "links": _links(entry.id)}
+
+
+@router.post(
+    "/tracks/{track_id}/frames",
+    summary="Fold a frame into a live track: the filtered position (GeoJSON Point Feature)",
+    response_class=GeoJSONResponse,
+    openapi_extra=IMAGE_BODY,
+)
+async def add_frame(
+    request: Request,
+    loaded: LoadedDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    track_id: TrackId,
+    time_s: FrameTime = None,
+    altitude_m: Altitude = None,
+    heading_deg: Heading = None,
+    pitch_deg: Pitch = None,
+    verify: Verify = True,
+) -> GeoJSONResponse:
+    pose = CameraPose(altitude_m, heading_deg, pitch_deg)
+    pose.given()  # 422 for a partial pose, before the upload is read
+    if verify:
+        require_refinement()
+    entry = store(request).get(track_id, caller)
+    data = await image_bytes(request, settings.max_body_bytes)
+    received = datetime.now(UTC)
+    keep_side = settings.verify_max_side if verify else None
+    tensor, pixels, _, _ = await prepare(loaded, loaded.satellite, data, None, keep_side)
+    answer = await loaded.batcher.submit(tensor, loaded.satellite, 1)
+    async with entry.lock:
+        at = time_s if time_s is not None else time.monotonic() - entry.opened
+        fix = await _step(loaded, entry.track, answer.descriptor, pixels, at)
+        entry.remember(received, altitude_m, settings.track_max_frames)
+        entry.last_seen = time.monotonic()
+    return GeoJSONResponse(frame_feature(loaded, fix, pose))
+
+
+@router.get(
+    "/tracks/{track_id}", summary="A live track's trajectory (GeoJSON)", response_class=GeoJSONResponse
+)
+async def get_track(
+    request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId
+) -> GeoJSONResponse:
+    entry = store(request).get(track_id, caller)
+    fixes = list(entry.track.history)
+    line = {
+        "type": "Feature",
+        "id": "trajectory",
+        "geometry": {"type": "LineString", "coordinates": [[f.lon, f.lat] for f in fixes]}
+        if len(fixes) >= 2
+        else None,
+        "properties": {"frames": len(fixes), "total_frames": entry.track.frames},
+    }
+    points = [frame_feature(loaded, f, CameraPose(None, None, None), candidates=False) for f in fixes]
+    body = {"type": "FeatureCollection", "id": entry.id, "created": entry.created.isoformat()}
+    return GeoJSONResponse(body | {"features": [line, *points]})
+
+
+@router.get(
+    "/tracks/{track_id}/nmea",
+    summary="The latest fix as NMEA 0183 GGA and RMC sentences",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {}}}},
+)
+async def get_nmea(request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId) -> Response:
+    entry = store(request).get(track_id, caller)
+    history = list(entry.track.history)
+    if not history:
+        raise Problem(409, "No fix yet", "the track has no frame yet")
+    latest = _nmea(history[-1], entry.received[-1], entry.altitudes[-1])
+    previous = _nmea(history[-2], entry.received[-2], None) if len(history) >= 2 else None
+    return Response(sentences(latest, previous), media_type="text/plain")
+
+
+@router.delete("/tracks/{track_id}", status_code=204, summary="Close a live track")
+async def delete_track(request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId) -> Response:
+    store(request).delete(track_id, caller)
+    return Response(status_code=204)
+
+
+async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float) -> LiveFix:
+    loop = asyncio.get_running_loop()
+    try:
+        return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at)
+    except IndexConfigError as exc:  # a frame time before the previous one's
+        raise Problem(422, "Invalid request", str(exc)) from None
+
+
+def frame_feature(loaded: Loaded, fix: LiveFix, pose: CameraPose, candidates: bool = True) -> dict:
+    properties = {
+        "frame": fix.frame,
+        "time_s": round(fix.time_s, 3),
+        "radius_m": round(fix.radius_m, 2),
+        "confidence": round(fix.confidence, 4),
+        "verified": fix.verified,
+        "camera": pose.camera_point(fix.lat, fix.lon),
+    }
+    if candidates:
+        records = loaded.live.records
+        properties["candidates"] = [
+            {
+                "id": i,
+                "name": records[i].name,
+                "score": round(s, 6),
+                "center": [records[i].lon, records[i].lat],
+            }
+            for i, s in zip(fix.candidates, fix.scores, strict=True)
+        ]
+    return {
+        "type": "Feature",
+        "id": fix.frame,
+        "geometry": {"type": "Point", "coordinates": [fix.lon, fix.lat]},
+        "properties": properties,
+    }
+
+
+def _nmea(fix: LiveFix, received: datetime, altitude_m: float | None) -> NmeaFix:
+    return NmeaFix(received, fix.lat, fix.lon, fix.radius_m, fix.verified, altitude_m)
+
+
+def _links(track_id: str) -> dict[str, str]:
+    base = f"/tracks/{track_id}"
+    return {"frames": f"{base}/frames", "trajectory": base, "nmea": f"{base}/nmea"}
