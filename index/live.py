@@ -24,7 +24,7 @@ from index.kalman import KalmanTrack, grid_fix_sigma, kalman_track
 from index.locate import Plane
 from index.records import GalleryRecord
 from index.refine import VERIFIED_SIGMA_M, GalleryVerifier
-from index.track import MotionModel, TrackFilter, point_evidence
+from index.track import MotionModel, TrackFilter, Transition, point_evidence
 from index.tracking import STATE_SIGMA_M, gallery_states
 
 KALMAN_FRAMES = 30  # fixes the live Kalman filter runs over (its memory)
@@ -66,10 +66,17 @@ class LiveTrack:
     """One flight's online estimate. Not thread-safe: the caller steps one frame at a time."""
 
     def __init__(
-        self, gallery: LiveGallery, motion: MotionModel, temperature: float, max_frames: int, top_k: int = 5
+        self,
+        gallery: LiveGallery,
+        motion: MotionModel,
+        temperature: float,
+        max_frames: int,
+        top_k: int = 5,
+        transition: Transition | None = None,
     ) -> None:
+        """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs)."""
         self.gallery, self.motion, self.top_k = gallery, motion, top_k
-        self.filter = TrackFilter(gallery.plane.states, motion, temperature)
+        self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
         self.verifier = gallery.verifier()
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self._recent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=KALMAN_FRAMES)

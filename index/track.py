@@ -6,13 +6,14 @@
   the autopilot's displacement when given, plus `sigma_m`), falling off as a Gaussian of `sigma_m` beyond
   it; a small uniform share (`restart_p`) lets the track recover after a gap or a run of wrong states.
 - Online forward filtering (`TrackFilter.step`) and forward-backward smoothing of a recorded flight
-  (`smooth`). Transitions are applied in blocks of states, never as a stored N x N matrix, so memory stays
-  O(N x block) whatever the gallery size.
+  (`smooth`). Transitions are sparse (each state's neighbourhood, found through a cell hash), never an
+  N x N matrix: time and memory grow with N x the neighbours a step reaches.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -20,7 +21,9 @@ import numpy as np
 
 from index.locate import R95, posterior
 
-BLOCK = 2048  # states per block of the transition
+CUTOFF_SIGMAS = 6.0  # a step reaches states within its reach plus this many sigma_m
+RADIUS_STEP_M = 25.0  # cached neighbourhoods are kept for radii rounded up to this
+MAX_CACHED = 8  # neighbourhoods (step lengths) kept per gallery
 MODE_M = 100.0  # a fix is the belief's mean within this distance of its most likely state
 
 
@@ -59,43 +62,86 @@ def point_evidence(positions: np.ndarray, point: np.ndarray, sigma_m: float, out
     return (1 - outlier_p) * gauss / gauss.sum() + outlier_p / len(positions)
 
 
+class NeighbourGrid:
+    """Pairs of points within a radius, found through a hash of square cells (no N x N distances): the
+    positions sorted by cell, and each query's 3 x 3 cells looked up by binary search."""
+
+    def __init__(self, positions: np.ndarray, cell_m: float) -> None:
+        self.positions, self.cell = positions, cell_m
+        keys = self._keys(np.floor(positions / cell_m).astype(np.int64))
+        self.order = np.argsort(keys, kind="stable")
+        self.sorted_keys = keys[self.order]
+
+    @staticmethod
+    def _keys(cells: np.ndarray) -> np.ndarray:
+        return (cells[:, 0] + 2**30) * 2**31 + (cells[:, 1] + 2**30)
+
+    def pairs(self, queries: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(query index, position index, distance) of every pair within `radius_m` (<= the cell side)."""
+        cells = np.floor(queries / self.cell).astype(np.int64)
+        rows, cols = [], []
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                keys = self._keys(cells + np.array([di, dj]))
+                lo = np.searchsorted(self.sorted_keys, keys, "left")
+                counts = np.searchsorted(self.sorted_keys, keys, "right") - lo
+                total = int(counts.sum())
+                first = np.repeat(np.cumsum(counts) - counts, counts)
+                rows.append(np.repeat(np.arange(len(queries)), counts))
+                cols.append(self.order[np.repeat(lo, counts) + np.arange(total) - first])
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        d = np.linalg.norm(queries[rows] - self.positions[cols], axis=1)
+        keep = d <= radius_m
+        return rows[keep], cols[keep], d[keep]
+
+
 class Transition:
-    """The motion model over fixed positions [N, 2] (metres in a local plane)."""
+    """The motion model over fixed positions [N, 2] (metres in a local plane), as sparse pairs: a state
+    reaches those within the step's reach plus `CUTOFF_SIGMAS` of the position noise (the Gaussian tail
+    beyond weighs < 2e-8 of a reachable state). Pairs of a step length are cached (shared by every track
+    over the same gallery); a known displacement's are computed per step."""
 
     def __init__(self, positions: np.ndarray, motion: MotionModel) -> None:
         self.positions = np.asarray(positions, dtype=np.float64)
         self.motion = motion
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()  # live tracks share a transition across threads
 
-    def _kernel(self, rows: slice, dt_s: float, displacement: tuple[float, float] | None) -> np.ndarray:
-        """Unnormalised weights [len(rows), N] from the states `rows` to every state."""
-        start = self.positions[rows]
+    def _weights(self, dt_s: float, displacement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(from, to, weight) of the step's pairs and each state's total outgoing weight."""
+        sigma = self.motion.sigma_m
         if displacement is None:
-            reach = self.motion.max_speed_m_s * dt_s
+            reach = self.motion.max_speed_m_s * max(dt_s, 0.0)
+            radius = math.ceil((reach + CUTOFF_SIGMAS * sigma) / RADIUS_STEP_M) * RADIUS_STEP_M
+            with self._lock:
+                if radius not in self._cache:
+                    if len(self._cache) >= MAX_CACHED:
+                        self._cache.pop(next(iter(self._cache)))
+                    self._cache[radius] = NeighbourGrid(self.positions, radius).pairs(self.positions, radius)
+                rows, cols, d = self._cache[radius]
         else:
-            start, reach = start + np.asarray(displacement, dtype=np.float64), 0.0
-        d = np.linalg.norm(start[:, None, :] - self.positions[None, :, :], axis=2)
-        excess = np.maximum(d - reach, 0.0) / self.motion.sigma_m
-        return np.exp(-0.5 * excess**2)
-
-    def _blocks(self) -> list[slice]:
-        n = len(self.positions)
-        return [slice(i, min(i + BLOCK, n)) for i in range(0, n, BLOCK)]
+            reach, radius = 0.0, CUTOFF_SIGMAS * sigma
+            start = self.positions + np.asarray(displacement, dtype=np.float64)
+            rows, cols, d = NeighbourGrid(self.positions, radius).pairs(start, radius)
+        weights = np.exp(-0.5 * (np.maximum(d - reach, 0.0) / sigma) ** 2)
+        totals = np.bincount(rows, weights, minlength=len(self.positions))
+        return rows, cols, weights, totals
 
     def predict(self, belief: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
         """Sum_i belief_i T_ij: where the belief moves in one step."""
-        out = np.zeros(len(self.positions))
-        for rows in self._blocks():
-            kernel = self._kernel(rows, dt_s, displacement)
-            out += (belief[rows] / kernel.sum(axis=1)) @ kernel
+        rows, cols, weights, totals = self._weights(dt_s, displacement)
+        reaching = totals > 0  # with a displacement, a state may move off the map: its mass restarts
+        share = np.divide(belief, totals, out=np.zeros_like(belief), where=reaching)
+        out = np.bincount(cols, share[rows] * weights, minlength=len(belief))
         restart = self.motion.restart_p
-        return (1 - restart) * out + restart * belief.sum() / len(out)
+        lost = belief[~reaching].sum()
+        return (1 - restart) * out + (restart * belief.sum() + (1 - restart) * lost) / len(out)
 
     def pull(self, message: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
         """Sum_j T_ij message_j: the backward message through one step."""
-        out = np.empty(len(self.positions))
-        for rows in self._blocks():
-            kernel = self._kernel(rows, dt_s, displacement)
-            out[rows] = (kernel @ message) / kernel.sum(axis=1)
+        rows, cols, weights, totals = self._weights(dt_s, displacement)
+        sums = np.bincount(rows, weights * message[cols], minlength=len(message))
+        out = np.divide(sums, totals, out=np.full_like(message, message.mean()), where=totals > 0)
         restart = self.motion.restart_p
         return (1 - restart) * out + restart * message.mean()
 
@@ -116,8 +162,15 @@ def fix(positions: np.ndarray, belief: np.ndarray) -> Fix:
 class TrackFilter:
     """Online forward filter: `step` one frame at a time, memory O(N)."""
 
-    def __init__(self, positions: np.ndarray, motion: MotionModel, temperature: float) -> None:
-        self.transition = Transition(positions, motion)
+    def __init__(
+        self,
+        positions: np.ndarray,
+        motion: MotionModel,
+        temperature: float,
+        transition: Transition | None = None,
+    ) -> None:
+        """`transition`: one over the same positions and motion, shared with other tracks (its cache)."""
+        self.transition = transition or Transition(positions, motion)
         self.temperature = temperature
         self.belief = np.full(len(positions), 1 / len(positions))
         self.frames = 0

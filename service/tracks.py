@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 
 from index.live import LiveGallery, LiveTrack
-from index.track import MotionModel
+from index.track import MotionModel, Transition
 from service.problems import Problem
 from service.settings import ServiceSettings
 
@@ -48,6 +48,7 @@ class TrackStore:
     def __init__(self, gallery: LiveGallery, settings: ServiceSettings) -> None:
         self.gallery, self.settings = gallery, settings
         self.motion = MotionModel(max_speed_m_s=settings.track_max_speed_m_s)
+        self.transition = Transition(gallery.plane.states, self.motion)  # one for all tracks
         self.tracks: dict[str, TrackEntry] = {}
         self.gone: OrderedDict[str, None] = OrderedDict()
 

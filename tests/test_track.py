@@ -115,3 +115,24 @@ def test_live_filter_takes_evidence_and_predicts_the_next_frame():
     sharp = point_evidence(POSITIONS, path[10], 15.0, MOTION.outlier_p)
     fix = track.step(0.6 + rng.normal(0, 0.02, len(POSITIONS)), DT, evidence=sharp)
     assert error(fix, path[10]) < 25
+
+
+def test_the_sparse_transition_equals_the_dense_kernel_it_truncates():
+    rng = np.random.default_rng(7)
+    positions = rng.uniform(-400, 400, (300, 2))  # an irregular gallery
+    motion = MotionModel(max_speed_m_s=12.0, sigma_m=20.0, restart_p=0.02)
+    belief = rng.random(300)
+    belief /= belief.sum()
+    transition = Transition(positions, motion)
+    for dt, move in ((3.0, None), (0.0, None), (5.0, (60.0, -30.0))):
+        start = positions + (move if move is not None else 0.0)
+        reach = 0.0 if move is not None else 12.0 * dt
+        d = np.linalg.norm(start[:, None] - positions[None], axis=2)
+        dense = np.exp(-0.5 * (np.maximum(d - reach, 0) / 20.0) ** 2)
+        totals = dense.sum(axis=1)
+        expected = 0.98 * (belief / totals) @ dense + 0.02 / 300
+        pulled = 0.98 * (dense @ belief) / totals + 0.02 * belief.mean()
+        got = transition.predict(belief, dt, move)
+        assert got == pytest.approx(expected, rel=1e-4, abs=1e-9)
+        assert got.sum() == pytest.approx(1.0)
+        assert transition.pull(belief, dt, move) == pytest.approx(pulled, rel=1e-4, abs=1e-9)
