@@ -12,7 +12,9 @@ per frame is split into describing a frame (the model + scoring every gallery it
 the filters.
 
 Usage: python bench/tracking.py --work DIR [--flights 4] [--seed 11] [--frame-size 480] [--json OUT]
-(DIR keeps the generated sets and indexes: a second run reuses them.)
+       [--only oblique|nadir|outliers ...] [--limit N]
+(DIR keeps the generated sets and indexes: a second run reuses them. `--only` / `--limit N` (the first N
+flights of each condition) make a short run, e.g. the quiet timing run of docs/benchmarks.md.)
 """
 
 from __future__ import annotations
@@ -177,7 +179,10 @@ def main() -> int:
     parser.add_argument("--frame-size", type=int, default=480)
     parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--only", action="append", choices=("oblique", "nadir", "outliers"))
+    parser.add_argument("--limit", type=int, default=0, help="the first N flights per condition (0: all)")
     args = parser.parse_args()
+    wanted = set(args.only or ("oblique", "nadir", "outliers"))
     if args.flights < 2:
         parser.error("--flights must be >= 2 (the outlier flight borrows frames of another flight)")
     oblique = args.work / "oblique"
@@ -187,12 +192,17 @@ def main() -> int:
         "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0),
     }
     embedder = Embedder.from_checkpoint(args.checkpoint, "cpu")
-    conditions: dict[str, dict] = {"oblique": {}, "nadir": {}, "outliers": {}}
+    conditions: dict[str, dict] = {c: {} for c in ("oblique", "nadir", "outliers") if c in wanted}
     for condition, root in (("oblique", oblique), ("nadir", nadir)):
-        for folder in sorted((root / "flights").iterdir()):
+        if condition not in wanted:
+            continue
+        folders = sorted((root / "flights").iterdir())
+        for folder in folders[: args.limit or None]:
             conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder)
             print(condition, folder.name, json.dumps(conditions[condition][folder.name]["metrics"]["fused"]))
-    conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], strangers_flight(oblique))
+    if "outliers" in wanted:
+        outliers = strangers_flight(oblique)
+        conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], outliers)
     results = {
         "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
         "conditions": conditions,
