@@ -6,6 +6,8 @@ gallery of the exported world cut into 140 m tiles every 35 m:
 - `nadir`: the same flights looking straight down (a world of its own: a nadir frame sees less ground);
 - `outliers`: the first oblique flight with every third frame replaced by a frame of another flight taken
   at least 300 m away (the truth stays where the drone was: the filter must not follow the stranger).
+The softmax temperature is fitted (`index.tracking.fit_temperature`) on two oblique flights over the
+world of `--calibrate-seed` (default 1, the demo model's first training world), not on the test world.
 Frames are `--frame-size` px (a real camera's frames are larger than the model's input; the model
 resizes, verification uses them whole). Every estimate is reported with `asa-track`'s metrics; the cost
 per frame is split into describing a frame (the model + scoring every gallery item), verification and
@@ -39,6 +41,7 @@ from index.track import MotionModel  # noqa: E402
 from index.tracking import (  # noqa: E402
     FrameVerifier,
     error_metrics,
+    fit_temperature,
     frame_scores,
     read_flight,
     recall_at_1,
@@ -47,7 +50,6 @@ from index.tracking import (  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
 from synth.cli import main as synth_main  # noqa: E402
 
-TEMPERATURE = 0.02
 ESTIMATES = ("per_frame", "refined", "fused")
 STRANGER_M = 300.0
 
@@ -103,7 +105,24 @@ def _metres(latlon: np.ndarray, row: dict[str, str]) -> float:
     return float(np.hypot(dlat, dlon))
 
 
-def run_flight(embedder: Embedder, index_dir: Path, folder: Path) -> dict:
+def calibrate(embedder: Embedder, root: Path, seed: int, frame_size: int) -> float:
+    """The temperature that best explains which top-10 tile is nearest the truth, over two oblique flights
+    of another world."""
+    index_dir = make_set(root, seed, 2, frame_size, 45.0)
+    index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
+    try:
+        scores, truths = [], []
+        for folder in sorted((root / "flights").iterdir()):
+            flight = read_flight(folder, folder / "poses.csv")
+            states = frame_scores(embedder, index, flight)
+            scores.append(states.scores)
+            truths.append(flight.truth)
+    finally:
+        index.close()
+    return fit_temperature(np.concatenate(scores), states.latlon, np.concatenate(truths))
+
+
+def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: float) -> dict:
     flight = read_flight(folder, folder / "poses.csv")
     index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
     try:
@@ -112,12 +131,12 @@ def run_flight(embedder: Embedder, index_dir: Path, folder: Path) -> dict:
         describe_s = time.perf_counter() - started
         motion = MotionModel()
         started = time.perf_counter()
-        plain = track_flight(states.latlon, states.scores, flight.times_s, TEMPERATURE, motion)
+        plain = track_flight(states.latlon, states.scores, flight.times_s, temperature, motion)
         filter_s = time.perf_counter() - started
         verifier = FrameVerifier(index, flight, states)
         started = time.perf_counter()
         refined = track_flight(
-            states.latlon, states.scores, flight.times_s, TEMPERATURE, motion, 10, verifier
+            states.latlon, states.scores, flight.times_s, temperature, motion, 10, verifier
         )
         refine_total_s = time.perf_counter() - started
     finally:
@@ -177,6 +196,9 @@ def main() -> int:
     parser.add_argument("--flights", type=int, default=4)
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--frame-size", type=int, default=480)
+    parser.add_argument(
+        "--calibrate-seed", type=int, default=1, help="world whose flights fit the temperature"
+    )
     parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--only", action="append", choices=("oblique", "nadir", "outliers"))
@@ -192,19 +214,22 @@ def main() -> int:
         "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0),
     }
     embedder = Embedder.from_checkpoint(args.checkpoint, "cpu")
+    temperature = calibrate(embedder, args.work / "calibration", args.calibrate_seed, args.frame_size)
+    print(f"temperature {temperature:g} (fitted on world seed {args.calibrate_seed})")
     conditions: dict[str, dict] = {c: {} for c in ("oblique", "nadir", "outliers") if c in wanted}
     for condition, root in (("oblique", oblique), ("nadir", nadir)):
         if condition not in wanted:
             continue
         folders = sorted((root / "flights").iterdir())
         for folder in folders[: args.limit or None]:
-            conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder)
+            conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder, temperature)
             print(condition, folder.name, json.dumps(conditions[condition][folder.name]["metrics"]["fused"]))
     if "outliers" in wanted:
         outliers = strangers_flight(oblique)
-        conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], outliers)
+        conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], outliers, temperature)
     results = {
         "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
+        "temperature": temperature,
         "conditions": conditions,
         "pooled": {c: pooled(list(rows.values())) for c, rows in conditions.items()},
     }
