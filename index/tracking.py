@@ -208,12 +208,16 @@ def error_metrics(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float |
     }
 
 
-def recall_at_1(top1: np.ndarray, latlon: np.ndarray, truth: np.ndarray) -> float:
-    """Percent of frames whose first-ranked state is the state nearest their true centre."""
+def recall_at_1(
+    top1: np.ndarray, latlon: np.ndarray, truth: np.ndarray, within_m: float | None = None
+) -> float:
+    """Percent of frames whose first-ranked state lies within `within_m` of their true centre (default: the
+    gallery's stride, so one of the few tiles centred nearest the truth counts, as in a sparse gallery the
+    one tile of the place does)."""
     plane = Plane(latlon)
-    truth_xy = plane.from_latlon(truth)
-    nearest = np.argmin(((truth_xy[:, None, :] - plane.states[None]) ** 2).sum(axis=2), axis=1)
-    return float(100 * (np.asarray(top1) == nearest).mean())
+    radius = plane.spacing_m if within_m is None else within_m
+    d = np.linalg.norm(plane.states[np.asarray(top1)] - plane.from_latlon(truth), axis=1)
+    return float(100 * (d <= radius).mean())
 
 
 def fit_temperature(scores: np.ndarray, latlon: np.ndarray, truth: np.ndarray, top_k: int = 10) -> float:
