@@ -87,19 +87,27 @@ class LiveTrack:
     def last_time_s(self) -> float | None:
         return self.history[-1].time_s if self.history else None
 
-    def step(self, descriptor: np.ndarray, image: np.ndarray | None, time_s: float) -> LiveFix:
-        """Fold in one frame: its unit descriptor [dim], its pixels (None: no verification), its time."""
+    def step(
+        self,
+        descriptor: np.ndarray,
+        image: np.ndarray | None,
+        time_s: float,
+        displacement: tuple[float, float] | None = None,
+    ) -> LiveFix:
+        """Fold in one frame: its unit descriptor [dim], its pixels (None: no verification), its time and,
+        when the autopilot reports it, its (east, north) displacement in metres since the previous frame."""
         last = self.last_time_s
         if last is not None and time_s < last:
             raise IndexConfigError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
         dt = None if last is None else time_s - last
         scores = self.gallery.vectors @ np.asarray(descriptor, dtype=np.float32)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
-        point = self._verify(image, scores, order, dt) if image is not None else None
+        move = displacement if self.frames else None
+        point = self._verify(image, scores, order, dt, move) if image is not None else None
         evidence = None
         if point is not None:
             evidence = point_evidence(self.gallery.plane.states, point, STATE_SIGMA_M, self.motion.outlier_p)
-        fix = self.filter.step(scores, dt, evidence=evidence)
+        fix = self.filter.step(scores, dt, move, evidence=evidence)
         if point is not None:
             self._recent.append((time_s, point, VERIFIED_SIGMA_M))
         else:
@@ -123,14 +131,14 @@ class LiveTrack:
         self.history.append(live)
         return live
 
-    def _verify(self, image: np.ndarray, scores: np.ndarray, order: np.ndarray, dt: float | None):
+    def _verify(self, image: np.ndarray, scores: np.ndarray, order: np.ndarray, dt: float | None, move):
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
         if self._kalman is not None and dt is not None:
             ahead, radius = self._kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:
-                grid = self.filter.predict(dt)
+                grid = self.filter.predict(dt, move)
                 ahead, radius = np.array([grid.east, grid.north]), grid.radius_m
             if radius <= PREDICTION_RADIUS_M:
                 lat, lon = plane.to_latlon(ahead[None])[0]

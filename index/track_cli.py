@@ -80,7 +80,14 @@ def run(args: argparse.Namespace) -> int:
         motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
         verifier = FrameVerifier(index, flight, states) if args.refine else None
         estimates = track_flight(
-            states.latlon, states.scores, flight.times_s, temperature, motion, args.top_k, verifier
+            states.latlon,
+            states.scores,
+            flight.times_s,
+            temperature,
+            motion,
+            args.top_k,
+            verifier,
+            flight.displacements,
         )
     finally:
         index.close()

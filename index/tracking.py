@@ -11,14 +11,17 @@ Three estimates per frame of the image-centre ground point:
   (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a constant-velocity Kalman
   smoother (`index.kalman`) through the fixes and the grid filter's positions of the other frames gives
   the final track in metres.
-Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it) or from the
-file order at `frame_interval_s`.
+Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it), else from
+the frames' EXIF capture times (all of them, never going back), else from the file order at
+`frame_interval_s`.
 """
 
 from __future__ import annotations
 
 import csv
+import warnings
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +30,8 @@ from pyproj import Geod
 
 from index.embed import Embedder
 from index.errors import IndexConfigError
+from index.flights import FlightRecordWarning
+from index.flights import read_flight as flight_records
 from index.gallery import GalleryIndex
 from index.kalman import grid_fix_sigma, kalman_track
 from index.locate import Plane, posterior, weighted_position
@@ -47,6 +52,7 @@ class FlightFrames:
     paths: list[Path]
     times_s: np.ndarray
     truth: np.ndarray | None  # [n, 2] (lat, lon) of the image-centre ground points, when known
+    displacements: list[tuple[float, float] | None] | None = None  # autopilot (east, north) m since the last
 
 
 def read_flight(folder: Path, truth_csv: Path | None = None, frame_interval_s: float = 1.0) -> FlightFrames:
@@ -67,7 +73,9 @@ def read_flight(folder: Path, truth_csv: Path | None = None, frame_interval_s: f
     if rows and all("time_s" in rows[p.name] for p in paths):
         times = np.array([float(rows[p.name]["time_s"]) for p in paths])
     else:
-        times = np.arange(len(paths)) * frame_interval_s
+        times = exif_times(folder, paths)
+        if times is None:
+            times = np.arange(len(paths)) * frame_interval_s
     truth = None
     if truth_csv is not None:
         if not all({"centre_lat", "centre_lon"} <= set(rows[p.name]) for p in paths):
@@ -77,7 +85,26 @@ def read_flight(folder: Path, truth_csv: Path | None = None, frame_interval_s: f
         truth = np.array(
             [[float(rows[p.name]["centre_lat"]), float(rows[p.name]["centre_lon"])] for p in paths]
         )
-    return FlightFrames(paths, times, truth)
+    moves = None
+    if rows and all({"east_m", "north_m"} <= set(rows[p.name]) for p in paths):
+        moves = [(float(rows[p.name]["east_m"]), float(rows[p.name]["north_m"])) for p in paths]
+    return FlightFrames(paths, times, truth, moves)
+
+
+def exif_times(folder: Path, paths: list[Path]) -> np.ndarray | None:
+    """Seconds since the first frame from the frames' EXIF capture times (`index.flights`' rules:
+    DateTimeOriginal with sub-seconds), or None unless every frame has one and they never go back."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlightRecordWarning)  # unreadable files are simply not timed
+        records = {Path(r.path).name: r for r in flight_records(folder)}
+    stamps = [records[p.name].timestamp if p.name in records else None for p in paths]
+    if not all(stamps):
+        return None
+    moments = [datetime.fromisoformat(s) for s in stamps]
+    if len({m.tzinfo is None for m in moments}) > 1:
+        return None  # some with an offset, some camera-local: not comparable
+    seconds = np.array([(m - moments[0]).total_seconds() for m in moments])
+    return seconds if np.all(np.diff(seconds) >= 0) else None
 
 
 def gallery_states(index: GalleryIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -137,10 +164,12 @@ def track_flight(
     motion: MotionModel,
     top_k: int = 10,
     verifier: FrameVerifier | None = None,
+    displacements: list[tuple[float, float] | None] | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-frame, refined and fused (lat, lon) estimates [frames, 2], `<name>_radius_m` [frames] for the
     refined and fused ones, `top1` [frames] (the state ranked first) and, with a `verifier`,
-    `refined_verified` / `fused_verified` [frames] bool and `reranked_top1` (first after verification)."""
+    `refined_verified` / `fused_verified` [frames] bool and `reranked_top1` (first after verification).
+    `displacements`: the autopilot's (east, north) metres from each frame's predecessor, when known."""
     order = np.argsort(-scores, axis=1, kind="stable")[:, :top_k]
     out = {"per_frame": latlon[order[:, 0]], "top1": order[:, 0]}
     if verifier is None:
@@ -156,7 +185,7 @@ def track_flight(
     out["refined_radius_m"] = np.array([e.radius_m for e in refined])
     plane = Plane(latlon)
     dts = np.diff(times_s, prepend=times_s[0])
-    fixes = smooth(plane.states, list(scores), list(dts), motion, temperature)
+    fixes = smooth(plane.states, list(scores), list(dts), motion, temperature, displacements)
     if verifier is None:
         out["fused"] = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
         out["fused_radius_m"] = np.array([f.radius_m for f in fixes])
@@ -175,7 +204,7 @@ def track_flight(
             else None
             for t in range(len(fixes))
         ]
-        fixes = smooth(plane.states, list(scores), list(dts), motion, temperature, evidence=evidence)
+        fixes = smooth(plane.states, list(scores), list(dts), motion, temperature, displacements, evidence)
     track = _continuous(fixes, verified, times_s, plane.spacing_m)
     out["fused"] = plane.to_latlon(track.positions)
     out["fused_radius_m"] = track.radii_m

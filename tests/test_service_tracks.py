@@ -122,8 +122,9 @@ def test_a_flight_posted_frame_by_frame_is_tracked_in_metres(server, flight_worl
     earlier = {**pose_params(last), "time_s": "0"}
     image = frames(flight_world)[0][0]
     assert_problem(server.post(f"/tracks/{track}/frames", params=earlier, content=image, headers=KEYS), 422)
-    partial = {"altitude_m": "80"}
-    assert_problem(server.post(f"/tracks/{track}/frames", params=partial, content=image, headers=KEYS), 422)
+    for partial in ({"altitude_m": "80"}, {"east_m": "30"}):  # a pose or a displacement needs all its parts
+        answer = server.post(f"/tracks/{track}/frames", params=partial, content=image, headers=KEYS)
+        assert_problem(answer, 422)
     assert_problem(server.post(f"/tracks/{track}/frames", content=b"not an image", headers=KEYS), 415)
     assert server.delete(f"/tracks/{track}", headers=KEYS).status_code == 204
     assert_problem(server.get(f"/tracks/{track}", headers=KEYS), 410)

@@ -138,3 +138,37 @@ def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
     assert metrics["fused"]["median_m"] < 10 and metrics["fused"]["within_50m"] == 100
     assert metrics["refined"]["mean_m"] <= metrics["per_frame"]["mean_m"]
     assert all("verified" in frame["fused"] for frame in report["frames"])
+
+
+def test_frame_times_come_from_exif_when_no_pose_table_gives_them(tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "exif"
+    folder.mkdir()
+    stamps = [("2026:12:15 06:30:01", "25"), ("2026:12:15 06:30:04", "75"), ("2026:12:15 06:30:07", "00")]
+    for k, (stamp, sub) in enumerate(stamps):
+        exif = Image.Exif()
+        exif.get_ifd(0x8769).update({0x9003: stamp, 0x9291: sub})
+        Image.new("RGB", (32, 24), (90, 120, 30)).save(folder / f"f{k}.jpg", exif=exif)
+    assert read_flight(folder).times_s == pytest.approx([0.0, 3.5, 5.75])
+    exif = Image.Exif()
+    exif.get_ifd(0x8769).update({0x9003: "2026:12:15 06:29:00"})  # a frame before the first
+    Image.new("RGB", (32, 24)).save(folder / "f3.jpg", exif=exif)
+    assert read_flight(folder, frame_interval_s=2.0).times_s.tolist() == [0.0, 2.0, 4.0, 6.0]  # file order
+
+
+def test_autopilot_displacements_carry_the_track_through_frames_that_match_nothing():
+    rng = np.random.default_rng(8)
+    grid = np.arange(-350, 351, 35.0)
+    east, north = (v.ravel() for v in np.meshgrid(grid, grid))
+    latlon = np.array([moved(LAT0, LON0, e, n) for e, n in zip(east, north, strict=True)])
+    path = np.array([[-200.0 + 30 * t, 40.0 + 10 * t] for t in range(12)])
+    scores = [0.6 + rng.normal(0, 0.01, len(east)) for _ in path]  # no frame matches anything ...
+    d = np.hypot(east - path[0, 0], north - path[0, 1])
+    scores[0] = 0.6 + 0.3 * np.exp(-((d / 40) ** 2))  # ... but the first
+    moves = [None] + [tuple(step) for step in np.diff(path, axis=0)]
+    truth = np.array([moved(LAT0, LON0, e, n) for e, n in path])
+    args = (latlon, np.array(scores), np.arange(12) * 3.0, 0.02, MotionModel(15.0))
+    blind = error_metrics(track_flight(*args)["fused"], truth)
+    guided = error_metrics(track_flight(*args, displacements=moves)["fused"], truth)
+    assert guided["p95_m"] < 40 and guided["mean_m"] < blind["mean_m"] / 2, (guided, blind)

@@ -41,6 +41,12 @@ FrameTime = Annotated[
     ),
 ]
 Verify = Annotated[bool, Query(description="verify the frame against the gallery's pixels (needs OpenCV)")]
+Move = Annotated[
+    float | None,
+    Query(
+        ge=-1e5, le=1e5, description="the autopilot's displacement since the previous frame (m); both or none"
+    ),
+]
 
 
 def store(request: Request) -> TrackStore:
@@ -73,9 +79,14 @@ async def add_frame(
     heading_deg: Heading = None,
     pitch_deg: Pitch = None,
     verify: Verify = True,
+    east_m: Move = None,
+    north_m: Move = None,
 ) -> GeoJSONResponse:
     pose = CameraPose(altitude_m, heading_deg, pitch_deg)
     pose.given()  # 422 for a partial pose, before the upload is read
+    if (east_m is None) != (north_m is None):
+        raise Problem(422, "Invalid request", "a displacement needs both east_m and north_m")
+    move = (east_m, north_m) if east_m is not None else None
     if verify:
         require_refinement()
     entry = store(request).get(track_id, caller)
@@ -86,7 +97,7 @@ async def add_frame(
     answer = await loaded.batcher.submit(tensor, loaded.satellite, 1)
     async with entry.lock:
         at = time_s if time_s is not None else time.monotonic() - entry.opened
-        fix = await _step(loaded, entry.track, answer.descriptor, pixels, at)
+        fix = await _step(loaded, entry.track, answer.descriptor, pixels, at, move)
         entry.remember(received, altitude_m, settings.track_max_frames)
         entry.last_seen = time.monotonic()
     return GeoJSONResponse(frame_feature(loaded, fix, pose))
@@ -135,10 +146,10 @@ async def delete_track(request: Request, loaded: LoadedDep, caller: CallerDep, t
     return Response(status_code=204)
 
 
-async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float) -> LiveFix:
+async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float, move) -> LiveFix:
     loop = asyncio.get_running_loop()
     try:
-        return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at)
+        return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at, move)
     except IndexConfigError as exc:  # a frame time before the previous one's
         raise Problem(422, "Invalid request", str(exc)) from None
 
