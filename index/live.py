@@ -26,6 +26,7 @@ from index.records import GalleryRecord
 from index.refine import VERIFIED_SIGMA_M, GalleryVerifier
 from index.track import MotionModel, TrackFilter, Transition, point_evidence
 from index.tracking import STATE_SIGMA_M, gallery_states
+from index.verify import features
 
 KALMAN_FRAMES = 30  # fixes the live Kalman filter runs over (its memory)
 PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
@@ -135,6 +136,7 @@ class LiveTrack:
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
+        image = features(image)  # once, for both attempts
         if self._kalman is not None and dt is not None:
             ahead, radius = self._kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:

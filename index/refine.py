@@ -27,7 +27,7 @@ from rasterio.transform import Affine
 from index.geotiff import GroundPatch, read_ground
 from index.locate import R95, local_plane, posterior, weighted_position
 from index.records import GalleryRecord
-from index.verify import verify
+from index.verify import Features, features, verify
 
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
@@ -68,14 +68,14 @@ def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: floa
     return reference_of(record)
 
 
-def verified_fix(query: np.ndarray, reference: GroundPatch) -> VerifiedFix | None:
+def verified_fix(query: np.ndarray | Features, reference: GroundPatch) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
-    falls on the reference."""
+    falls on the reference. `query`: an image or its `index.verify.features`."""
+    query = features(query)
     result = verify(query, reference.image)
     if not result.succeeded:
         return None
-    height, width = query.shape[:2]
-    x, y = result.map((width - 1) / 2, (height - 1) / 2)
+    x, y = result.map((query.width - 1) / 2, (query.height - 1) / 2)
     rows, cols = reference.image.shape[:2]
     if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
         return None
@@ -84,7 +84,7 @@ def verified_fix(query: np.ndarray, reference: GroundPatch) -> VerifiedFix | Non
 
 
 def refine_candidates(
-    query: np.ndarray,
+    query: np.ndarray | Features,
     records: Sequence[GalleryRecord],
     scores: Sequence[float],
     temperature: float,
@@ -95,9 +95,13 @@ def refine_candidates(
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
     fixes: dict[int, VerifiedFix] = {}
+    query_features = None  # computed once, for the first candidate that has pixels
     for i, record in enumerate(records[:verify_top]):
         reference = reference_of(record)
-        if reference is not None and (found := verified_fix(query, reference)) is not None:
+        if reference is None:
+            continue
+        query_features = query_features or features(query)
+        if (found := verified_fix(query_features, reference)) is not None:
             fixes[i] = found
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     order = (*verified, *(i for i in range(len(records)) if i not in fixes))
@@ -126,7 +130,7 @@ class GalleryVerifier:
         self.seconds = 0.0  # spent verifying (candidates and around positions)
 
     def candidates(
-        self, image: np.ndarray, order: Sequence[int], scores: np.ndarray, temperature: float
+        self, image: np.ndarray | Features, order: Sequence[int], scores: np.ndarray, temperature: float
     ) -> Refinement:
         """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
         started = time.perf_counter()
@@ -135,7 +139,7 @@ class GalleryVerifier:
         self.seconds += time.perf_counter() - started
         return result
 
-    def around(self, image: np.ndarray, lat: float, lon: float) -> VerifiedFix | None:
+    def around(self, image: np.ndarray | Features, lat: float, lon: float) -> VerifiedFix | None:
         """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon)."""
         started = time.perf_counter()
         nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # degrees: only nearby

@@ -93,23 +93,41 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def verify(query: np.ndarray, reference: np.ndarray) -> Verification:
-    """Match an RGB (or grey) query image against a reference orthophoto window, both uint8 arrays."""
+@dataclass(frozen=True)
+class Features:
+    """An image's SIFT keypoints ([n, 2] pixel positions) and descriptors ([n, 128]), and its size:
+    computed once for a query verified against several references."""
+
+    points: np.ndarray
+    descriptors: np.ndarray | None
+    width: int
+    height: int
+
+
+def features(image: np.ndarray | Features) -> Features:
+    """SIFT features of an RGB (or grey) uint8 image (a `Features` passes through)."""
+    if isinstance(image, Features):
+        return image
     cv2 = _cv2()
-    sift = cv2.SIFT_create(nfeatures=MAX_FEATURES)
-    query = np.asarray(query)
-    height, width = query.shape[:2]
-    kq, dq = sift.detectAndCompute(_grey(query), None)
-    kr, dr = sift.detectAndCompute(_grey(reference), None)
-    if dq is None or dr is None or len(kq) < 4 or len(kr) < 4:
-        return Verification(0, 0, None)
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dq, dr, k=2)
+    image = np.asarray(image)
+    keypoints, descriptors = cv2.SIFT_create(nfeatures=MAX_FEATURES).detectAndCompute(_grey(image), None)
+    points = np.float32([k.pt for k in keypoints]).reshape(-1, 2)
+    return Features(points, descriptors, image.shape[1], image.shape[0])
+
+
+def verify(query: np.ndarray | Features, reference: np.ndarray | Features) -> Verification:
+    """Match a query (an RGB or grey uint8 image, or its `features`) against a reference orthophoto."""
+    cv2 = _cv2()
+    q, r = features(query), features(reference)
+    if q.descriptors is None or r.descriptors is None or len(q.points) < 4 or len(r.points) < 4:
+        return Verification(0, 0, None, q.width, q.height)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(q.descriptors, r.descriptors, k=2)
     good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < RATIO * p[1].distance]
     if len(good) < 4:
-        return Verification(0, len(good), None)
-    src = np.float32([kq[m.queryIdx].pt for m in good]).reshape(-1, 1, 2)
-    dst = np.float32([kr[m.trainIdx].pt for m in good]).reshape(-1, 1, 2)
+        return Verification(0, len(good), None, q.width, q.height)
+    src = q.points[[m.queryIdx for m in good]].reshape(-1, 1, 2)
+    dst = r.points[[m.trainIdx for m in good]].reshape(-1, 1, 2)
     homography, mask = cv2.findHomography(src, dst, cv2.RANSAC, RANSAC_PX)
     if homography is None:
-        return Verification(0, len(good), None, width, height)
-    return Verification(int(mask.sum()), len(good), homography, width, height)
+        return Verification(0, len(good), None, q.width, q.height)
+    return Verification(int(mask.sum()), len(good), homography, q.width, q.height)
