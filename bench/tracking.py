@@ -9,9 +9,10 @@ gallery of the exported world cut into 140 m tiles every 35 m:
 The softmax temperature is fitted (`index.tracking.fit_temperature`) on two oblique flights over the
 world of `--calibrate-seed` (default 1, the demo model's first training world), not on the test world.
 Frames are `--frame-size` px (a real camera's frames are larger than the model's input; the model
-resizes, verification uses them whole). Every estimate is reported with `asa-track`'s metrics; the cost
-per frame is split into describing a frame (the model + scoring every gallery item), verification and
-the filters.
+resizes, verification uses them whole). Every estimate is reported with `asa-track`'s metrics, and the
+flight replayed frame by frame through a live track (`index.live`, what `/tracks` runs: online, no
+smoothing) too; the cost per frame is split into describing a frame (the model + scoring every gallery
+item), verification, the filters, and a live track's step.
 
 Usage: python bench/tracking.py --work DIR [--flights 4] [--seed 11] [--frame-size 480] [--json OUT]
        [--only oblique|nadir|outliers ...] [--limit N]
@@ -37,6 +38,7 @@ sys.path.insert(0, str(REPO))
 from index.cli import main as index_main  # noqa: E402
 from index.embed import Embedder  # noqa: E402
 from index.gallery import GalleryIndex  # noqa: E402
+from index.live import LiveGallery, LiveTrack  # noqa: E402
 from index.track import MotionModel  # noqa: E402
 from index.tracking import (  # noqa: E402
     FrameVerifier,
@@ -139,6 +141,10 @@ def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: f
             states.latlon, states.scores, flight.times_s, temperature, motion, 10, verifier
         )
         refine_total_s = time.perf_counter() - started
+        gallery = LiveGallery(index)  # loaded once at a server's start-up: not part of a frame's cost
+        started = time.perf_counter()
+        live = live_replay(gallery, flight, states, temperature, motion, verifier)
+        live_s = time.perf_counter() - started
     finally:
         index.close()
     n = len(flight.paths)
@@ -146,6 +152,7 @@ def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: f
         "frames": n,
         "retrieval_only": {k: error_metrics(plain[k], flight.truth) for k in ("refined", "fused")},
         "metrics": {k: error_metrics(refined[k], flight.truth) for k in ESTIMATES},
+        "live": error_metrics(live, flight.truth),
         "verified_percent": {
             "candidates": float(100 * refined["refined_verified"].mean()),
             "fused": float(100 * refined["fused_verified"].mean()),
@@ -157,9 +164,21 @@ def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: f
             "grid_filter": 1000 * filter_s / n,
             "verification": 1000 * verifier.seconds / n,
             "refined_filters": 1000 * (refine_total_s - verifier.seconds) / n,
+            "live_step": 1000 * live_s / n,
         },
     }
     return row
+
+
+def live_replay(gallery, flight, states, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
+    """The flight replayed frame by frame through a live track (`index.live`, what `/tracks` runs):
+    [frames, 2] its online estimates (each frame's time includes reading it from disk)."""
+    track = LiveTrack(gallery, motion, temperature, max_frames=len(flight.paths))
+    out = []
+    for t, descriptor in enumerate(states.descriptors):
+        fix = track.step(descriptor, verifier.image(t), float(flight.times_s[t]))
+        out.append((fix.lat, fix.lon))
+    return np.array(out)
 
 
 def pooled(rows: list[dict]) -> dict:
@@ -223,7 +242,10 @@ def main() -> int:
         folders = sorted((root / "flights").iterdir())
         for folder in folders[: args.limit or None]:
             conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder, temperature)
-            print(condition, folder.name, json.dumps(conditions[condition][folder.name]["metrics"]["fused"]))
+            row = conditions[condition][folder.name]
+            print(
+                condition, folder.name, json.dumps(row["metrics"]["fused"]), "live", json.dumps(row["live"])
+            )
     if "outliers" in wanted:
         outliers = strangers_flight(oblique)
         conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], outliers, temperature)

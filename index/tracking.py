@@ -126,6 +126,7 @@ class FlightScores:
     ids: np.ndarray  # [N] gallery ids of the positioned items (the filter's states)
     latlon: np.ndarray  # [N, 2]
     scores: np.ndarray  # [frames, N] cosine scores of every frame against every state
+    descriptors: np.ndarray  # [frames, dim] the frames' unit descriptors
 
 
 def frame_scores(embedder: Embedder, index: GalleryIndex, flight: FlightFrames) -> FlightScores:
@@ -135,7 +136,7 @@ def frame_scores(embedder: Embedder, index: GalleryIndex, flight: FlightFrames) 
     descriptors = np.concatenate(
         [describe_files(embedder, paths[i : i + BATCH]) for i in range(0, len(paths), BATCH)]
     )
-    return FlightScores(ids, latlon, descriptors @ vectors.T)  # both unit-norm
+    return FlightScores(ids, latlon, descriptors @ vectors.T, descriptors)  # both unit-norm
 
 
 class FrameVerifier(GalleryVerifier):
