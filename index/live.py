@@ -6,8 +6,8 @@ Per frame:
 1. scores of the frame's descriptor against every positioned gallery item (`LiveGallery`, loaded once);
 2. verification: around the filter's prediction when it is sure enough (`PREDICTION_RADIUS_M`), else
    against the frame's own top candidates; a verified fix becomes sharp evidence for the grid filter;
-3. the grid filter's step, then the Kalman filter over the last `KALMAN_FRAMES` fixes (verified fixes
-   with their small spread, the grid filter's positions with theirs).
+3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
+   the grid filter's position with its own; a fix far from the prediction is gated out).
 Memory per track: one belief over the gallery's items and a bounded history.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
-from index.kalman import KalmanTrack, grid_fix_sigma, kalman_track
+from index.kalman import KalmanFilter, grid_fix_sigma
 from index.locate import Plane
 from index.records import GalleryRecord
 from index.refine import VERIFIED_SIGMA_M, GalleryVerifier
@@ -28,7 +28,6 @@ from index.track import MotionModel, TrackFilter, Transition, point_evidence
 from index.tracking import STATE_SIGMA_M, gallery_states
 from index.verify import features
 
-KALMAN_FRAMES = 30  # fixes the live Kalman filter runs over (its memory)
 PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
 
@@ -80,8 +79,7 @@ class LiveTrack:
         self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
         self.verifier = gallery.verifier()
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
-        self._recent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=KALMAN_FRAMES)
-        self._kalman: KalmanTrack | None = None
+        self.kalman = KalmanFilter()
         self.frames = 0
 
     @property
@@ -110,22 +108,21 @@ class LiveTrack:
             evidence = point_evidence(self.gallery.plane.states, point, STATE_SIGMA_M, self.motion.outlier_p)
         fix = self.filter.step(scores, dt, move, evidence=evidence)
         if point is not None:
-            self._recent.append((time_s, point, VERIFIED_SIGMA_M))
+            used = self.kalman.step(time_s, point, VERIFIED_SIGMA_M).used
         else:
             sigma = grid_fix_sigma(fix.radius_m, self.gallery.spacing_m, VERIFIED_SIGMA_M)
-            self._recent.append((time_s, np.array([fix.east, fix.north]), sigma))
-        times, points, sigmas = (np.array(v) for v in zip(*self._recent, strict=True))
-        track = self._kalman = kalman_track(times, points, sigmas, smooth=False)
-        lat, lon = self.gallery.plane.to_latlon(track.positions[-1:])[0]
+            self.kalman.step(time_s, np.array([fix.east, fix.north]), sigma)
+            used = False
+        lat, lon = self.gallery.plane.to_latlon(self.kalman.position[None])[0]
         self.frames += 1
         live = LiveFix(
             frame=self.frames,
             time_s=time_s,
             lat=float(lat),
             lon=float(lon),
-            radius_m=float(track.radii_m[-1]),
+            radius_m=self.kalman.radius_m,
             confidence=fix.confidence,
-            verified=point is not None and bool(track.used[-1]),
+            verified=bool(used),
             candidates=tuple(int(self.gallery.ids[i]) for i in order),
             scores=tuple(float(scores[i]) for i in order),
         )
@@ -137,8 +134,8 @@ class LiveTrack:
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
         image = features(image)  # once, for both attempts
-        if self._kalman is not None and dt is not None:
-            ahead, radius = self._kalman.predict(dt)
+        if self.kalman.x is not None and dt is not None:
+            ahead, radius = self.kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:
                 grid = self.filter.predict(dt, move)
                 ahead, radius = np.array([grid.east, grid.north]), grid.radius_m

@@ -66,3 +66,17 @@ def test_filtering_alone_uses_only_the_past():
 def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="as many"):
         kalman_track(np.arange(3.0), np.zeros((2, 2)), np.ones(3))
+
+
+def test_a_wrong_start_is_abandoned_when_fixes_keep_disagreeing_with_it():
+    from index.kalman import REINIT_AFTER, KalmanFilter
+
+    path = turning_path(12)
+    kf = KalmanFilter()
+    assert kf.step(0.0, path[0] + (500.0, 0.0), 3.0).used  # a precise but wrong first fix
+    used = [kf.step(t * DT, path[t], 3.0).used for t in range(1, 12)]
+    assert not any(used[: REINIT_AFTER - 1])  # the first disagreeing fixes are gated out ...
+    assert all(used[2 * REINIT_AFTER :])  # ... and within a few frames the track follows them
+    assert np.linalg.norm(kf.position - path[-1]) < 5.0
+    ahead, radius = kf.predict(DT)
+    assert radius > kf.radius_m and np.linalg.norm(ahead - (2 * path[-1] - path[-2])) < 10.0
