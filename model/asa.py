@@ -9,6 +9,7 @@ and patches; the only Python loop is over k-means rounds.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import torch
@@ -129,6 +130,48 @@ def uniform_chunks(q: Tensor, num_parts: int) -> Tensor:
     return (position // chunk).clamp(max=num_parts - 1)
 
 
+@dataclass(frozen=True)
+class PartMaps:
+    """How ASA splits one batch of patches into parts: what `aggregate_parts` weighs and what
+    `model.explain` draws. `weights[b, k]` sums to 1 over the patches."""
+
+    semantic: Tensor  # [B, N] Q, the semantic value of each patch (eq. 4)
+    assignment: Tensor  # [B, N] the part of each patch (k-means, or the uniform split)
+    anchors: Tensor | None  # [B, K] each part's anchor patch (None for `uniform`)
+    weights: Tensor  # [B, K, N] each part's weights over the patches: A_k (soft) or its membership
+
+
+def part_maps(
+    patches: Tensor,
+    num_parts: int,
+    strategy: Strategy = "soft",
+    alpha: float = 1.0,
+    beta: float = 0.0,
+    iters: int = 50,
+) -> PartMaps:
+    """The part structure of float32 patch tokens [B, N, D] (see `aggregate_parts`)."""
+    q = semantic_values(patches.detach())
+    if strategy == "uniform":
+        assign = uniform_chunks(q, num_parts)
+        weights = _membership(assign, num_parts, patches.dtype)
+        return PartMaps(q, assign, None, weights / weights.sum(dim=2, keepdim=True))
+    centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters))
+    anchors = anchor_indices(q, centres)
+    if strategy == "kmeans-hard":
+        weights = _membership(assign, num_parts, patches.dtype)
+        empty = weights.sum(dim=2) == 0  # an empty cluster: its anchor patch alone
+        weights = torch.where(
+            empty.unsqueeze(-1), nn.functional.one_hot(anchors, q.shape[1]).to(weights.dtype), weights
+        )
+    else:
+        weights = soft_attention(patches, anchors, alpha, beta)  # [B, K, N]
+    return PartMaps(q, assign, anchors, weights / weights.sum(dim=2, keepdim=True))
+
+
+def _membership(assign: Tensor, num_parts: int, dtype: torch.dtype) -> Tensor:
+    return nn.functional.one_hot(assign, num_parts).to(dtype).transpose(1, 2)  # [B, K, N]
+
+
 def aggregate_parts(
     tokens: Tensor,
     num_parts: int,
@@ -150,20 +193,8 @@ def aggregate_parts(
         raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
     with torch.autocast(device_type=tokens.device.type, enabled=False):
         patches = tokens.to(torch.promote_types(tokens.dtype, torch.float32))
-        q = semantic_values(patches.detach())
-        if strategy == "uniform":
-            parts, _ = masked_mean(patches, uniform_chunks(q, num_parts), num_parts)
-            return parts.to(tokens.dtype)
-        centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters))
-        anchors = anchor_indices(q, centres)
-        if strategy == "kmeans-hard":
-            means, counts = masked_mean(patches, assign, num_parts)
-            anchor_tokens = patches.gather(1, anchors.unsqueeze(-1).expand(-1, -1, patches.shape[-1]))
-            parts = torch.where(counts.unsqueeze(-1) > 0, means, anchor_tokens)
-        else:
-            attention = soft_attention(patches, anchors, alpha, beta)  # [B, K, N]
-            parts = torch.einsum("bkn,bnd->bkd", attention, patches) / attention.sum(dim=2, keepdim=True)
-        return parts.to(tokens.dtype)
+        maps = part_maps(patches, num_parts, strategy, alpha, beta, iters)
+        return torch.einsum("bkn,bnd->bkd", maps.weights, patches).to(tokens.dtype)
 
 
 class AdaptiveSemanticAggregation(nn.Module):

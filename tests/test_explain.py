@@ -1,0 +1,63 @@
+"""model.explain: ASA's part maps of the committed demo model, their heat-map overlays and asa-explain."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from index.embed import Embedder
+from model.asa import aggregate_parts
+from model.checkpoint import DEMO_CHECKPOINT
+from model.explain import as_json, colour, explain, panels
+
+
+@pytest.fixture(scope="module")
+def embedder() -> Embedder:
+    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+
+
+def photo(seed: int, size: int = 200) -> Image.Image:
+    rng = np.random.default_rng(seed)
+    base = np.zeros((size, size, 3), np.uint8)
+    base[: size // 2] = (40, 120, 40)  # a field above, a road below, some noise
+    base[size // 2 :] = (150, 150, 150)
+    return Image.fromarray(np.clip(base + rng.normal(0, 20, base.shape), 0, 255).astype(np.uint8))
+
+
+def test_the_part_maps_are_the_weights_asa_aggregates_with(embedder):
+    model, images = embedder.model, torch.stack([embedder.preprocess(photo(s)) for s in (1, 2, 3)])
+    explained = explain(model, images)
+    k, grid = model.config.num_parts, model.backbone.grid
+    assert explained.weights.shape == (3, k, grid, grid) and explained.grid == (grid, grid)
+    assert explained.weights.sum(dim=(2, 3)) == pytest.approx(torch.ones(3, k), abs=1e-5)
+    with torch.inference_mode():
+        _, patches = model.backbone(images)
+        parts = aggregate_parts(patches, k, model.config.strategy, model.config.alpha, model.config.beta)
+    flat = explained.weights.flatten(2)  # [B, K, N]: weighting the patches by them gives ASA's parts
+    torch.testing.assert_close(torch.einsum("bkn,bnd->bkd", flat, patches.float()), parts.float())
+    anchors = explained.anchors
+    assert anchors.shape == (3, k)
+    for b in range(3):  # each part's anchor patch carries its largest weight (cos(0) = 1 is the maximum)
+        for part in range(k):
+            assert flat[b, part, anchors[b, part]] == pytest.approx(float(flat[b, part].max()))
+    assert set(explained.assignment.unique().tolist()) <= set(range(k))
+
+
+def test_panels_and_json_of_one_image(embedder):
+    image = photo(4, 180)
+    explained = explain(embedder.model, embedder.preprocess(image).unsqueeze(0))
+    k = embedder.config.num_parts
+    sheet = panels(image, explained)
+    assert sheet.size == (180 * (k + 1), 180)
+    assert np.array_equal(np.asarray(sheet)[:, :180], np.asarray(image))  # the photo itself first
+    assert not np.array_equal(np.asarray(sheet)[:, 180:360], np.asarray(image))
+    assert panels(image, explained, part=k - 1).size == (360, 180)
+    with pytest.raises(ValueError, match="part must be"):
+        panels(image, explained, part=k)
+    data = json.loads(json.dumps(as_json(explained)))
+    assert data["grid"] == list(explained.grid) and len(data["weights"]) == k
+    assert colour(np.array([0.0, 1.0])).tolist() == [[0, 0, 4], [252, 255, 164]]
