@@ -61,3 +61,22 @@ def test_panels_and_json_of_one_image(embedder):
     data = json.loads(json.dumps(as_json(explained)))
     assert data["grid"] == list(explained.grid) and len(data["weights"]) == k
     assert colour(np.array([0.0, 1.0])).tolist() == [[0, 0, 4], [252, 255, 164]]
+
+
+def test_asa_explain_writes_a_panel_per_image_and_refuses_bad_input(tmp_path, capsys):
+    from model.cli.explain import main
+
+    for name in ("a", "b"):
+        photo(ord(name), 150).save(tmp_path / f"{name}.png")
+    out = tmp_path / "out"
+    assert main([str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(out), "--json"]) == 0
+    k = 2  # the demo model's parts
+    for name in ("a", "b"):
+        assert Image.open(out / f"{name}.explain.png").size == (150 * (k + 1), 150)
+        assert json.loads((out / f"{name}.explain.json").read_text())["grid"] == [20, 20]  # 320 px / 16
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    assert main([str(tmp_path / "bad.png"), "--out", str(tmp_path / "o2")]) == 2
+    assert main([str(tmp_path / "a.png"), "--out", str(tmp_path / "o3"), "--part", "5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-2].startswith("asa-explain: error: ") and "not a readable image" in err[-2]
+    assert "--part must be in 0..1" in err[-1] and not (tmp_path / "o2").exists()
