@@ -265,6 +265,16 @@ class GalleryTable:
         row = self._query("SELECT MIN(min_lon), MIN(min_lat), MAX(max_lon), MAX(max_lat) FROM items_rtree")[0]
         return None if row[0] is None else tuple(row)
 
+    def ids_in_box(self, west: float, south: float, east: float, north: float, limit: int) -> list[int]:
+        """Up to `limit` ids whose footprint (or position) box meets [west, east] x [south, north] (degrees,
+        west <= east: a box across the antimeridian is two calls), the smallest ids first."""
+        rows = self._query(
+            "SELECT id FROM items_rtree WHERE max_lon >= ? AND min_lon <= ? "
+            "AND max_lat >= ? AND min_lat <= ? ORDER BY id LIMIT ?",
+            (west, east, south, north, limit),
+        )
+        return [int(r[0]) for r in rows]
+
     def ids_near(self, lat: float, lon: float, radius_m: float) -> list[int]:
         """Ids whose footprint (or position) comes within radius_m of (lat, lon).
 

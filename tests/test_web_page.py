@@ -3,6 +3,7 @@ satellite tile in the page's file inputs and check that ranked results, thumbnai
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
@@ -13,9 +14,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.support import REPO
 from tests.support.region import satellite_tile
 from tests.support.servers import start_server
 
+SCREENSHOT = Path(os.environ.get("ASA_TEST_ARTIFACTS") or REPO / "test-artifacts") / "page.png"
 BROWSER = next((b for b in ("chromium", "chromium-browser", "google-chrome") if shutil.which(b)), None)
 
 
@@ -47,7 +50,7 @@ class DevTools:
                 return message.get("result", {})
 
     def evaluate(self, expression: str):
-        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
         return result["result"].get("value")
 
     def wait_for(self, expression: str, timeout: float = 60):
@@ -103,12 +106,31 @@ def page_socket(browser_ws: str) -> str:
     return pages[0]["webSocketDebuggerUrl"]
 
 
+def test_no_static_file_names_an_external_url():
+    """The page works air-gapped: no static file refers to anything off the server. Comments (a vendored
+    library's licence header, its notes on browser bugs) and XML namespace names are not requests."""
+    static = REPO / "service" / "static"
+    checked = 0
+    for path in static.rglob("*"):
+        if path.suffix not in {".html", ".js", ".css"}:
+            continue
+        text = re.sub(r"/\*.*?\*/|<!--.*?-->", "", path.read_text(), flags=re.S)
+        urls = re.findall(r"(?:https?:)?//[a-z0-9-]+(?:\.[a-z0-9-]+)+[^\s\"'`)]*", text, re.I)
+        urls = [u for u in urls if not re.match(r"(https?:)?//www\.w3\.org/", u)]
+        assert not urls, f"{path.relative_to(REPO)}: {urls[:3]}"
+        checked += 1
+    assert checked >= 5  # the page, its script and style, Leaflet's script and style
+
+
 def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):
     server, url = start_server(region)
     browser, browser_ws = start_browser(tmp_path)
     try:
         page = DevTools(page_socket(browser_ws))
         page.call("Page.enable")
+        page.call(
+            "Emulation.setDeviceMetricsOverride", width=1280, height=1500, deviceScaleFactor=1, mobile=False
+        )
         page.call("Page.navigate", url=url + "/")
         page.wait_for("document.getElementById('status').textContent.startsWith('ready')")
 
@@ -117,7 +139,39 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
         page.wait_for("document.querySelectorAll('#localize-results li').length === 5")
         first = page.evaluate("document.querySelector('#localize-results li .name').textContent")
         assert first == tile.parent.name
-        assert page.evaluate("document.querySelectorAll('#localize-map polygon.hit.best').length") == 1
+        assert page.evaluate("document.querySelectorAll('#localize-map path.hit').length") == 5  # on the map
+        assert page.evaluate("document.querySelectorAll('#localize-map path.rank-1').length") == 1
+        assert page.evaluate("!document.getElementById('localize-query').hidden")  # the photo itself
+        # the basemap: gallery tiles drawn where their footprints are
+        page.wait_for(
+            "[...basemap.values()].filter(o => o && o.getElement() && o.getElement().complete).length > 3"
+        )
+        mismatch = page.evaluate(
+            "fetch('/tiles?bbox=-180,-90,180,90&limit=500').then(r => r.json()).then(c => {"
+            "  let worst = 0, checked = 0;"
+            "  for (const f of c.features) { const o = basemap.get(f.id); if (!o) continue; checked++;"
+            "    const b = o.getBounds(), e = boundsOf(f.geometry.coordinates[0]);"
+            "    for (const side of ['getSouth', 'getNorth', 'getWest', 'getEast'])"
+            "      worst = Math.max(worst, Math.abs(b[side]() - e[side]())); }"
+            "  return [checked, worst]; })"
+        )
+        assert mismatch[0] > 3 and mismatch[1] < 1e-9, mismatch
+        # the ASA heat-maps of the query and of the best match
+        page.wait_for("!document.getElementById('localize-explain').hidden")
+        page.wait_for(
+            "['explain-query', 'explain-best'].every(i => document.getElementById(i).naturalWidth > 0)"
+        )
+        # a click on the map sets the search prior, drawn as a circle of the chosen radius
+        centre = page.evaluate("(c => [c.lat, c.lng])(maps.localize.getCenter())")
+        page.evaluate("maps.localize.fire('click', {latlng: maps.localize.getCenter()}); true")
+        prior = page.evaluate(
+            "[layers.prior.getLatLng().lat, layers.prior.getLatLng().lng, layers.prior.getRadius()]"
+        )
+        assert prior == [*centre, 500] and page.evaluate("document.getElementById('prior-on').checked")
+        assert page.evaluate("document.querySelectorAll('#localize-map path.prior').length") == 1
+        shot = page.call("Page.captureScreenshot", format="png")["data"]
+        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        SCREENSHOT.write_bytes(base64.b64decode(shot))  # a test artefact: what the page looks like
         assert page.wait_for(
             "[...document.querySelectorAll('#localize-results img')]"
             ".every(i => i.complete && i.naturalWidth > 0)"

@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 from fastapi import Path as PathParam
+from fastapi.responses import JSONResponse
 
 from index.gallery import GalleryIndex
 from service.auth import API_KEY_REQUIRED
@@ -49,6 +50,40 @@ async def gallery_image(loaded: Loaded, index: GalleryIndex | None, item: int, s
         raise Problem(404, "Unknown id", f"no gallery item {item} (ids run 0..{len(index) - 1})")
     data = await asyncio.get_running_loop().run_in_executor(loaded.decoder, thumbnail_jpeg, record, side)
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "public, max-age=3600"})
+
+
+MAX_LISTED = 500
+BBox = Annotated[
+    str,
+    Query(
+        pattern=r"^-?[0-9.]+,-?[0-9.]+,-?[0-9.]+,-?[0-9.]+$",
+        description="west,south,east,north in degrees (RFC 7946 order)",
+    ),
+]
+Limit = Annotated[int, Query(ge=1, le=MAX_LISTED, description="most items to list")]
+
+
+@router.get(
+    "/tiles",
+    summary="The satellite items whose footprint meets a box: ids and footprints, for a map's visible area",
+    response_class=JSONResponse,
+)
+async def tiles_in_box(loaded: LoadedDep, bbox: BBox, limit: Limit = 200) -> JSONResponse:
+    west, south, east, north = (float(v) for v in bbox.split(","))
+    if not (-180 <= west <= east <= 180 and -90 <= south <= north <= 90):
+        raise Problem(
+            422, "Invalid request", "bbox must be west,south,east,north with west <= east, south <= north"
+        )
+    table = loaded.satellite.table
+    loop = asyncio.get_running_loop()
+    ids = await loop.run_in_executor(loaded.decoder, table.ids_in_box, west, south, east, north, limit + 1)
+    records = table.records(ids[:limit])
+    features = [
+        {"type": "Feature", "id": i, "geometry": r.footprint, "properties": {"name": r.name}}
+        for i, r in records.items()
+        if r.footprint is not None
+    ]
+    return JSONResponse({"type": "FeatureCollection", "truncated": len(ids) > limit, "features": features})
 
 
 @router.get(

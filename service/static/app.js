@@ -1,21 +1,28 @@
 // The asa-geoloc page: posts a picked or dropped image to /localize or /navigate and shows the ranked
-// results with thumbnails, scores, coordinates, and their footprints on an overview of the gallery.
+// results with thumbnails and scores, on a Leaflet map whose basemap is the gallery's own tiles (no request
+// leaves the server), with the refined position, the search prior and the ASA heat-maps (/explain).
 "use strict";
 
 const PANELS = {
   localize: { endpoint: "/localize", images: "/tiles/", view: "satellite" },
   navigate: { endpoint: "/navigate", images: "/flight-images/", view: "drone" },
 };
+const BASEMAP_LIMIT = 150; // tile overlays fetched per view change
+const RANK_COLOURS = ["#d93025", "#f29900", "#f2c200", "#a8c023", "#5f9ea0"];
 let overview = {};
+const maps = {};
+const layers = { localize: null, navigate: null, prior: null };
+const basemap = new Map(); // gallery id -> its image overlay on the localize map
 
 // With API keys configured on the server, the key typed into the page is kept for this tab only.
 const apiKey = () => sessionStorage.getItem("asa-api-key") || "";
 const authHeaders = () => (apiKey() ? { "X-API-Key": apiKey() } : {});
 
-async function loadThumbnail(img, url) {
-  if (!apiKey()) { img.src = url; return; }
+async function imageUrl(url) {
+  // a URL an <img> or an overlay can load: the URL itself, or with a key a blob URL of the fetched image
+  if (!apiKey()) return url;
   const response = await fetch(url, { headers: authHeaders() });
-  if (response.ok) img.src = URL.createObjectURL(await response.blob());
+  return response.ok ? URL.createObjectURL(await response.blob()) : "";
 }
 
 function askForKey() {
@@ -30,38 +37,81 @@ function askForKey() {
 }
 
 function el(tag, attrs = {}, text = "") {
-  const node = document.createElementNS(tag === "svg" || attrs.svg ? "http://www.w3.org/2000/svg" : "http://www.w3.org/1999/xhtml", tag);
-  for (const [k, v] of Object.entries(attrs)) if (k !== "svg") node.setAttribute(k, v);
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
   if (text) node.textContent = text;
   return node;
 }
 
-function projector(bbox, width = 400, height = 300, pad = 12) {
-  const [w, s, e, n] = bbox;
-  const sx = (width - 2 * pad) / Math.max(e - w, 1e-9), sy = (height - 2 * pad) / Math.max(n - s, 1e-9);
-  const scale = Math.min(sx, sy);
-  return ([lon, lat]) => [pad + (lon - w) * scale, height - pad - (lat - s) * scale];
+const latLngs = (ring) => ring.map(([lon, lat]) => [lat, lon]);
+const boundsOf = (ring) => L.latLngBounds(latLngs(ring));
+
+function makeMap(name) {
+  const map = L.map(`${name}-map`, { zoomSnap: 0.25, attributionControl: true });
+  map.attributionControl.setPrefix("Leaflet");
+  L.control.scale({ imperial: false }).addTo(map);
+  const coords = L.control({ position: "bottomright" });
+  coords.onAdd = () => el("div", { class: "coords-control" }, "—");
+  coords.addTo(map);
+  map.on("mousemove", (e) => {
+    coords.getContainer().textContent = `${e.latlng.lat.toFixed(6)}, ${e.latlng.lng.toFixed(6)}`;
+  });
+  const extent = overview[PANELS[name].view];
+  if (extent && extent.bbox) {
+    const [w, s, e, n] = extent.bbox;
+    map.fitBounds([[s, w], [n, e]]);
+  } else {
+    map.setView([0, 0], 2);
+  }
+  maps[name] = map;
+  return map;
 }
 
-function drawMap(name, features) {
-  const svg = document.getElementById(`${name}-map`);
-  svg.replaceChildren();
-  const extent = overview[PANELS[name].view];
-  if (!extent || !extent.bbox) return;
-  const project = projector(extent.bbox);
-  const [w, s, e, n] = extent.bbox;
-  const corners = [[w, s], [e, s], [e, n], [w, n]].map(project);
-  svg.append(el("polygon", { svg: true, class: "extent", points: corners.map((p) => p.join(",")).join(" ") }));
-  [...features].reverse().forEach((f) => {
-    const best = f.properties.rank === 1 ? " best" : "";
+async function loadBasemap() {
+  // the satellite tiles in view, drawn at their footprints; those already drawn are kept
+  const map = maps.localize;
+  const b = map.getBounds();
+  const box = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((v) => v.toFixed(6)).join(",");
+  const response = await fetch(`/tiles?bbox=${box}&limit=${BASEMAP_LIMIT}`, { headers: authHeaders() });
+  if (!response.ok) return;
+  for (const f of (await response.json()).features) {
+    if (basemap.has(f.id) || !f.geometry) continue;
+    basemap.set(f.id, null);
+    const url = await imageUrl(`/tiles/${f.id}?size=256`);
+    const overlay = L.imageOverlay(url, boundsOf(f.geometry.coordinates[0]), { className: "basemap-tile" });
+    overlay.addTo(map).bringToBack();
+    basemap.set(f.id, overlay);
+  }
+}
+
+function drawResults(name, collection) {
+  const map = maps[name];
+  if (layers[name]) layers[name].remove();
+  const group = L.featureGroup();
+  [...collection.features].reverse().forEach((f) => {
+    const p = f.properties;
+    const colour = RANK_COLOURS[Math.min(p.rank - 1, RANK_COLOURS.length - 1)];
+    const label = `#${p.rank} ${p.name}: score ${p.score.toFixed(3)}`;
     if (f.geometry && f.geometry.type === "Polygon") {
-      const points = f.geometry.coordinates[0].map(project).map((p) => p.join(",")).join(" ");
-      svg.append(el("polygon", { svg: true, class: "hit" + best, points }));
+      const weight = p.rank === 1 ? 3 : 1.5;
+      L.polygon(latLngs(f.geometry.coordinates[0]), { color: colour, weight, fillOpacity: 0.08, className: `hit rank-${p.rank}` })
+        .bindTooltip(label).addTo(group);
     } else if (f.geometry && f.geometry.type === "Point") {
-      const [x, y] = project(f.geometry.coordinates);
-      svg.append(el("circle", { svg: true, class: "hit" + best, cx: x, cy: y, r: best ? 6 : 4 }));
+      const [lon, lat] = f.geometry.coordinates;
+      L.circleMarker([lat, lon], { radius: p.rank === 1 ? 8 : 5, color: colour, className: `hit rank-${p.rank}` })
+        .bindTooltip(label).addTo(group);
     }
   });
+  if (collection.position) {
+    const [lon, lat] = collection.position.ground.coordinates;
+    const how = collection.position.verified ? `verified (${collection.position.inliers} inliers)` : "top-1 centre";
+    L.circle([lat, lon], { radius: collection.position.radius_m, color: "#1a73e8", className: "refined-radius" }).addTo(group);
+    L.circleMarker([lat, lon], { radius: 4, color: "#1a73e8", fillOpacity: 1, className: "refined" })
+      .bindTooltip(`refined position, ${how}, ±${collection.position.radius_m.toFixed(0)} m`).addTo(group);
+  }
+  group.addTo(map);
+  layers[name] = group;
+  if (group.getLayers().length) map.fitBounds(group.getBounds(), { padding: [30, 30], maxZoom: 19 });
 }
 
 function showResults(name, collection) {
@@ -72,7 +122,7 @@ function showResults(name, collection) {
     const item = el("li", { "data-rank": p.rank });
     item.append(el("span", { class: "rank" }, `#${p.rank}`));
     const img = el("img", { alt: p.name });
-    loadThumbnail(img, `${PANELS[name].images}${p.id}?size=192`);
+    imageUrl(`${PANELS[name].images}${p.id}?size=192`).then((url) => { img.src = url; });
     item.append(img);
     const text = el("div");
     text.append(el("div", { class: "name" }, p.name));
@@ -83,17 +133,58 @@ function showResults(name, collection) {
     item.append(text);
     list.append(item);
   }
-  drawMap(name, collection.features);
+  drawResults(name, collection);
+}
+
+async function explainInto(img, blob) {
+  const body = new FormData();
+  body.append("image", blob);
+  const response = await fetch("/explain?format=png", { method: "POST", body, headers: authHeaders() });
+  if (response.ok) img.src = URL.createObjectURL(await response.blob());
+  return response.ok;
+}
+
+async function showExplanations(file, best) {
+  // heat-maps of the query and of the best match, side by side
+  const panel = document.getElementById("localize-explain");
+  const shown = await explainInto(document.getElementById("explain-query"), file);
+  if (best) {
+    const tile = await fetch(`/tiles/${best.properties.id}`, { headers: authHeaders() });
+    if (tile.ok) await explainInto(document.getElementById("explain-best"), await tile.blob());
+  }
+  panel.hidden = !shown;
+}
+
+function priorParams() {
+  const on = document.getElementById("prior-on").checked;
+  if (!on || !layers.prior) return "";
+  const c = layers.prior.getLatLng();
+  return `&lat=${c.lat.toFixed(7)}&lon=${c.lng.toFixed(7)}&radius_m=${layers.prior.getRadius()}`;
+}
+
+function setPrior(latlng) {
+  const radius = Number(document.getElementById("prior-radius").value) || 500;
+  if (layers.prior) layers.prior.remove();
+  layers.prior = L.circle(latlng, { radius, color: "#7b1fa2", dashArray: "6 4", fillOpacity: 0.05, className: "prior" })
+    .addTo(maps.localize);
+  document.getElementById("prior-on").checked = true;
+  document.getElementById("prior-text").textContent = `${latlng.lat.toFixed(6)}, ${latlng.lng.toFixed(6)} ± ${radius} m`;
+}
+
+async function post(name, file, refine) {
+  const body = new FormData();
+  body.append("image", file);
+  const extra = name === "localize" ? `${refine ? "&refine=true" : ""}${priorParams()}` : "";
+  return fetch(`${PANELS[name].endpoint}?top_k=5${extra}`, { method: "POST", body, headers: authHeaders() });
 }
 
 async function submit(name, file) {
   const message = document.getElementById(`${name}-message`);
   message.className = "message";
   message.textContent = `sending ${file.name}…`;
-  const body = new FormData();
-  body.append("image", file);
   try {
-    const response = await fetch(`${PANELS[name].endpoint}?top_k=5`, { method: "POST", body, headers: authHeaders() });
+    let response = await post(name, file, name === "localize");
+    if (response.status === 501) response = await post(name, file, false); // no OpenCV on the server
     const data = await response.json();
     if (response.status === 401 || response.status === 403) askForKey();
     if (!response.ok) {
@@ -103,7 +194,13 @@ async function submit(name, file) {
     }
     const t = data.timing_ms;
     message.textContent = `${data.features.length} results in ${t.total.toFixed(0)} ms (inference ${t.inference.toFixed(0)} ms)`;
+    if (name === "localize") {
+      const query = document.getElementById("localize-query");
+      query.src = URL.createObjectURL(file);
+      query.hidden = false;
+    }
     showResults(name, data);
+    if (name === "localize") showExplanations(file, data.features[0]);
   } catch (error) {
     message.className = "message error";
     message.textContent = `request failed: ${error}`;
@@ -135,8 +232,11 @@ async function start() {
     status.textContent = `ready: ${ready.satellite_vectors} satellite tiles` +
       (ready.drone_vectors ? `, ${ready.drone_vectors} flight photos` : ", no flight records loaded");
     if (!ready.drone_vectors) document.getElementById("navigate-panel").classList.add("muted");
-    drawMap("localize", []);
-    drawMap("navigate", []);
+    if (!maps.localize) {
+      makeMap("localize").on("moveend", loadBasemap).on("click", (e) => setPrior(e.latlng));
+      makeMap("navigate");
+    }
+    loadBasemap();
   } catch (error) {
     status.textContent = `server not ready: ${error}`;
   }
