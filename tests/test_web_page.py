@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from tests.support import REPO
-from tests.support.region import satellite_tile
+from tests.support.region import drone_photo, satellite_tile
 from tests.support.servers import start_server
 
 SCREENSHOT = Path(os.environ.get("ASA_TEST_ARTIFACTS") or REPO / "test-artifacts") / "page.png"
@@ -63,9 +63,12 @@ class DevTools:
         raise AssertionError(f"timed out waiting for {expression}")
 
     def pick_file(self, selector: str, path: Path) -> None:
+        self.pick_files(selector, [path])
+
+    def pick_files(self, selector: str, paths: list[Path]) -> None:
         root = self.call("DOM.getDocument")["root"]["nodeId"]
         node = self.call("DOM.querySelector", nodeId=root, selector=selector)["nodeId"]
-        self.call("DOM.setFileInputFiles", files=[str(path)], nodeId=node)
+        self.call("DOM.setFileInputFiles", files=[str(p) for p in paths], nodeId=node)
 
 
 def start_browser(tmp_path: Path) -> tuple[subprocess.Popen, str]:
@@ -182,6 +185,15 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
         page.wait_for("document.querySelectorAll('#navigate-results li').length === 5")
         name = page.evaluate("document.querySelector('#navigate-results li .name').textContent")
         assert name.split("/")[0] == tile.parent.name
+
+        frames = [drone_photo(region, f"{k:04d}") for k in (1, 2, 3)]  # three frames to a live track
+        page.pick_files("#track-file", frames)
+        page.wait_for("document.querySelectorAll('#track-results li').length === 3", timeout=120)
+        assert (
+            page.evaluate("layers.track.getLayers()[0].getLatLngs().length") == 3
+        )  # the line grew per frame
+        assert page.evaluate("document.querySelectorAll('#track-map path.track-fix').length") == 3
+        assert "3 frames tracked" in page.evaluate("document.getElementById('track-message').textContent")
 
         junk = tmp_path / "notes.jpg"
         junk.write_text("not an image")

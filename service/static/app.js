@@ -1,17 +1,19 @@
 // The asa-geoloc page: posts a picked or dropped image to /localize or /navigate and shows the ranked
 // results with thumbnails and scores, on a Leaflet map whose basemap is the gallery's own tiles (no request
-// leaves the server), with the refined position, the search prior and the ASA heat-maps (/explain).
+// leaves the server), with the refined position, the search prior and the ASA heat-maps (/explain); and
+// posts several frames of a flight to a live track (/tracks), drawing its trajectory as it grows.
 "use strict";
 
 const PANELS = {
   localize: { endpoint: "/localize", images: "/tiles/", view: "satellite" },
   navigate: { endpoint: "/navigate", images: "/flight-images/", view: "drone" },
+  track: { view: "satellite" },
 };
 const BASEMAP_LIMIT = 150; // tile overlays fetched per view change
 const RANK_COLOURS = ["#d93025", "#f29900", "#f2c200", "#a8c023", "#5f9ea0"];
 let overview = {};
 const maps = {};
-const layers = { localize: null, navigate: null, prior: null };
+const layers = { localize: null, navigate: null, prior: null, track: null };
 const basemap = new Map(); // gallery id -> its image overlay on the localize map
 
 // With API keys configured on the server, the key typed into the page is kept for this tab only.
@@ -155,6 +157,45 @@ async function showExplanations(file, best) {
   panel.hidden = !shown;
 }
 
+async function runTrack(files) {
+  // a live track: open one, post the frames in name order, draw the fused trajectory as it grows
+  const message = document.getElementById("track-message");
+  const list = document.getElementById("track-results");
+  list.replaceChildren();
+  message.className = "message";
+  const opened = await fetch("/tracks", { method: "POST", headers: authHeaders() });
+  const track = await opened.json();
+  if (!opened.ok) {
+    message.className = "message error";
+    message.textContent = `${track.title || opened.status}: ${track.detail || ""}`;
+    return;
+  }
+  if (layers.track) layers.track.remove();
+  const line = L.polyline([], { color: "#1a73e8", className: "track-line" });
+  layers.track = L.featureGroup([line]).addTo(maps.track);
+  const sorted = [...files].sort((a, b) => a.name.localeCompare(b.name));
+  for (const [k, file] of sorted.entries()) {
+    message.textContent = `frame ${k + 1} of ${sorted.length}: ${file.name}…`;
+    const response = await fetch(`/tracks/${track.id}/frames`, { method: "POST", body: file, headers: authHeaders() });
+    const fix = await response.json();
+    if (!response.ok) {
+      message.className = "message error";
+      message.textContent = `${file.name}: ${fix.title || response.status}: ${fix.detail || ""}`;
+      return;
+    }
+    const [lon, lat] = fix.geometry.coordinates, p = fix.properties;
+    line.addLatLng([lat, lon]);
+    L.circleMarker([lat, lon], { radius: 4, color: p.verified ? "#188038" : "#f29900", className: "track-fix" })
+      .bindTooltip(`frame ${p.frame}: ±${p.radius_m.toFixed(0)} m${p.verified ? ", verified" : ""}`).addTo(layers.track);
+    maps.track.fitBounds(layers.track.getBounds(), { padding: [30, 30], maxZoom: 18 });
+    const item = el("li");
+    item.append(el("span", { class: "rank" }, `${p.frame}`));
+    item.append(el("div", { class: "coords" }, `${file.name}: ${lat.toFixed(6)}, ${lon.toFixed(6)} ± ${p.radius_m.toFixed(0)} m${p.verified ? " (verified)" : ""}`));
+    list.append(item);
+  }
+  message.textContent = `${sorted.length} frames tracked (track ${track.id.slice(0, 8)}…, NMEA at ${track.links.nmea})`;
+}
+
 function priorParams() {
   const on = document.getElementById("prior-on").checked;
   if (!on || !layers.prior) return "";
@@ -207,6 +248,19 @@ async function submit(name, file) {
   }
 }
 
+function wireTrack() {
+  const drop = document.getElementById("track-drop");
+  const input = document.getElementById("track-file");
+  input.addEventListener("change", () => input.files.length && runTrack(input.files));
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (e) => {
+    e.preventDefault();
+    drop.classList.remove("over");
+    if (e.dataTransfer.files.length) runTrack(e.dataTransfer.files);
+  });
+}
+
 function wire(name) {
   const drop = document.getElementById(`${name}-drop`);
   const input = document.getElementById(`${name}-file`);
@@ -235,6 +289,7 @@ async function start() {
     if (!maps.localize) {
       makeMap("localize").on("moveend", loadBasemap).on("click", (e) => setPrior(e.latlng));
       makeMap("navigate");
+      makeMap("track");
     }
     loadBasemap();
   } catch (error) {
@@ -244,4 +299,5 @@ async function start() {
 
 wire("localize");
 wire("navigate");
+wireTrack();
 start();
