@@ -1,4 +1,4 @@
-"""POST /explain: ASA part heat-maps of an uploaded image, as a PNG or as JSON grids."""
+"""POST /explain (ASA part heat-maps as a PNG or JSON grids) and GET /tiles?bbox= (the page's map)."""
 
 from __future__ import annotations
 
@@ -52,3 +52,22 @@ def test_explain_refuses_bad_requests(client, region):
     assert_problem(client.post("/explain", params={"part": "x"}, content=photo), 422)
     assert_problem(client.post("/explain", params={"format": "gif"}, content=photo), 422)
     assert_problem(client.post("/explain", content=b"not an image"), 415)
+
+
+def test_tiles_in_a_box_list_the_footprints_a_map_view_needs(client):
+    west, south, east, north = client.get("/overview").json()["satellite"]["bbox"]
+    pad = 0.01
+    box = f"{west - pad},{south - pad},{east + pad},{north + pad}"
+    everything = client.get("/tiles", params={"bbox": box}).json()
+    count = client.app.state.loaded.satellite.table.count()
+    assert len(everything["features"]) == count and not everything["truncated"]
+    assert all(f["geometry"]["type"] == "Polygon" for f in everything["features"])
+    some = client.get("/tiles", params={"bbox": box, "limit": 3}).json()
+    assert [f["id"] for f in some["features"]] == sorted(f["id"] for f in everything["features"])[:3]
+    assert some["truncated"]
+    far = client.get("/tiles", params={"bbox": "-10,-10,-9,-9"}).json()  # the gallery is elsewhere
+    assert far["features"] == [] and not far["truncated"]
+    assert_problem(
+        client.get("/tiles", params={"bbox": f"{east},{south},{west},{north}"}), 422
+    )  # west > east
+    assert_problem(client.get("/tiles", params={"bbox": "1,2,3"}), 422)
