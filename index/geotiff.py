@@ -144,6 +144,27 @@ def read_ground(path: str | os.PathLike[str], lat: float, lon: float, half_m: fl
     return GroundPatch(image, src.transform @ Affine.translation(c0, r0), to_wgs84)
 
 
+def footprint_of(data: bytes) -> dict[str, Any] | None:
+    """The WGS-84 footprint (a GeoJSON Polygon) of a georeferenced raster given as bytes (an uploaded
+    GeoTIFF tile), or None when it is not one: not a raster GDAL reads, no geotransform or no CRS."""
+    from rasterio.io import MemoryFile
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with MemoryFile(data) as memory, memory.open() as src:
+                if src.crs is None or src.transform.is_identity:
+                    return None
+                to_wgs84 = pyproj.Transformer.from_crs(
+                    pyproj.CRS(src.crs.to_wkt()), "EPSG:4326", always_xy=True
+                )
+                whole = Window(0, 0, src.width, src.height)
+                ((_, _, ring),) = _geolocate(src.transform, [whole], to_wgs84, Path("upload"))
+    except (RasterioError, CRSError, GeoTiffError, ValueError):
+        return None
+    return {"type": "Polygon", "coordinates": [ring]}
+
+
 def close_rasters() -> None:
     """Close the datasets `read_tile` keeps open in this thread (they are also closed when evicted)."""
     cache = _cache()

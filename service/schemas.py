@@ -81,6 +81,12 @@ class FeatureCollection(BaseModel):
         description="receive, decode, preprocess, queue, inference, search, total"
     )
     batch_size: int = Field(ge=1, description="images in the micro-batch this query ran in")
+    position: dict | None = Field(
+        None, description="/localize?refine=true: the refined ground point, radius, verification, camera"
+    )
+    query_footprint: Polygon | None = Field(
+        None, description="/navigate: the query tile's footprint when it was a georeferenced GeoTIFF"
+    )
     features: list[Feature]
 
 

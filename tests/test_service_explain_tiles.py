@@ -1,15 +1,17 @@
-"""POST /explain (ASA part heat-maps as a PNG or JSON grids) and GET /tiles?bbox= (the page's map)."""
+"""POST /explain (ASA part heat-maps as a PNG or JSON grids), GET /tiles?bbox= and the query footprint of
+/navigate (what the page's maps draw)."""
 
 from __future__ import annotations
 
 import io
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
 from service.app import create_app
-from tests.support.region import drone_photo
+from tests.support.region import drone_photo, png_bytes
 from tests.support.service import assert_problem, settings
 
 
@@ -71,3 +73,27 @@ def test_tiles_in_a_box_list_the_footprints_a_map_view_needs(client):
         client.get("/tiles", params={"bbox": f"{east},{south},{west},{north}"}), 422
     )  # west > east
     assert_problem(client.get("/tiles", params={"bbox": "1,2,3"}), 422)
+
+
+def test_navigate_with_a_georeferenced_tile_gives_its_footprint(client, region, tmp_path):
+    import rasterio
+    from rasterio.transform import from_origin
+
+    tile = Image.open(io.BytesIO(drone_photo(region).read_bytes())).convert("RGB").resize((64, 64))
+    pixels = np.asarray(tile).transpose(2, 0, 1)
+    path = tmp_path / "tile.tif"  # 64 px of 2 m in UTM 32N, west edge at 500 km, north edge at 5,200 km
+    profile = {"driver": "GTiff", "width": 64, "height": 64, "count": 3, "dtype": "uint8"}
+    with rasterio.open(
+        path, "w", crs="EPSG:32632", transform=from_origin(500_000, 5_200_000, 2, 2), **profile
+    ) as dst:
+        dst.write(pixels)
+    body = client.post("/navigate", content=path.read_bytes()).json()
+    ring = body["query_footprint"]["coordinates"][0]
+    lons, lats = [p[0] for p in ring], [p[1] for p in ring]
+    assert len(ring) == 5 and ring[0] == ring[-1]
+    assert min(lons) == pytest.approx(9.0, abs=1e-6)  # UTM 32N's central meridian is 9 E at easting 500 km
+    assert max(lats) == pytest.approx(46.95, abs=0.01) and max(lats) - min(lats) == pytest.approx(
+        128 / 111_200, rel=0.01
+    )
+    plain = client.post("/navigate", content=png_bytes(tile)).json()
+    assert plain["query_footprint"] is None  # a PNG says nothing of where it is

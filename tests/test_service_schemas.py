@@ -40,11 +40,14 @@ def test_query_answers_are_declared_feature_collections(schema, path):
 
 def test_real_answers_validate_and_round_trip(client, region):
     localized = client.post("/localize?top_k=3", content=drone_photo(region).read_bytes())
+    refined = client.post("/localize?top_k=3&refine=true", content=drone_photo(region).read_bytes())
     navigated = client.post("/navigate?top_k=100", content=satellite_tile(region).read_bytes())
-    for response in (localized, navigated):
+    for response in (localized, refined, navigated):
         assert response.status_code == 200 and response.headers["content-type"] == GEOJSON
         body = response.json()
-        assert FeatureCollection.model_validate(body).model_dump(mode="json") == body
+        # members an answer leaves out (`position` without refine, `query_footprint` on /localize) stay out
+        assert FeatureCollection.model_validate(body).model_dump(mode="json", exclude_unset=True) == body
+    assert "position" in refined.json() and "query_footprint" in navigated.json()
     geometries = [f["geometry"] for f in navigated.json()["features"]]
     assert None in geometries  # the stray flight photo without a position validates too
 

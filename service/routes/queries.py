@@ -18,13 +18,14 @@ from fastapi.responses import JSONResponse
 
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex, Near
+from index.geotiff import footprint_of
 from index.query import feature_collection
 from index.refine import refine_candidates
 from index.verify import require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
-from service.images import decode_upload, decode_upload_pair
+from service.images import decode_upload, decode_upload_pair, signature
 from service.lifecycle import Loaded
 from service.metrics import ServiceMetrics
 from service.params import Altitude, CameraPose, Heading, Pitch
@@ -122,10 +123,12 @@ async def navigate(query: QueryDep) -> GeoJSONResponse:
         raise Problem(422, "Invalid request", "refine and the camera pose are for /localize")
     if query.loaded.drone is None:
         raise Problem(404, "No drone index", "this server was started without --drone-index")
-    return await run_query(query, query.loaded.drone)
+    return await run_query(query, query.loaded.drone, query_footprint=True)
 
 
-async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse:
+async def run_query(
+    query: QueryRequest, index: GalleryIndex, query_footprint: bool = False
+) -> GeoJSONResponse:
     near = query.near()
     if query.pose.given() and not query.refine:
         raise Problem(422, "Invalid request", "altitude_m, heading_deg and pitch_deg go with refine=true")
@@ -153,10 +156,16 @@ async def run_query(query: QueryRequest, index: GalleryIndex) -> GeoJSONResponse
             loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose
         )
         timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
+    footprint = None
+    if query_footprint and signature(data) == "TIFF":  # a georeferenced tile says where it is
+        loop = asyncio.get_running_loop()
+        footprint = await loop.run_in_executor(loaded.decoder, footprint_of, data)
     timing_ms["total"] = (time.perf_counter() - started) * 1000
     body = answer_body(loaded, index, answer, timing_ms)
     if query.refine:
         body["position"] = position
+    if query_footprint:
+        body["query_footprint"] = footprint
     return GeoJSONResponse(body)
 
 

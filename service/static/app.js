@@ -104,6 +104,10 @@ function drawResults(name, collection) {
         .bindTooltip(label).addTo(group);
     }
   });
+  if (collection.query_footprint) {
+    L.polygon(latLngs(collection.query_footprint.coordinates[0]), { color: "#7b1fa2", dashArray: "6 4", fill: false, className: "query-footprint" })
+      .bindTooltip("the query tile").addTo(group);
+  }
   if (collection.position) {
     const [lon, lat] = collection.position.ground.coordinates;
     const how = collection.position.verified ? `verified (${collection.position.inliers} inliers)` : "top-1 centre";
