@@ -256,6 +256,9 @@ function wireTrack() {
   const drop = document.getElementById("track-drop");
   const input = document.getElementById("track-file");
   input.addEventListener("change", () => input.files.length && runTrack(input.files));
+  const folder = document.getElementById("track-folder");
+  const images = (files) => [...files].filter((f) => /\.(jpe?g|png|webp|tiff?)$/i.test(f.name));
+  folder.addEventListener("change", () => images(folder.files).length && runTrack(images(folder.files)));
   drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
   drop.addEventListener("dragleave", () => drop.classList.remove("over"));
   drop.addEventListener("drop", (e) => {
