@@ -207,3 +207,23 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
         browser.kill()
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_the_package_data_globs_ship_every_static_file():
+    """A wheel (the Docker image's `pip install .`) carries what `tool.setuptools.package-data` matches: it
+    must match every file the page serves, vendored ones included."""
+    import fnmatch
+    import tomllib
+
+    patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"][
+        "service"
+    ]
+    files = [
+        p.relative_to(REPO / "service").as_posix()
+        for p in (REPO / "service" / "static").rglob("*")
+        if p.is_file()
+    ]
+    unshipped = [
+        f for f in files if not any(fnmatch.fnmatch(f, g) and f.count("/") == g.count("/") for g in patterns)
+    ]
+    assert files and not unshipped, unshipped
