@@ -18,7 +18,9 @@ import numpy as np
 from model.checkpoint import DEMO_CHECKPOINT
 
 PROG = "asa-track"
-DEFAULT_TEMPERATURE = 0.02  # cosine units; fit one on a flight with ground truth (--fit-temperature)
+# cosine units: fitted on flights over a training world of the demo model (bench/tracking.py, 0.0282);
+# fit one for another model or gallery on a flight with ground truth (--fit-temperature)
+DEFAULT_TEMPERATURE = 0.028
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -56,7 +56,11 @@ class ServiceSettings(BaseSettings):
     api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")
     temperature: float = Field(
-        0.02, gt=0, le=1, description="softmax temperature of the scores (refined positions and tracks)"
+        0.028,
+        gt=0,
+        le=1,
+        description="softmax temperature of the scores (refined positions and tracks; the demo model's, "
+        "fitted on flights of a training world)",
     )
     verify_max_side: int = Field(
         1024, ge=64, le=8192, description="refine and tracks: longest side an upload is verified at (pixels)"

@@ -101,7 +101,7 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--json", str(out)]
     assert track_main(args) == 0
     report = json.loads(out.read_text())
-    assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(0.02)
+    assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(0.028)  # the default
     assert set(report["metrics"]) == {"per_frame", "refined", "fused"}
     assert all(row["frames"] == 4 for row in report["metrics"].values())
     assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
