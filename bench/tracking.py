@@ -39,6 +39,7 @@ from index.cli import main as index_main  # noqa: E402
 from index.embed import Embedder  # noqa: E402
 from index.gallery import GalleryIndex  # noqa: E402
 from index.live import LiveGallery, LiveTrack  # noqa: E402
+from index.store import haversine_m  # noqa: E402
 from index.track import MotionModel  # noqa: E402
 from index.tracking import (  # noqa: E402
     FrameVerifier,
@@ -102,9 +103,7 @@ def _poses(folder: Path) -> list[dict[str, str]]:
 
 
 def _metres(latlon: np.ndarray, row: dict[str, str]) -> float:
-    dlat = (float(row["centre_lat"]) - latlon[0]) * 111_320.0
-    dlon = (float(row["centre_lon"]) - latlon[1]) * 111_320.0 * np.cos(np.radians(latlon[0]))
-    return float(np.hypot(dlat, dlon))
+    return float(haversine_m(latlon[0], latlon[1], float(row["centre_lat"]), float(row["centre_lon"])))
 
 
 def calibrate(embedder: Embedder, root: Path, seed: int, frame_size: int) -> float:

@@ -153,8 +153,7 @@ def part_maps(
     q = semantic_values(patches.detach())
     if strategy == "uniform":
         assign = uniform_chunks(q, num_parts)
-        weights = _membership(assign, num_parts, patches.dtype)
-        return PartMaps(q, assign, None, weights / weights.sum(dim=2, keepdim=True))
+        return _normalised(q, assign, None, _membership(assign, num_parts, patches.dtype))
     centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters))
     anchors = anchor_indices(q, centres)
     if strategy == "kmeans-hard":
@@ -165,6 +164,10 @@ def part_maps(
         )
     else:
         weights = soft_attention(patches, anchors, alpha, beta)  # [B, K, N]
+    return _normalised(q, assign, anchors, weights)
+
+
+def _normalised(q: Tensor, assign: Tensor, anchors: Tensor | None, weights: Tensor) -> PartMaps:
     return PartMaps(q, assign, anchors, weights / weights.sum(dim=2, keepdim=True))
 
 

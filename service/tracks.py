@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import secrets
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from datetime import datetime
 
@@ -34,14 +34,9 @@ class TrackEntry:
     created: datetime  # UTC
     opened: float = field(default_factory=time.monotonic)  # the origin of frame times not given
     last_seen: float = field(default_factory=time.monotonic)
-    received: list[datetime] = field(default_factory=list)  # receipt times of the kept fixes (UTC)
-    altitudes: list[float | None] = field(default_factory=list)
+    # (receipt time UTC, altitude_m) of the last two frames: what the NMEA sentences need besides the fixes
+    receipts: deque[tuple[datetime, float | None]] = field(default_factory=lambda: deque(maxlen=2))
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
-
-    def remember(self, received: datetime, altitude_m: float | None, keep: int) -> None:
-        self.received.append(received)
-        self.altitudes.append(altitude_m)
-        del self.received[:-keep], self.altitudes[:-keep]
 
 
 class TrackStore:

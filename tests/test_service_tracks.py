@@ -11,9 +11,8 @@ import httpx
 import pytest
 from pyproj import Geod
 
-from index.cli import main as index_main
 from service.nmea import checksum
-from synth.cli import main as synth_main
+from tests.support.flights import flight_world as make_flight_world
 from tests.support.servers import start_serve
 from tests.support.service import assert_problem
 
@@ -26,14 +25,17 @@ TTL_S = 6
 
 @pytest.fixture(scope="module")
 def flight_world(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("tracks")
-    args = ["--out", str(root / "set"), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
-    args += ["--distractors", "0", "--views", "1", "--size", "128", "--flights", "1", "--quiet"]
-    args += ["--flight-length-m", "150", "--frame-spacing-m", "30", "--altitude-m", "80"]
-    assert synth_main([*args, "--flight-size", "384", "--export-world", str(root / "set" / "w.tif")]) == 0
-    build = ["build", "--view", "satellite", "--out", str(root / "index"), "--no-progress"]
-    assert index_main([*build, "--geotiff", str(root / "set" / "w.tif"), "--tile-size-m", "140"]) == 0
-    return root
+    flight = [
+        "--flight-length-m",
+        "150",
+        "--frame-spacing-m",
+        "30",
+        "--altitude-m",
+        "80",
+        "--flight-size",
+        "384",
+    ]
+    return make_flight_world(tmp_path_factory.mktemp("tracks"), *flight)
 
 
 @pytest.fixture(scope="module")

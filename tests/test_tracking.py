@@ -15,6 +15,7 @@ from index.errors import IndexConfigError
 from index.track import MotionModel
 from index.track_cli import main as track_main
 from index.tracking import error_metrics, read_flight, track_flight
+from tests.support.flights import flight_world
 
 GEOD = Geod(ellps="WGS84")
 LAT0, LON0 = 35.0, 139.0
@@ -85,18 +86,8 @@ def test_fusing_scripted_scores_beats_the_top1_tile():
 
 
 def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
-    from index.cli import main as index_main
-    from synth.cli import main as synth_main
-
-    region = tmp_path / "region"
-    synth = ["--out", str(region), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
-    synth += ["--distractors", "0", "--views", "1", "--size", "64", "--flights", "1", "--quiet"]
-    synth += ["--flight-length-m", "150", "--frame-spacing-m", "50", "--export-world", str(region / "w.tif")]
-    assert synth_main(synth) == 0
-    build = ["build", "--view", "satellite", "--out", str(tmp_path / "index"), "--no-progress"]
-    build += ["--geotiff", str(region / "w.tif"), "--tile-size-m", "140", "--stride-m", "140"]
-    assert index_main(build) == 0
-    flight = region / "flights" / "flight-01"
+    flight_world(tmp_path, "--flight-length-m", "150", "--frame-spacing-m", "50", size=64)
+    flight = tmp_path / "set" / "flights" / "flight-01"
     out = tmp_path / "track.json"
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--json", str(out)]
     assert track_main(args) == 0
@@ -115,19 +106,9 @@ def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
 
 def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
     pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
-    from index.cli import main as index_main
-    from synth.cli import main as synth_main
-
-    region = tmp_path / "region"
-    synth = ["--out", str(region), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]
-    synth += ["--distractors", "0", "--views", "1", "--size", "128", "--flights", "1", "--quiet"]
-    synth += ["--flight-length-m", "120", "--frame-spacing-m", "30", "--altitude-m", "80"]
-    synth += ["--flight-size", "384", "--export-world", str(region / "w.tif")]
-    assert synth_main(synth) == 0
-    build = ["build", "--view", "satellite", "--out", str(tmp_path / "index"), "--no-progress"]
-    build += ["--geotiff", str(region / "w.tif"), "--tile-size-m", "140", "--stride-m", "140"]
-    assert index_main(build) == 0
-    flight = region / "flights" / "flight-01"
+    oblique = ["--flight-length-m", "120", "--frame-spacing-m", "30", "--altitude-m", "80"]
+    flight_world(tmp_path, *oblique, "--flight-size", "384")
+    flight = tmp_path / "set" / "flights" / "flight-01"
     out = tmp_path / "track.json"
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--refine"]
     assert track_main([*args, "--json", str(out)]) == 0

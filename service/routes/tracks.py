@@ -98,7 +98,7 @@ async def add_frame(
     async with entry.lock:
         at = time_s if time_s is not None else time.monotonic() - entry.opened
         fix = await _step(loaded, entry.track, answer.descriptor, pixels, at, move)
-        entry.remember(received, altitude_m, settings.track_max_frames)
+        entry.receipts.append((received, altitude_m))
         entry.last_seen = time.monotonic()
     return GeoJSONResponse(frame_feature(loaded, fix, pose))
 
@@ -135,8 +135,8 @@ async def get_nmea(request: Request, loaded: LoadedDep, caller: CallerDep, track
     history = list(entry.track.history)
     if not history:
         raise Problem(409, "No fix yet", "the track has no frame yet")
-    latest = _nmea(history[-1], entry.received[-1], entry.altitudes[-1])
-    previous = _nmea(history[-2], entry.received[-2], None) if len(history) >= 2 else None
+    latest = _nmea(history[-1], *entry.receipts[-1])
+    previous = _nmea(history[-2], entry.receipts[-2][0], None) if len(history) >= 2 else None
     return Response(sentences(latest, previous), media_type="text/plain")
 
 
