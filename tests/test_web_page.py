@@ -165,8 +165,11 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
             "['explain-query', 'explain-best'].every(i => document.getElementById(i).naturalWidth > 0)"
         )
         # a click on the map sets the search prior, drawn as a circle of the chosen radius
-        centre = page.evaluate("(c => [c.lat, c.lng])(maps.localize.getCenter())")
-        page.evaluate("maps.localize.fire('click', {latlng: maps.localize.getCenter()}); true")
+        # one point, clicked and read back in the same call (the map may still be moving between calls)
+        centre = page.evaluate(
+            "(c => { maps.localize.fire('click', {latlng: c}); return [c.lat, c.lng]; })"
+            "(maps.localize.getCenter())"
+        )
         prior = page.evaluate(
             "[layers.prior.getLatLng().lat, layers.prior.getLatLng().lng, layers.prior.getRadius()]"
         )
