@@ -9,6 +9,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from index.arguments import NEAR_HELP, near_argument, positive_float, positive_int
 from index.build.options import BuildOptions
 from model.checkpoint import DEMO_CHECKPOINT
 
@@ -16,33 +17,6 @@ if TYPE_CHECKING:
     from index.sources import Sources
 
 PROG = "asa-index"
-
-
-def _near(text: str) -> tuple[float, float, float]:
-    try:
-        lat, lon, radius = (float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"expected lat,lon,radius_m (e.g. 47.37,8.54,500), got {text!r}"
-        ) from exc
-    return lat, lon, radius
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("images", type=Path, nargs="+")
     query.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
     query.add_argument("--top-k", type=int, default=5)
-    query.add_argument("--near", type=_near, help="lat,lon,radius_m: search only items within the radius")
+    query.add_argument("--near", type=near_argument, help=NEAR_HELP)
     query.add_argument("--device", default="cpu")
     query.add_argument("--json", action="store_true", help="print GeoJSON FeatureCollections")
 
@@ -104,13 +78,11 @@ def _add_source_options(build: argparse.ArgumentParser) -> None:
     build.add_argument(
         "--geotiff", type=Path, nargs="+", default=[], metavar="FILE", help="orthomosaics to tile"
     )
-    build.add_argument("--tile-size-m", type=_positive_float, help="GeoTIFF tile side in ground metres")
-    build.add_argument(
-        "--stride-m", type=_positive_float, help="GeoTIFF tile stride (default: the tile size)"
-    )
+    build.add_argument("--tile-size-m", type=positive_float, help="GeoTIFF tile side in ground metres")
+    build.add_argument("--stride-m", type=positive_float, help="GeoTIFF tile stride (default: the tile size)")
     build.add_argument(
         "--scales",
-        type=_positive_float,
+        type=positive_float,
         nargs="+",
         default=[1.0],
         help="tile-size multipliers, e.g. 0.75 1 1.5",
@@ -127,7 +99,7 @@ def _add_index_options(build: argparse.ArgumentParser) -> None:
     memory = _from_options("memory_budget", _memory_text(BuildOptions.memory_budget))
     build.add_argument("--memory-budget", **memory)
     build.add_argument("--trained-from", type=Path, **_from_options("trained_from"))
-    build.add_argument("--train-size", type=_positive_int, **_from_options("train_size"))
+    build.add_argument("--train-size", type=positive_int, **_from_options("train_size"))
 
 
 def _add_embedding_options(build: argparse.ArgumentParser) -> None:
@@ -246,8 +218,9 @@ def run_info(args: argparse.Namespace) -> int:
 def run_query(args: argparse.Namespace) -> int:
     from index.embed import Embedder
     from index.faiss_index import IndexConfigError
+    from index.features import print_results
     from index.gallery import GalleryIndex, Near
-    from index.query import feature_collection, localize_files
+    from index.query import localize_files
 
     if args.top_k < 1:
         raise IndexConfigError(f"--top-k must be >= 1, got {args.top_k}")
@@ -258,18 +231,7 @@ def run_query(args: argparse.Namespace) -> int:
     index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
     near = Near(*args.near) if args.near else None
     results = localize_files(embedder, index, [str(p) for p in args.images], args.top_k, near)
-    for image, hits in zip(args.images, results, strict=True):
-        if args.json:
-            print(json.dumps(feature_collection(hits, query=str(image))))
-            continue
-        print(f"{image}:")
-        for hit in hits:
-            where = (
-                f"{hit.record.lat:.6f}, {hit.record.lon:.6f}" if hit.record.has_position else "no position"
-            )
-            print(f"  {hit.rank:>3}  {hit.record.name:<32} score {hit.score:.4f}  ({where})")
-        if not hits:
-            print("  no gallery item matches (is --near too tight?)")
+    print_results(args.images, results, args.json)
     index.close()
     return 0
 

@@ -1,7 +1,7 @@
 """Turning images into gallery/query descriptors with a checkpoint: the one place the index and the service
 call the model. Preprocessing is the evaluation transform of the model core as the checkpoint records it
 (resize to its input size, its mean / std); the descriptor is `ASANet.describe` (unit norm, flip-summed by
-default)."""
+default). `OnnxEmbedder` is the same interface on an exported model run by onnxruntime."""
 
 from __future__ import annotations
 
@@ -9,16 +9,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 from PIL import Image
 
+from index.onnx_model import OnnxDescriber
 from model.checkpoint import file_sha256, load_checkpoint
 from model.config import ModelConfig
 from model.network import ASANet
 from model.runtime import resolve_device
 from model.transforms import EvalTransform
+
+Runtime = Literal["torch", "onnxruntime"]
 
 
 @dataclass
@@ -27,6 +31,7 @@ class Embedder:
     checkpoint_sha256: str
     device: torch.device
     flip: bool = True
+    runtime: Runtime = "torch"
 
     @classmethod
     def from_checkpoint(
@@ -61,3 +66,28 @@ class Embedder:
     def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         transform = self.transform
         return self.describe_tensors(torch.stack([transform(image) for image in images]))
+
+
+class OnnxEmbedder(Embedder):
+    """The Embedder interface on an exported model (`asa-serve --runtime onnxruntime`): same preprocessing,
+    descriptors from onnxruntime on the CPU. `checkpoint_sha256` is the exported checkpoint's (from the
+    ONNX metadata), so indexes built with that checkpoint match. It has no torch model (`model` is None):
+    what needs the network itself (`/explain`) is unavailable."""
+
+    def __init__(self, describer: OnnxDescriber) -> None:
+        info = describer.info
+        super().__init__(None, info.checkpoint_sha256, torch.device("cpu"), info.flip, "onnxruntime")  # type: ignore[arg-type]
+        self.describer = describer
+        self._config = ModelConfig.model_validate(info.model_config)
+
+    @classmethod
+    def from_onnx(cls, path: str | Path, allow_int8: bool = False, threads: int = 0) -> OnnxEmbedder:
+        """Open an exported model (OnnxModelError on a bad file, or an int8 one without `allow_int8`)."""
+        return cls(OnnxDescriber(path, allow_int8, threads))
+
+    @property
+    def config(self) -> ModelConfig:
+        return self._config
+
+    def describe_tensors(self, batch: torch.Tensor) -> np.ndarray:
+        return self.describer.describe_arrays(batch.numpy())

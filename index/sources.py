@@ -12,11 +12,23 @@ from PIL import Image
 
 from index.records import GalleryRecord
 from model.geotags import Geotag, read_geotag_table
-from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
+from model.images import DECODE_ERRORS, IMAGE_SUFFIXES, is_image_name, open_rgb
 
 
 class SourceError(ValueError):
     """A gallery source that cannot be read; the message names the file and the problem."""
+
+
+def open_queries(paths: Sequence[str | Path], size: int) -> list[Image.Image]:
+    """Query image files decoded as the service decodes uploads (upright RGB at the model's input size);
+    SourceError names the first unreadable one."""
+    images = []
+    for path in paths:
+        try:
+            images.append(open_rgb(path, size))
+        except DECODE_ERRORS as exc:
+            raise SourceError(f"{path}: not a readable image ({exc})") from exc
+    return images
 
 
 def image_files(directory: Path) -> list[Path]:

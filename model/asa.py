@@ -4,6 +4,9 @@ All three strategies share the first step: a 1-D "semantic" value per patch, Q_i
 Discrete choices (k-means assignments, anchors, chunk membership) are made on Q without gradients; the part
 features themselves are differentiable functions of the patch tokens. Everything is batched over images
 and patches; the only Python loop is over k-means rounds.
+
+Every operation has an ONNX form (`model.export`): sorted values come from `topk`, stable orders from
+pairwise comparisons (ONNX has no stable sort), and the k-means can run a fixed number of rounds.
 """
 
 from __future__ import annotations
@@ -32,10 +35,17 @@ def semantic_values(tokens: Tensor) -> Tensor:
 def initial_centres(q: Tensor, num_parts: int) -> Tensor:
     """Eq. 5: centre k (k = 1..K) is Q at 0-based position floor((2k-1)N / 2K) of Q sorted descending."""
     n = q.shape[1]
-    positions = torch.tensor(
-        [(2 * k - 1) * n // (2 * num_parts) for k in range(1, num_parts + 1)], device=q.device
-    )
-    return q.sort(dim=1, descending=True).values[:, positions]
+    positions = [(2 * k - 1) * n // (2 * num_parts) for k in range(1, num_parts + 1)]
+    # The largest values in descending order are exactly the head of the sorted Q (ties give equal values).
+    return q.topk(positions[-1] + 1, dim=1).values[:, positions]
+
+
+def stable_descending_rank(values: Tensor) -> Tensor:
+    """Rank of each entry of [B, M] in a stable descending sort: the number of larger entries plus the
+    number of equal ones before it ([B, M], 0 = largest). Pairwise, so O(M^2) per row: M is K or N."""
+    larger = values.unsqueeze(1) > values.unsqueeze(2)  # [b, i, j]: v_j > v_i
+    equal_before = (values.unsqueeze(1) == values.unsqueeze(2)).tril(diagonal=-1)  # v_j == v_i, j < i
+    return (larger | equal_before).sum(dim=2)
 
 
 # Distances within this fraction of an image's largest |Q| count as ties. Ties are structural, not rare: a
@@ -61,13 +71,16 @@ def nearest_centre(q: Tensor, centres: Tensor) -> Tensor:
     return first_argmin((q.unsqueeze(2) - centres.unsqueeze(1)).abs(), tie_scale(q), dim=2)
 
 
-def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tensor]:
+def kmeans_1d(
+    q: Tensor, num_parts: int, iters: int = 50, until_converged: bool = True
+) -> tuple[Tensor, Tensor]:
     """Lloyd's k-means on the 1-D values q [B, N] from the eq. 5 initialisation.
 
     Returns (centres [B, K], assignment [B, N]). A round updates every centre to the mean of its members (an
     empty cluster keeps its centre) and reassigns; rounds stop when no image's assignment changes or after
     `iters` rounds. An image that has converged is a fixed point, so iterating the batch together gives
-    each image exactly its own result.
+    each image exactly its own result, and so does running all `iters` rounds (`until_converged=False`,
+    a graph without data-dependent control flow, as ONNX export needs).
     """
     centres = initial_centres(q, num_parts)
     assign = nearest_centre(q, centres)
@@ -77,7 +90,7 @@ def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tenso
         sums = torch.zeros_like(centres).scatter_add_(1, assign, q)
         centres = torch.where(counts > 0, sums / counts.clamp(min=1), centres)
         new_assign = nearest_centre(q, centres)
-        if torch.equal(new_assign, assign):
+        if until_converged and torch.equal(new_assign, assign):
             break
         assign = new_assign
     return centres, assign
@@ -85,8 +98,9 @@ def kmeans_1d(q: Tensor, num_parts: int, iters: int = 50) -> tuple[Tensor, Tenso
 
 def order_by_centre(centres: Tensor, assign: Tensor) -> tuple[Tensor, Tensor]:
     """Renumber clusters so that part 0 has the highest centre (parts then correspond across images)."""
-    order = centres.argsort(dim=1, descending=True, stable=True)  # new k -> old k
-    rank_of_old = order.argsort(dim=1)  # old k -> new k
+    rank_of_old = stable_descending_rank(centres)  # old k -> new k
+    new_k = torch.arange(centres.shape[1], device=centres.device).view(1, -1, 1)
+    order = (rank_of_old.unsqueeze(1) == new_k).to(torch.uint8).argmax(dim=2)  # new k -> old k
     return centres.gather(1, order), rank_of_old.gather(1, assign)
 
 
@@ -126,8 +140,7 @@ def uniform_chunks(q: Tensor, num_parts: int) -> Tensor:
     the last chunk taking the remainder ([B, N])."""
     n = q.shape[1]
     chunk = n // num_parts
-    position = q.argsort(dim=1, descending=True, stable=True).argsort(dim=1)  # rank of each patch
-    return (position // chunk).clamp(max=num_parts - 1)
+    return (stable_descending_rank(q) // chunk).clamp(max=num_parts - 1)
 
 
 @dataclass(frozen=True)
@@ -148,13 +161,14 @@ def part_maps(
     alpha: float = 1.0,
     beta: float = 0.0,
     iters: int = 50,
+    until_converged: bool = True,
 ) -> PartMaps:
     """The part structure of float32 patch tokens [B, N, D] (see `aggregate_parts`)."""
     q = semantic_values(patches.detach())
     if strategy == "uniform":
         assign = uniform_chunks(q, num_parts)
         return _normalised(q, assign, None, _membership(assign, num_parts, patches.dtype))
-    centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters))
+    centres, assign = order_by_centre(*kmeans_1d(q, num_parts, iters, until_converged))
     anchors = anchor_indices(q, centres)
     if strategy == "kmeans-hard":
         weights = _membership(assign, num_parts, patches.dtype)
@@ -182,13 +196,15 @@ def aggregate_parts(
     alpha: float = 1.0,
     beta: float = 0.0,
     iters: int = 50,
+    until_converged: bool = True,
 ) -> Tensor:
     """Aggregate patch tokens [B, N, D] (no CLS) into part features [B, K, D].
 
     `soft` is ASA (eq. 4-8), `kmeans-hard` averages each k-means cluster (an empty cluster gives its anchor
     patch), `uniform` is FSRA's sorted equal-size split. Parts are ordered so that part 0 holds the highest
-    semantic values, matching part k across views. Computed in at least float32 (fp16 squared
-    distances overflow and min-max ratios lose precision), returned in the input dtype.
+    semantic values, matching part k across views. `iters` / `until_converged`: see `kmeans_1d`. Computed
+    in at least float32 (fp16 squared distances overflow and min-max ratios lose precision), returned in
+    the input dtype.
     """
     check_strategy(strategy)
     n = tokens.shape[1]
@@ -196,7 +212,7 @@ def aggregate_parts(
         raise ValueError(f"num_parts must be in 1..{n} (the number of patches), got {num_parts}")
     with torch.autocast(device_type=tokens.device.type, enabled=False):
         patches = tokens.to(torch.promote_types(tokens.dtype, torch.float32))
-        maps = part_maps(patches, num_parts, strategy, alpha, beta, iters)
+        maps = part_maps(patches, num_parts, strategy, alpha, beta, iters, until_converged)
         return torch.einsum("bkn,bnd->bkd", maps.weights, patches).to(tokens.dtype)
 
 
@@ -220,9 +236,12 @@ class AdaptiveSemanticAggregation(nn.Module):
             beta,
             iters,
         )
+        self.until_converged = True  # False: always `iters` k-means rounds (the exported graph's form)
 
     def forward(self, tokens: Tensor) -> Tensor:
-        return aggregate_parts(tokens, self.num_parts, self.strategy, self.alpha, self.beta, self.iters)
+        return aggregate_parts(
+            tokens, self.num_parts, self.strategy, self.alpha, self.beta, self.iters, self.until_converged
+        )
 
     def extra_repr(self) -> str:
         return f"num_parts={self.num_parts}, strategy={self.strategy}, alpha={self.alpha}, beta={self.beta}"

@@ -73,6 +73,29 @@ def resize_square(image: Image.Image, size: int) -> Image.Image:
     return image.resize((size, size), Image.Resampling.BICUBIC)
 
 
+def model_input(
+    image: Image.Image, size: int, mean: tuple[float, ...], std: tuple[float, ...]
+) -> np.ndarray:
+    """The model's input for one image, float32 [3, size, size]: resized (`resize_square`, unless already
+    size x size), scaled to [0, 1], normalised per channel. Torch-free: the ONNX runtimes use it directly,
+    `model.transforms.EvalTransform` wraps it in a tensor."""
+    rgb = to_rgb(image)
+    if rgb.size != (size, size):
+        rgb = resize_square(rgb, size)
+    return normalized_chw(rgb, mean, std)
+
+
+def normalized_chw(image: Image.Image, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    """An RGB image as float32 CHW in [0, 1], minus `mean`, divided by `std` (per channel)."""
+    array = np.asarray(image, dtype=np.float32) / 255.0
+    chw = np.ascontiguousarray(array.transpose(2, 0, 1))
+    return (chw - _per_channel(mean)) / _per_channel(std)
+
+
+def _per_channel(values: tuple[float, ...]) -> np.ndarray:
+    return np.asarray(values, dtype=np.float32).reshape(3, 1, 1)
+
+
 def to_rgb(image: Image.Image) -> Image.Image:
     """Any Pillow mode as 8-bit RGB. 16-bit integer images are scaled by 1/257 and float or 32-bit images
     min-max stretched (a plain convert would clip them to white); alpha is dropped."""

@@ -107,17 +107,19 @@ class ASANet(nn.Module):
 
     @torch.inference_mode()
     def describe(self, images: Tensor, flip: bool = True) -> Tensor:
-        """Test descriptor [B, (K+1)*512] of unit norm (notes §3).
-
-        Per head: the post-BN feature, summed with that of the horizontally flipped image when `flip`;
-        each head L2-normalised and divided by sqrt(K+1), so a dot product is the mean per-head cosine.
-        Call in eval mode (BatchNorm running statistics, no dropout).
-        """
+        """Test descriptor [B, (K+1)*512] of unit norm (notes §3), without autograd: see `descriptors`.
+        Call in eval mode (BatchNorm running statistics, no dropout)."""
         if self.training:
             raise RuntimeError("describe() needs eval mode: call model.eval() first")
+        return self.descriptors(images, flip)
+
+    def descriptors(self, images: Tensor, flip: bool = True) -> Tensor:
+        """Per head: the post-BN feature, summed with that of the horizontally flipped image when `flip`;
+        each head L2-normalised and divided by sqrt(K+1), so a dot product is the mean per-head cosine.
+        The graph `describe` runs and `model.export` exports."""
         if flip:
             both = self.head_features(torch.cat([images, images.flip(-1)]))
-            features = both[: len(images)] + both[len(images) :]
+            features = both.unflatten(0, (2, -1)).sum(dim=0)  # shape-generic: any exported batch size
         else:
             features = self.head_features(images)
         features = F.normalize(features.float(), dim=-1) / math.sqrt(features.shape[1])

@@ -8,7 +8,6 @@ global Python/NumPy/torch RNG state.
 
 from __future__ import annotations
 
-from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -16,7 +15,7 @@ import torch
 from PIL import Image, ImageEnhance, ImageFilter
 from pydantic import BaseModel, ConfigDict, Field
 
-from model.images import resize_square
+from model.images import model_input, normalized_chw, resize_square
 
 if TYPE_CHECKING:
     from model.config import ModelConfig
@@ -40,15 +39,7 @@ def to_normalized_tensor(
     """Convert to a float32 CHW tensor in [0, 1], then normalise per channel (default: ImageNet's)."""
     if image.mode != "RGB":
         image = image.convert("RGB")
-    array = np.asarray(image, dtype=np.float32) / 255.0
-    tensor = torch.from_numpy(array).permute(2, 0, 1).contiguous()
-    return (tensor - _channels(mean)) / _channels(std)
-
-
-@lru_cache(maxsize=16)
-def _channels(values: Triple) -> torch.Tensor:
-    """A per-channel constant as a [3, 1, 1] tensor, made once per distinct value (not per image)."""
-    return torch.tensor(values, dtype=torch.float32).view(3, 1, 1)
+    return torch.from_numpy(normalized_chw(image, mean, std))
 
 
 class Augment(BaseModel):
@@ -237,7 +228,7 @@ class EvalTransform:
         return cls(config.img_size, config.mean, config.std)
 
     def __call__(self, image: Image.Image) -> torch.Tensor:
-        return to_normalized_tensor(resize_square(image.convert("RGB"), self.size), self.mean, self.std)
+        return torch.from_numpy(model_input(image, self.size, self.mean, self.std))
 
     def __repr__(self) -> str:
         return f"EvalTransform(size={self.size}, mean={self.mean}, std={self.std})"

@@ -8,6 +8,7 @@ with one line naming it.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +24,13 @@ class ServiceSettings(BaseSettings):
     )
 
     checkpoint: Path = Field(DEMO_CHECKPOINT, description="asa-geoloc checkpoint (.safetensors)")
+    runtime: Literal["torch", "onnxruntime"] = Field(
+        "torch", description="torch (the checkpoint), or onnxruntime (the exported --onnx-model, CPU)"
+    )
+    onnx_model: Path | None = Field(
+        None, description="runtime onnxruntime: the model from asa-export onnx (export with --dynamic-batch)"
+    )
+    allow_int8: bool = Field(False, description="runtime onnxruntime: accept an int8-quantised model")
     satellite_index: Path = Field(..., description="index directory of the satellite gallery (/localize)")
     drone_index: Path | None = Field(None, description="index directory of UAV flight records (/navigate)")
     host: str = Field("127.0.0.1", description="interface to listen on")
@@ -72,8 +80,15 @@ class ServiceSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _paths_exist(self) -> ServiceSettings:
-        if not self.checkpoint.is_file():
+        if self.runtime == "torch" and not self.checkpoint.is_file():
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
+        if self.runtime == "onnxruntime":
+            if self.onnx_model is None:
+                raise ValueError("runtime onnxruntime needs onnx_model (from asa-export onnx)")
+            if not self.onnx_model.is_file():
+                raise ValueError(f"onnx_model not found: {self.onnx_model}")
+            if self.device != "cpu":
+                raise ValueError(f"runtime onnxruntime runs on the CPU; device {self.device!r} needs torch")
         for name in ("satellite_index", "drone_index"):
             path = getattr(self, name)
             if path is not None and not path.is_dir():

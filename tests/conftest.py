@@ -38,6 +38,14 @@ def embedder() -> Embedder:
 
 
 @pytest.fixture(scope="session")
+def onnx_model(tmp_path_factory) -> Path:
+    """The demo model exported to ONNX (fp32, any batch size); read-only."""
+    from model.export import export_onnx
+
+    return export_onnx(DEMO_CHECKPOINT, tmp_path_factory.mktemp("onnx") / "demo.onnx", dynamic_batch=True).path
+
+
+@pytest.fixture(scope="session")
 def synth(tmp_path_factory) -> Path:
     """A tiny asa-synth data set (8 test locations, 4 distractors, 2 drone views each) for the index tests;
     read-only."""

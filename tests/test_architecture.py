@@ -1,5 +1,6 @@
-"""The package map of docs/architecture.md holds: dependencies point one way (service -> index -> model),
-the generator depends only on the geotag contract, and nothing in the product imports the tests."""
+"""The package map of docs/architecture.md holds: dependencies point one way (service -> index -> model,
+edge -> index -> model), the generator depends only on the geotag contract, and nothing in the product
+imports the tests. (That edge stays torch-free is tested by running it without torch: tests/test_edge.py.)"""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ import pytest
 
 from tests.support import REPO
 
-PACKAGES = ("model", "index", "service", "synth")
+PACKAGES = ("model", "index", "service", "synth", "edge")
 # What each package may import from the others (its own modules always).
 ALLOWED = {
     "model": set(),
     "index": {"model"},
     "service": {"index", "model"},
     "synth": {"model.geotags"},
+    "edge": {"index", "model"},
 }
 
 

@@ -5,7 +5,14 @@ import math
 import pytest
 import torch
 
-from model.asa import aggregate_parts, anchor_indices, kmeans_1d, order_by_centre
+from model.asa import (
+    aggregate_parts,
+    anchor_indices,
+    initial_centres,
+    kmeans_1d,
+    order_by_centre,
+    stable_descending_rank,
+)
 
 # Six patches, D = 2, with dyadic values so every mean below is exact in float32.
 # Q (channel means) = [0.75, 6, 0, 0.625, 1, 0.25].
@@ -176,3 +183,38 @@ def test_two_member_cluster_anchor_tie_is_resolved_by_index_despite_rounding():
     assert (anchor_indices(q, centre) == 0).all()
     raw = (q - centre).abs().argmin(dim=1)
     assert (raw == 1).any()  # plain argmin would be decided by rounding
+
+
+def test_stable_descending_rank_is_a_stable_sort_with_ties():
+    values = torch.tensor([[0.5, 2.0, 0.5, -1.0, 2.0, 0.5], [3.0, 3.0, 3.0, 3.0, 3.0, 3.0]])
+    expected = values.argsort(dim=1, descending=True, stable=True).argsort(dim=1)
+    assert torch.equal(stable_descending_rank(values), expected)
+    assert stable_descending_rank(values)[0].tolist() == [2, 0, 3, 5, 1, 4]  # equal values keep their order
+    rough = torch.randint(0, 5, (8, 40)).float()  # many ties
+    assert torch.equal(
+        stable_descending_rank(rough), rough.argsort(dim=1, descending=True, stable=True).argsort(dim=1)
+    )
+
+
+def test_initial_centres_are_the_sorted_values_at_eq5_positions():
+    q = torch.randn(4, 64)
+    ranked = q.sort(dim=1, descending=True).values
+    assert torch.equal(initial_centres(q, 3), ranked[:, [10, 32, 53]])  # floor((2k-1) * 64 / 6)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_fixed_rounds_equal_rounds_until_converged(k):
+    """The exported graph runs every round (no data-dependent stop): a converged assignment is a fixed
+    point, so the result is the same as stopping at convergence, on clustered and on structureless Q."""
+    generator = torch.Generator().manual_seed(k)
+    clustered = torch.cat([torch.randn(16, 30, generator=generator) * 0.1 + c for c in (-2.0, 0.0, 3.0)], 1)
+    for q in (clustered, torch.randn(16, 400, generator=generator)):
+        converged = kmeans_1d(q, k, iters=50)
+        fixed = kmeans_1d(q, k, iters=50, until_converged=False)
+        assert torch.equal(converged[1], fixed[1]) and torch.equal(converged[0], fixed[0])
+
+
+def test_one_round_is_not_enough_on_unclustered_values():
+    """The fixed-rounds test above could fail: stopping early changes some assignments."""
+    q = torch.randn(64, 400, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(kmeans_1d(q, 3, iters=1)[1], kmeans_1d(q, 3, iters=50)[1])

@@ -17,9 +17,9 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 
 from index.errors import IndexConfigError
+from index.features import feature_collection
 from index.gallery import GalleryIndex, Near
 from index.geotiff import footprint_of
-from index.query import feature_collection
 from index.refine import refine_candidates
 from index.verify import require_opencv
 from service.auth import API_KEY_REQUIRED

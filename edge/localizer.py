@@ -1,0 +1,38 @@
+"""An exported model and an index, opened once, cross-checked, and queried with image files."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from index.faiss_index import IndexConfigError
+from index.gallery import GalleryIndex, Near, SearchHit
+from index.onnx_model import OnnxDescriber
+from index.sources import open_queries
+
+
+class EdgeLocalizer:
+    """`asa-index query` without torch: the ONNX model's descriptors searched in the index directory."""
+
+    def __init__(
+        self, model: str | Path, index: str | Path, allow_int8: bool = False, threads: int = 0
+    ) -> None:
+        """Open both; the index must have been built with the checkpoint the model was exported from
+        (IndexFormatError otherwise) and hold descriptors of the model's dimension."""
+        self.describer = OnnxDescriber(model, allow_int8, threads)
+        self.index = GalleryIndex.open(index, self.describer.info.checkpoint_sha256)
+        if self.index.dim != self.describer.dim:
+            self.index.close()
+            raise IndexConfigError(
+                f"{index}: {self.index.dim}-d descriptors, the model makes {self.describer.dim}-d"
+            )
+
+    def localize(
+        self, paths: Sequence[str | Path], k: int, near: Near | None = None
+    ) -> list[list[SearchHit]]:
+        """The top-k gallery items of each image file (SourceError names an unreadable one)."""
+        images = open_queries(paths, self.describer.img_size)
+        return self.index.search(self.describer.describe_images(images), k, near=near)
+
+    def close(self) -> None:
+        self.index.close()

@@ -1,0 +1,85 @@
+"""An exported descriptor model (`asa-export onnx`) run by onnxruntime: images in, descriptors out, with
+the preprocessing its metadata records. Torch-free: `asa-edge` runs on it, and `asa-serve --runtime
+onnxruntime` wraps it (`index.embed.OnnxEmbedder`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from model.images import model_input
+from model.onnx_format import INPUT_NAME, OUTPUT_NAME, ExportedModel, OnnxModelError
+
+
+class OnnxDescriber:
+    """One onnxruntime session over an exported model; safe to call from one thread at a time per batch."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        allow_int8: bool = False,
+        threads: int = 0,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
+    ) -> None:
+        """Open `path` (OnnxModelError when it is missing, not ONNX, not ours, or int8 without
+        `allow_int8`). `threads`: onnxruntime's intra-op threads (0: its default, one per core)."""
+        ort = _onnxruntime()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise OnnxModelError(f"model not found: {self.path}")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=list(providers))
+        except Exception as exc:  # onnxruntime raises its own types for an unreadable or invalid file
+            raise OnnxModelError(f"{self.path}: not a loadable ONNX model ({exc})") from exc
+        metadata = self.session.get_modelmeta().custom_metadata_map
+        self.info = ExportedModel.from_metadata(metadata, str(self.path))
+        self.info.check_precision(allow_int8, str(self.path))
+
+    @property
+    def dim(self) -> int:
+        return self.info.descriptor_dim
+
+    @property
+    def img_size(self) -> int:
+        return self.info.img_size
+
+    def preprocess(self, image: Image.Image) -> np.ndarray:
+        """One image as the model's input [3, S, S] (the preprocessing of `EvalTransform`, bit for bit)."""
+        return model_input(image, self.info.img_size, self.info.mean, self.info.std)
+
+    def describe_arrays(self, batch: np.ndarray) -> np.ndarray:
+        """[B, 3, S, S] inputs -> [B, dim] float32 descriptors; a fixed-batch model runs in its batch size
+        (the last chunk padded)."""
+        batch = np.ascontiguousarray(batch, dtype=np.float32)
+        step = self.info.batch_size
+        if step is None or len(batch) == step:
+            return self._run(batch)
+        chunks = []
+        for start in range(0, len(batch), step):
+            chunk = batch[start : start + step]
+            padded = np.concatenate([chunk, np.zeros((step - len(chunk), *chunk.shape[1:]), np.float32)])
+            chunks.append(self._run(padded)[: len(chunk)])
+        return np.concatenate(chunks) if chunks else np.zeros((0, self.dim), np.float32)
+
+    def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray:
+        if not images:
+            return np.zeros((0, self.dim), np.float32)
+        return self.describe_arrays(np.stack([self.preprocess(image) for image in images]))
+
+    def _run(self, batch: np.ndarray) -> np.ndarray:
+        return self.session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]
+
+
+def _onnxruntime():  # the module, imported when a model is opened
+    try:
+        import onnxruntime
+    except ImportError as exc:
+        raise OnnxModelError(
+            "running an exported model needs onnxruntime: pip install 'asa-geoloc[edge]'"
+        ) from exc
+    return onnxruntime

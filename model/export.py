@@ -1,0 +1,180 @@
+"""The descriptor as one ONNX graph (`asa-export onnx`): backbone, ASA, heads, flip-sum and normalisation,
+with the model config, checkpoint hash and input normalisation in the file's metadata (`model.onnx_format`).
+
+ASA's k-means runs a fixed number of rounds in the graph (`kmeans_1d(..., until_converged=False)`): an
+assignment that has converged is a fixed point, so with at least as many rounds as the torch model takes the
+descriptors are the same. Needs the `[export]` extra (onnx, onnxruntime).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import warnings
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from model.checkpoint import file_sha256, load_checkpoint
+from model.network import ASANet
+from model.onnx_format import INPUT_NAME, OUTPUT_NAME, ExportedModel
+
+DEFAULT_OPSET = 17
+# onnxruntime's fp32 kernels differ from torch's in summation order; the descriptors are unit vectors.
+PARITY_TOLERANCE = 1e-4
+FIXED_BATCH = 1  # the input batch of a graph exported without --dynamic-batch
+
+
+class ExportError(RuntimeError):
+    """The export cannot run here (a missing package) or its result does not match the checkpoint."""
+
+
+class DescriptorGraph(nn.Module):
+    """`ASANet.descriptors` as a module with a fixed k-means length: the module `torch.onnx.export` traces."""
+
+    def __init__(self, model: ASANet, flip: bool, kmeans_rounds: int) -> None:
+        super().__init__()
+        self.model = copy.deepcopy(model).eval()
+        self.model.asa.iters, self.model.asa.until_converged = kmeans_rounds, False
+        self.flip = flip
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.model.descriptors(images, self.flip)
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    path: Path
+    info: ExportedModel
+    max_abs_diff: float  # onnxruntime vs torch on the check batch
+    same_top1: bool  # the check batch ranks itself the same way in both runtimes
+
+
+def export_onnx(
+    checkpoint: str | Path,
+    out: str | Path,
+    opset: int = DEFAULT_OPSET,
+    dynamic_batch: bool = False,
+    int8: bool = False,
+    kmeans_rounds: int | None = None,
+    flip: bool = True,
+) -> ExportResult:
+    """Export `checkpoint` to `out` (written atomically) and check it against torch with onnxruntime."""
+    _require_export_packages()
+    model = load_checkpoint(checkpoint).eval()
+    config = model.config
+    rounds = config.kmeans_iters if kmeans_rounds is None else kmeans_rounds
+    info = ExportedModel(
+        checkpoint_sha256=file_sha256(checkpoint),
+        model_config=config.model_dump(mode="json"),
+        img_size=config.img_size,
+        mean=config.mean,
+        std=config.std,
+        descriptor_dim=config.descriptor_dim,
+        flip=flip,
+        kmeans_rounds=rounds,
+        batch_size=None if dynamic_batch else FIXED_BATCH,
+        opset=opset,
+    )
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    graph_path = out.with_name(out.name + ".fp32.tmp")
+    _trace(DescriptorGraph(model, flip, rounds), graph_path, info)
+    if int8:
+        info = replace(info, precision="int8")
+        graph_path = _quantize(graph_path, out.with_name(out.name + ".int8.tmp"))
+    _write_metadata(graph_path, info)
+    os.replace(graph_path, out)
+    max_diff, same_top1 = check_parity(model, out, flip)
+    if not int8 and max_diff > PARITY_TOLERANCE:
+        raise ExportError(
+            f"{out}: onnxruntime's descriptors differ from torch's by {max_diff:.2e} "
+            f"(> {PARITY_TOLERANCE:g}); the export is not faithful"
+        )
+    return ExportResult(out, info, max_diff, same_top1)
+
+
+def _require_export_packages() -> None:
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401 - the parity check and the quantizer
+    except ImportError as exc:
+        raise ExportError(
+            f"the ONNX export needs onnx and onnxruntime ({exc.name} is missing): "
+            "pip install 'asa-geoloc[export]'"
+        ) from exc
+
+
+def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
+    size = info.img_size
+    example = torch.zeros(info.batch_size or 2, 3, size, size)
+    dynamic = {INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}} if info.batch_size is None else None
+    with torch.no_grad(), warnings.catch_warnings():
+        # Python ints read off shapes become constants: intended, the graph's shapes are fixed but the batch.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        # torch calls the TorchScript exporter legacy; it is the one that needs no onnxscript and exports
+        # this graph in seconds (torch.export's gives the same descriptors, 5e-8, in about a minute).
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            graph,
+            (example,),
+            str(path),
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            dynamic_axes=dynamic,
+            opset_version=info.opset,
+            dynamo=False,  # the TorchScript exporter: ASA's fixed-round loop unrolls into plain ops
+        )
+
+
+def _quantize(graph_path: Path, out: Path) -> Path:
+    """Dynamic int8 quantization of the weights of MatMul / Gemm (activations stay float)."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    quiet = logging.getLogger()  # the quantizer logs advice at WARNING on the root logger
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        quantize_dynamic(graph_path, out, weight_type=QuantType.QInt8)
+    finally:
+        quiet.setLevel(level)
+    graph_path.unlink()
+    return out
+
+
+def _write_metadata(path: Path, info: ExportedModel) -> None:
+    import onnx
+
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for key, value in info.metadata().items():
+        proto.metadata_props.add(key=key, value=value)
+    proto.producer_name = "asa-geoloc"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+
+
+def check_parity(model: ASANet, path: Path, flip: bool, count: int = 4, seed: int = 0) -> tuple[float, bool]:
+    """Max |onnxruntime - torch| over the descriptors of `count` random inputs, and whether both runtimes
+    agree on each input's nearest neighbour among the others."""
+    import onnxruntime
+
+    size = model.config.img_size
+    images = torch.randn(count, 3, size, size, generator=torch.Generator().manual_seed(seed))
+    expected = model.describe(images, flip=flip).numpy()
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    fixed = session.get_inputs()[0].shape[0]
+    step = fixed if isinstance(fixed, int) else count
+    batches = [images[i : i + step].numpy() for i in range(0, count, step)]
+    got = np.concatenate([session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0] for batch in batches])
+    return float(np.abs(got - expected).max()), bool((_top1(got) == _top1(expected)).all())
+
+
+def _top1(descriptors: np.ndarray) -> np.ndarray:
+    scores = descriptors @ descriptors.T
+    np.fill_diagonal(scores, -np.inf)
+    return scores.argmax(axis=1)

@@ -1,0 +1,123 @@
+"""`asa-export onnx` (model/export): the descriptor as one ONNX graph, its metadata, its parity with torch on
+the demo region, int8, and the loaders' refusals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from index.gallery import GalleryIndex
+from index.onnx_model import OnnxDescriber
+from model.checkpoint import DEMO_CHECKPOINT, file_sha256
+from model.cli.export import main as export_main
+from model.config import ModelConfig
+from model.export import PARITY_TOLERANCE, export_onnx
+from model.images import open_rgb
+from model.onnx_format import ExportedModel, OnnxModelError
+
+
+def region_images(region: Path, view: str) -> list[Path]:
+    folder = {"drone": "query_drone", "satellite": "gallery_satellite"}[view]
+    return sorted((region / "synth" / "test" / folder).rglob("*.jp*g"))
+
+
+def test_metadata_records_the_checkpoint_config_and_input(onnx_model, embedder):
+    info = OnnxDescriber(onnx_model).info
+    assert info.checkpoint_sha256 == file_sha256(DEMO_CHECKPOINT)
+    assert ModelConfig.model_validate(info.model_config) == embedder.config
+    assert (info.img_size, info.mean, info.std) == (
+        embedder.config.img_size,
+        embedder.config.mean,
+        embedder.config.std,
+    )
+    assert info.descriptor_dim == embedder.dim and info.precision == "fp32" and info.batch_size is None
+    assert info.kmeans_rounds == embedder.config.kmeans_iters
+    proto = onnx.load(str(onnx_model))
+    assert [i.name for i in proto.graph.input] == ["images"] and [o.name for o in proto.graph.output] == [
+        "descriptors"
+    ]
+
+
+def test_descriptors_and_rankings_equal_torch_on_the_demo_region(onnx_model, embedder, region):
+    """Every drone query of the region: fp32 descriptors within 1e-4 of torch's, the same top-1 tile."""
+    describer = OnnxDescriber(onnx_model)
+    size = embedder.config.img_size
+    queries = [open_rgb(p, size) for p in region_images(region, "drone")]
+    assert len(queries) >= 10
+    batch = torch.stack([embedder.preprocess(image) for image in queries])
+    assert np.array_equal(np.stack([describer.preprocess(image) for image in queries]), batch.numpy())
+    ours, theirs = describer.describe_arrays(batch.numpy()), embedder.describe_tensors(batch)
+    assert np.abs(ours - theirs).max() <= PARITY_TOLERANCE
+    index = GalleryIndex.open(region / "satellite", file_sha256(DEMO_CHECKPOINT))
+    top_onnx = [hits[0].id for hits in index.search(ours, 1)]
+    top_torch = [hits[0].id for hits in index.search(theirs, 1)]
+    index.close()
+    assert top_onnx == top_torch
+
+
+def test_a_fixed_batch_graph_pads_its_last_chunk(tmp_path, onnx_model):
+    fixed = OnnxDescriber(export_onnx(DEMO_CHECKPOINT, tmp_path / "b1.onnx").path)
+    assert fixed.info.batch_size == 1
+    inputs = np.random.default_rng(0).standard_normal((3, 3, fixed.img_size, fixed.img_size), np.float32)
+    assert (
+        np.abs(fixed.describe_arrays(inputs) - OnnxDescriber(onnx_model).describe_arrays(inputs)).max() < 1e-5
+    )
+
+
+def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model):
+    result = export_onnx(DEMO_CHECKPOINT, tmp_path / "q.onnx", dynamic_batch=True, int8=True)
+    assert result.info.precision == "int8"
+    assert result.path.stat().st_size < 0.6 * onnx_model.stat().st_size  # int8 weights
+    with pytest.raises(OnnxModelError, match="int8"):
+        OnnxDescriber(result.path)
+    quantised = OnnxDescriber(result.path, allow_int8=True)
+    inputs = np.random.default_rng(1).standard_normal(
+        (2, 3, quantised.img_size, quantised.img_size), np.float32
+    )
+    cosine = (quantised.describe_arrays(inputs) * OnnxDescriber(onnx_model).describe_arrays(inputs)).sum(1)
+    assert (cosine > 0.95).all()  # unit vectors: close to the fp32 descriptor, not equal
+
+
+def test_loaders_refuse_files_that_are_not_our_models(tmp_path, onnx_model):
+    with pytest.raises(OnnxModelError, match="not found"):
+        OnnxDescriber(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a protobuf")
+    with pytest.raises(OnnxModelError, match="not a loadable ONNX model"):
+        OnnxDescriber(tmp_path / "junk.onnx")
+    proto = onnx.load(str(onnx_model))
+    del proto.metadata_props[:]
+    onnx.save(proto, str(tmp_path / "anonymous.onnx"))
+    with pytest.raises(OnnxModelError, match="not an asa-geoloc descriptor model"):
+        OnnxDescriber(tmp_path / "anonymous.onnx")
+
+
+def test_metadata_round_trip_and_damage():
+    info = ExportedModel(
+        "ab" * 32, {"backbone": "vit_micro"}, 128, (0.5, 0.5, 0.5), (0.2, 0.2, 0.2), 1536, True, 50
+    )
+    assert ExportedModel.from_metadata(info.metadata()) == info
+    damaged = {**info.metadata(), "asa.img_size": "{not json"}
+    with pytest.raises(OnnxModelError, match="damaged"):
+        ExportedModel.from_metadata(damaged)
+
+
+def test_cli_writes_a_checked_model_and_reports_errors_in_one_line(tmp_path, capsys):
+    assert (
+        export_main(
+            ["onnx", str(DEMO_CHECKPOINT), "--out", str(tmp_path / "m.onnx"), "--kmeans-rounds", "20"]
+        )
+        == 0
+    )
+    line = capsys.readouterr().err.strip()
+    assert "fp32" in line and "20 k-means rounds" in line and "max |onnxruntime - torch|" in line
+    assert OnnxDescriber(tmp_path / "m.onnx").info.kmeans_rounds == 20
+    (tmp_path / "bad.safetensors").write_bytes(b"nope")
+    assert export_main(["onnx", str(tmp_path / "bad.safetensors"), "--out", str(tmp_path / "x.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("asa-export: error:") and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "x.onnx").exists()
+    assert export_main(["onnx", "--out", str(tmp_path / "y.onnx"), "--kmeans-rounds", "0"]) == 2
