@@ -73,9 +73,7 @@ def resize_square(image: Image.Image, size: int) -> Image.Image:
     return image.resize((size, size), Image.Resampling.BICUBIC)
 
 
-def model_input(
-    image: Image.Image, size: int, mean: tuple[float, ...], std: tuple[float, ...]
-) -> np.ndarray:
+def model_input(image: Image.Image, size: int, mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
     """The model's input for one image, float32 [3, size, size]: resized (`resize_square`, unless already
     size x size), scaled to [0, 1], normalised per channel. Torch-free: the ONNX runtimes use it directly,
     `model.transforms.EvalTransform` wraps it in a tensor."""

@@ -49,7 +49,9 @@ class ServiceSettings(BaseSettings):
     request_timeout_s: float = Field(
         30.0, gt=0, description="longest wait for inference after decoding; beyond: 503, work dropped"
     )
-    torch_threads: int = Field(0, ge=0, description="torch intra-op threads (0: the CPU count)")
+    torch_threads: int = Field(
+        0, ge=0, description="intra-op threads of the model (torch or onnxruntime; 0: the CPU count)"
+    )
     faiss_threads: int = Field(1, ge=1, description="OpenMP threads per FAISS search")
     index_mmap: bool = Field(
         True, description="memory-map the indexes' vectors (workers share one copy); false: read into RAM"

@@ -42,7 +42,8 @@ def onnx_model(tmp_path_factory) -> Path:
     """The demo model exported to ONNX (fp32, any batch size); read-only."""
     from model.export import export_onnx
 
-    return export_onnx(DEMO_CHECKPOINT, tmp_path_factory.mktemp("onnx") / "demo.onnx", dynamic_batch=True).path
+    out = tmp_path_factory.mktemp("onnx") / "demo.onnx"
+    return export_onnx(DEMO_CHECKPOINT, out, dynamic_batch=True).path
 
 
 @pytest.fixture(scope="session")

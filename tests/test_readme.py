@@ -9,8 +9,10 @@ import shlex
 
 import pytest
 
+from edge.cli import build_parser as edge_parser
 from index.cli import build_parser as index_parser
 from model.cli.evaluate import build_parser as eval_parser
+from model.cli.export import build_parser as export_parser
 from model.cli.train import build_parser as train_parser
 from service.cli import build_parser as serve_parser
 from synth.cli import build_parser as synth_parser
@@ -22,6 +24,8 @@ PARSERS = {
     "asa-synth": synth_parser,
     "asa-train": train_parser,
     "asa-serve": serve_parser,
+    "asa-export": export_parser,
+    "asa-edge": edge_parser,
 }
 MODULES = {"index.cli": "asa-index", "model.cli.train": "asa-train", "service.cli": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}

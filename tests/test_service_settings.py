@@ -41,5 +41,5 @@ def test_workers_get_the_settings_through_the_environment(region, environ, tmp_p
 
 def test_readme_table_is_the_settings_reference():
     readme = (REPO / "README.md").read_text()
-    rows = re.findall(r"^\| `(ASA_[A-Z_]+)` \| (.*?) \| (.*?) \|$", readme, flags=re.M)
+    rows = re.findall(r"^\| `(ASA_[A-Z0-9_]+)` \| (.*?) \| (.*?) \|$", readme, flags=re.M)
     assert rows == env_reference()

@@ -38,6 +38,8 @@ router = APIRouter(tags=["explain"], dependencies=[API_KEY_REQUIRED])
 async def explain_image(
     request: Request, loaded: LoadedDep, settings: SettingsDep, part: Part = "all", format: Format = "png"
 ) -> Response:
+    if loaded.embedder.runtime != "torch":
+        raise Problem(501, "Not available", "heat-maps need the network itself: serve with --runtime torch")
     parts = loaded.embedder.config.num_parts
     chosen = None if part == "all" else int(part)
     if chosen is not None and chosen >= parts:
