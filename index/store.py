@@ -298,7 +298,8 @@ class GalleryTable:
         return sorted({int(i) for i in box[inside, 0]})
 
     def close(self) -> None:
-        self._db.close()
+        with self._lock:  # after a query another thread is running (a reload closes a replaced index)
+            self._db.close()
 
 
 def circle_boxes(lat: float, lon: float, radius_m: float) -> list[tuple[float, float, float, float]]:

@@ -11,7 +11,7 @@ from service.lifecycle import lifespan
 from service.metrics import ServiceMetrics
 from service.middleware import install_middleware
 from service.problems import install_error_handlers
-from service.routes import explain, gallery, operations, page, queries, tracks
+from service.routes import admin, explain, gallery, operations, page, queries, tracks
 from service.settings import ServiceSettings
 
 
@@ -33,9 +33,8 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.api_keys = settings.keys()  # read once (the key file too); empty: no authentication
     install_middleware(app, settings)
     install_error_handlers(app)
-    routers = (queries.router, tracks.router, explain.router, gallery.router, operations.router, page.router)
-    for router in routers:
-        app.include_router(router)
+    for module in (queries, tracks, explain, gallery, operations, admin, page):
+        app.include_router(module.router)
     app.mount("/static", page.static_files(), name="static")
     return app
 

@@ -14,7 +14,7 @@ import asyncio
 import contextlib
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -88,6 +88,16 @@ class MicroBatcher:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
         self.executor.shutdown(wait=True)
+
+    def call_after_batches(self, fn: Callable[[], object]) -> None:
+        """Run `fn` on the inference thread after the batches already handed to it (one thread, first in
+        first out): what a released query used may be freed there, because a batch handed over later
+        holds only queries whose requests are still waiting for it (`_collect_forever` drops the others
+        just before handing a batch over)."""
+        try:
+            self.executor.submit(fn)
+        except RuntimeError:  # the batcher has stopped: no batch runs any more
+            fn()
 
     async def submit(
         self, image: torch.Tensor, index: GalleryIndex, k: int, allowed: list[int] | None = None

@@ -2,7 +2,8 @@
 
 Everything heavy happens once, in the lifespan: the model and indexes are loaded, cross-checked, warmed up
 with a real query, and only then is the service ready (`app.state.loaded.ready`). `asa-serve` runs the same
-checks before starting uvicorn (`check_startup`), so a bad setting stops it with one line.
+checks before starting uvicorn (`check_startup`), so a bad setting stops it with one line. A reload
+(`service.reload`) reopens an index through the same `open_versioned` and warms it up with `warm_up_index`.
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ import asyncio
 import logging
 import os
 import warnings
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -25,9 +27,11 @@ from index.embed import Embedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.live import LiveGallery
+from index.store import IndexFormatError
 from service.batching import BatchSettings, MicroBatcher
 from service.images import ImageLimits
 from service.metrics import ServiceMetrics
+from service.served import IndexVersion, ServedIndex, read_version
 from service.settings import ServiceSettings
 from service.tracks import TrackStore
 
@@ -52,13 +56,13 @@ class StartupError(RuntimeError):
 @dataclass
 class Loaded:
     embedder: Embedder
-    satellite: GalleryIndex
-    drone: GalleryIndex | None
+    served: dict[str, ServedIndex]  # by view: "satellite", and "drone" when configured; a reload swaps them
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
     limits: ImageLimits
     live: LiveGallery | None = None  # the satellite gallery as live tracks need it (None: not trackable)
     ready: bool = False
+    reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # one reload at a time
     model_info: dict[str, Any] = field(init=False)  # the answers' `model` member, the same for every query
 
     def __post_init__(self) -> None:
@@ -67,31 +71,81 @@ class Loaded:
             **self.embedder.config.model_dump(),
         }
 
+    @property
+    def satellite(self) -> GalleryIndex:
+        """The satellite index now: for use before the next await; across one, take a `lease`."""
+        return self.served["satellite"].index
+
+    @property
+    def drone(self) -> GalleryIndex | None:
+        served = self.served.get("drone")
+        return served.index if served is not None else None
+
     def indexes(self) -> list[tuple[str, GalleryIndex]]:
         """(view, index) of the indexes this server has."""
-        pairs = (("satellite", self.satellite), ("drone", self.drone))
-        return [(view, index) for view, index in pairs if index is not None]
+        return [(view, served.index) for view, served in self.served.items()]
+
+    @contextmanager
+    def lease(self, view: str) -> Iterator[GalleryIndex | None]:
+        """The view's index now (None without one), kept open until the block ends even if a reload
+        replaces it meanwhile: what a request holds across its awaits."""
+        served = self.served.get(view)
+        if served is None:
+            yield None
+            return
+        with served.lease() as index:
+            yield index
+
+
+def index_paths(settings: ServiceSettings) -> list[tuple[str, Path]]:
+    """(view, directory) of the configured indexes, satellite first."""
+    pairs = (("satellite", settings.satellite_index), ("drone", settings.drone_index))
+    return [(view, Path(path)) for view, path in pairs if path is not None]
+
+
+def open_view(view: str, path: Path, embedder: Embedder, mmap: bool) -> GalleryIndex:
+    """Open one index and check it against the model: view, descriptor dimension, checkpoint hash."""
+    from index.errors import USER_ERRORS
+
+    try:
+        index = GalleryIndex.open(path, embedder.checkpoint_sha256, mmap=mmap)
+    except USER_ERRORS as exc:
+        raise StartupError(f"{view} index: {exc}") from exc
+    problem = None
+    if index.manifest.view != view:
+        problem = f"{path} is a {index.manifest.view} index; --{view}-index needs a {view} one"
+    elif index.dim != embedder.dim:
+        problem = f"{path}: {index.dim}-d descriptors, the model makes {embedder.dim}-d"
+    if problem is not None:
+        index.close()
+        raise StartupError(problem)
+    return index
 
 
 def open_checked(settings: ServiceSettings, embedder: Embedder) -> tuple[GalleryIndex, GalleryIndex | None]:
-    """Open the indexes and check them against the model: view, descriptor dimension, checkpoint hash."""
-    from index.errors import USER_ERRORS
+    """Open the configured indexes, each checked against the model (`open_view`)."""
+    opened = {
+        view: open_view(view, path, embedder, settings.index_mmap) for view, path in index_paths(settings)
+    }
+    return opened["satellite"], opened.get("drone")
 
-    opened = []
-    for view, path in (("satellite", settings.satellite_index), ("drone", settings.drone_index)):
-        if path is None:
-            opened.append(None)
-            continue
-        try:
-            index = GalleryIndex.open(path, embedder.checkpoint_sha256, mmap=settings.index_mmap)
-        except USER_ERRORS as exc:
-            raise StartupError(f"{view} index: {exc}") from exc
-        if index.manifest.view != view:
-            raise StartupError(f"{path} is a {index.manifest.view} index; --{view}-index needs a {view} one")
-        if index.dim != embedder.dim:
-            raise StartupError(f"{path}: {index.dim}-d descriptors, the model makes {embedder.dim}-d")
-        opened.append(index)
-    return opened[0], opened[1]
+
+def current_version(view: str, path: Path) -> IndexVersion:
+    try:
+        return read_version(path)
+    except IndexFormatError as exc:
+        raise StartupError(f"{view} index: {exc}") from exc
+
+
+def open_versioned(view: str, path: Path, embedder: Embedder, mmap: bool) -> ServedIndex:
+    """`open_view` with the version of what was opened: read before and after opening, and refused when
+    they differ (the directory was replaced while it was being opened: what opened may be either build)."""
+    before = current_version(view, path)
+    index = open_view(view, path, embedder, mmap)
+    if current_version(view, path) != before:
+        index.close()
+        raise StartupError(f"{view} index: {path} was replaced while it was being opened; try again")
+    return ServedIndex(view, index, before)
 
 
 def load_embedder(settings: ServiceSettings) -> Embedder:
@@ -125,13 +179,16 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     Image.MAX_IMAGE_PIXELS = settings.max_pixels  # Pillow's own bomb check agrees with ours (413 above it)
     warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # check_dimensions answers those
     embedder = load_embedder(settings)
-    satellite, drone = open_checked(settings, embedder)
+    served = {
+        view: open_versioned(view, path, embedder, settings.index_mmap)
+        for view, path in index_paths(settings)
+    }
     batcher = MicroBatcher(embedder, batch_settings(settings), metrics)
     decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
     limits = ImageLimits(settings.max_pixels, settings.min_side)
-    loaded = Loaded(embedder, satellite, drone, batcher, decoder, limits, live_gallery(satellite))
-    for view, index in loaded.indexes():
-        metrics.index_size.labels(view).set(len(index))
+    loaded = Loaded(embedder, served, batcher, decoder, limits, live_gallery(served["satellite"].index))
+    for view, one in served.items():
+        metrics.show_index(view, one.version.name, len(one.index))
     for name in GAUGED_SETTINGS:
         metrics.setting.labels(name).set(float(getattr(settings, name)))
     return loaded
@@ -148,11 +205,15 @@ def live_gallery(satellite: GalleryIndex) -> LiveGallery | None:
 
 
 async def warm_up(loaded: Loaded) -> None:
+    for _, index in loaded.indexes():
+        await warm_up_index(loaded, index)
+
+
+async def warm_up_index(loaded: Loaded, index: GalleryIndex) -> None:
     """One real query through the batcher (first oneDNN kernels, FAISS and SQLite paths)."""
     size = loaded.embedder.config.img_size
     tensor = loaded.embedder.preprocess(Image.new("RGB", (size, size), (128, 128, 128)))
-    for _, index in loaded.indexes():
-        await loaded.batcher.submit(tensor, index, 1, None)
+    await loaded.batcher.submit(tensor, index, 1, None)
 
 
 async def release(loaded: Loaded) -> None:
@@ -169,7 +230,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     metrics: ServiceMetrics = app.state.metrics
     loaded = await asyncio.to_thread(load_everything, settings, metrics)
     app.state.loaded = loaded
-    app.state.tracks = TrackStore(loaded.live, settings) if loaded.live is not None else None
+    app.state.tracks = TrackStore(loaded.live, settings)  # without a gallery, opening a track is a 501
     loaded.batcher.start()
     await warm_up(loaded)
     loaded.ready = True

@@ -38,5 +38,15 @@ class ServiceMetrics:
             "asa_rejected", "requests refused by the batcher", ["reason"], registry=r
         )  # reason: queue_full, timeout
         self.index_size = Gauge("asa_index_vectors", "vectors in each loaded index", ["view"], registry=r)
+        self.index_info = Gauge(
+            "asa_index_info", "the index build each view serves (1)", ["view", "version"], registry=r
+        )
         self.setting = Gauge("asa_setting", "numeric service settings", ["name"], registry=r)
         self.ready = Gauge("asa_ready", "1 once model and indexes are loaded and warmed up", registry=r)
+
+    def show_index(self, view: str, version: str, vectors: int, replaces: str | None = None) -> None:
+        """The index a view serves now; `replaces`: the version it replaced, whose series goes."""
+        if replaces is not None and replaces != version:
+            self.index_info.remove(view, replaces)
+        self.index_info.labels(view, version).set(1)
+        self.index_size.labels(view).set(vectors)

@@ -94,10 +94,32 @@ class Liveness(BaseModel):
     status: Literal["alive"]
 
 
+class IndexVersionInfo(BaseModel):
+    """The index build a view serves."""
+
+    version: str = Field(description="the first 12 hex digits of the SHA-256 of the build's manifest.json")
+    built_at: str
+    count: int = Field(ge=0, description="vectors")
+
+
 class Readiness(BaseModel):
     status: Literal["ready"]
     satellite_vectors: int
     drone_vectors: int | None = Field(description="null without a drone index")
+    indexes: dict[str, IndexVersionInfo] = Field(description="by view: the index builds in use")
+
+
+class ReloadedIndex(IndexVersionInfo):
+    status: Literal["reloaded", "unchanged"]
+    previous_version: str | None = Field(description="the build it replaced; null when unchanged")
+
+
+class ReloadAnswer(BaseModel):
+    """A `POST /admin/reload` that succeeded: every configured view, swapped in or left as it was."""
+
+    reloaded: list[str] = Field(description="views now serving a new build")
+    unchanged: list[str] = Field(description="views whose directory still holds the build in use")
+    indexes: dict[str, ReloadedIndex]
 
 
 class GalleryExtent(BaseModel):

@@ -40,14 +40,22 @@ class TrackEntry:
 
 
 class TrackStore:
-    def __init__(self, gallery: LiveGallery, settings: ServiceSettings) -> None:
-        self.gallery, self.settings = gallery, settings
+    def __init__(self, gallery: LiveGallery | None, settings: ServiceSettings) -> None:
+        self.settings = settings
         self.motion = MotionModel(max_speed_m_s=settings.track_max_speed_m_s)
-        self.transition = Transition(gallery.plane.states, self.motion)  # one for all tracks
+        self.use_gallery(gallery)
         self.tracks: dict[str, TrackEntry] = {}
         self.gone: OrderedDict[str, None] = OrderedDict()
 
+    def use_gallery(self, gallery: LiveGallery | None) -> None:
+        """The gallery new tracks use (None: no track can be opened, 501). A track keeps the gallery it
+        was opened with: its belief is over that gallery's items, so after a reload it finishes there."""
+        self.gallery = gallery
+        self.transition = Transition(gallery.plane.states, self.motion) if gallery is not None else None
+
     def create(self, owner: str | None, now: datetime) -> TrackEntry:
+        if self.gallery is None:
+            raise Problem(501, "Tracks unavailable", "the satellite gallery has no positions to track over")
         self.expire()
         if len(self.tracks) >= self.settings.max_tracks:
             raise Problem(

@@ -107,7 +107,9 @@ def test_gallery_images_by_id_only(client):
 def test_health_ready_metrics_page(client, region):
     assert client.get("/healthz").json() == {"status": "alive"}
     ready = client.get("/readyz").json()
+    indexes = ready.pop("indexes")
     assert ready == {"status": "ready", "satellite_vectors": 8, "drone_vectors": 17}
+    assert {view: i["count"] for view, i in indexes.items()} == {"satellite": 8, "drone": 17}
     client.post("/localize", content=drone_photo(region).read_bytes())
     text = client.get("/metrics").text
     for needle in (
@@ -117,6 +119,7 @@ def test_health_ready_metrics_page(client, region):
         "asa_batch_size_count",
         "asa_queue_depth",
         'asa_index_vectors{view="drone"} 17.0',
+        f'asa_index_info{{version="{indexes["drone"]["version"]}",view="drone"}} 1.0',
         'asa_setting{name="max_batch_size"} 16.0',
         "asa_ready 1.0",
     ):

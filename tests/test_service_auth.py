@@ -21,6 +21,7 @@ PROTECTED = {
     ("get", "/flight-images/{item}"),
     ("get", "/overview"),
     ("get", "/metrics"),
+    ("post", "/admin/reload"),
 }
 PUBLIC = {("get", "/healthz"), ("get", "/readyz")}
 ORIGIN = "https://maps.example.org"

@@ -30,12 +30,14 @@ router = APIRouter(tags=["gallery"], dependencies=[API_KEY_REQUIRED])
 
 @router.get("/tiles/{item}", summary="A satellite gallery tile as JPEG", **JPEG)
 async def tile(loaded: LoadedDep, settings: SettingsDep, item: ItemId, size: Size = None) -> Response:
-    return await gallery_image(loaded, loaded.satellite, item, thumbnail_side(settings, size))
+    with loaded.lease("satellite") as satellite:
+        return await gallery_image(loaded, satellite, item, thumbnail_side(settings, size))
 
 
 @router.get("/flight-images/{item}", summary="A flight-record image as JPEG", **JPEG)
 async def flight_image(loaded: LoadedDep, settings: SettingsDep, item: ItemId, size: Size = None) -> Response:
-    return await gallery_image(loaded, loaded.drone, item, thumbnail_side(settings, size))
+    with loaded.lease("drone") as drone:
+        return await gallery_image(loaded, drone, item, thumbnail_side(settings, size))
 
 
 def thumbnail_side(settings: ServiceSettings, size: int | None) -> int:
@@ -74,10 +76,13 @@ async def tiles_in_box(loaded: LoadedDep, bbox: BBox, limit: Limit = 200) -> JSO
         raise Problem(
             422, "Invalid request", "bbox must be west,south,east,north with west <= east, south <= north"
         )
-    table = loaded.satellite.table
-    loop = asyncio.get_running_loop()
-    ids = await loop.run_in_executor(loaded.decoder, table.ids_in_box, west, south, east, north, limit + 1)
-    records = table.records(ids[:limit])
+    with loaded.lease("satellite") as satellite:  # the ids and records of one build, even across a reload
+        table = satellite.table
+        loop = asyncio.get_running_loop()
+        ids = await loop.run_in_executor(
+            loaded.decoder, table.ids_in_box, west, south, east, north, limit + 1
+        )
+        records = table.records(ids[:limit])
     features = [
         {"type": "Feature", "id": i, "geometry": r.footprint, "properties": {"name": r.name}}
         for i, r in records.items()

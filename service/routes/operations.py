@@ -19,12 +19,15 @@ async def healthz() -> Liveness:
 
 @router.get(
     "/readyz",
-    summary="Readiness: model and indexes loaded, consistent and warmed up",
+    summary="Readiness: model and indexes loaded, consistent and warmed up; the index builds in use",
     response_model=Readiness,
 )
 async def readyz(loaded: LoadedDep) -> Readiness:
     drone = len(loaded.drone) if loaded.drone else None
-    return Readiness(status="ready", satellite_vectors=len(loaded.satellite), drone_vectors=drone)
+    indexes = {view: served.describe() for view, served in loaded.served.items()}
+    return Readiness(
+        status="ready", satellite_vectors=len(loaded.satellite), drone_vectors=drone, indexes=indexes
+    )
 
 
 @router.get(

@@ -112,7 +112,8 @@ QueryDep = Annotated[QueryRequest, Depends(query_request)]
     **QUERY_ROUTE,
 )
 async def localize(query: QueryDep) -> GeoJSONResponse:
-    return await run_query(query, query.loaded.satellite)
+    with query.loaded.lease("satellite") as satellite:  # kept open to the answer, even across a reload
+        return await run_query(query, satellite)
 
 
 @router.post(
@@ -121,9 +122,10 @@ async def localize(query: QueryDep) -> GeoJSONResponse:
 async def navigate(query: QueryDep) -> GeoJSONResponse:
     if query.refine or query.pose.given():
         raise Problem(422, "Invalid request", "refine and the camera pose are for /localize")
-    if query.loaded.drone is None:
-        raise Problem(404, "No drone index", "this server was started without --drone-index")
-    return await run_query(query, query.loaded.drone, query_footprint=True)
+    with query.loaded.lease("drone") as drone:
+        if drone is None:
+            raise Problem(404, "No drone index", "this server was started without --drone-index")
+        return await run_query(query, drone, query_footprint=True)
 
 
 async def run_query(

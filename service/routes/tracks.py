@@ -50,10 +50,8 @@ Move = Annotated[
 
 
 def store(request: Request) -> TrackStore:
-    tracks: TrackStore | None = getattr(request.app.state, "tracks", None)
-    if tracks is None:
-        raise Problem(501, "Tracks unavailable", "the satellite gallery has no positions to track over")
-    return tracks
+    """The server's tracks (set by the lifespan before it is ready: every route here needs LoadedDep)."""
+    return request.app.state.tracks
 
 
 @router.post("/tracks", status_code=201, summary="Open a live track")
@@ -93,14 +91,15 @@ async def add_frame(
     data = await image_bytes(request, settings.max_body_bytes)
     received = datetime.now(UTC)
     keep_side = settings.verify_max_side if verify else None
-    tensor, pixels, _, _ = await prepare(loaded, loaded.satellite, data, None, keep_side)
-    answer = await loaded.batcher.submit(tensor, loaded.satellite, 1)
+    with loaded.lease("satellite") as satellite:  # the descriptor is all the track takes from the answer
+        tensor, pixels, _, _ = await prepare(loaded, satellite, data, None, keep_side)
+        answer = await loaded.batcher.submit(tensor, satellite, 1)
     async with entry.lock:
         at = time_s if time_s is not None else time.monotonic() - entry.opened
         fix = await _step(loaded, entry.track, answer.descriptor, pixels, at, move)
         entry.receipts.append((received, altitude_m))
         entry.last_seen = time.monotonic()
-    return GeoJSONResponse(frame_feature(loaded, fix, pose))
+    return GeoJSONResponse(frame_feature(entry.track, fix, pose))
 
 
 @router.get(
@@ -119,7 +118,7 @@ async def get_track(
         else None,
         "properties": {"frames": len(fixes), "total_frames": entry.track.frames},
     }
-    points = [frame_feature(loaded, f, CameraPose(None, None, None), candidates=False) for f in fixes]
+    points = [frame_feature(entry.track, f, CameraPose(None, None, None), candidates=False) for f in fixes]
     body = {"type": "FeatureCollection", "id": entry.id, "created": entry.created.isoformat()}
     return GeoJSONResponse(body | {"features": [line, *points]})
 
@@ -154,7 +153,7 @@ async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float,
         raise Problem(422, "Invalid request", str(exc)) from None
 
 
-def frame_feature(loaded: Loaded, fix: LiveFix, pose: CameraPose, candidates: bool = True) -> dict:
+def frame_feature(track: LiveTrack, fix: LiveFix, pose: CameraPose, candidates: bool = True) -> dict:
     properties = {
         "frame": fix.frame,
         "time_s": round(fix.time_s, 3),
@@ -164,7 +163,7 @@ def frame_feature(loaded: Loaded, fix: LiveFix, pose: CameraPose, candidates: bo
         "camera": pose.camera_point(fix.lat, fix.lon),
     }
     if candidates:
-        records = loaded.live.records
+        records = track.gallery.records  # the track's own gallery: a reload may have replaced the server's
         properties["candidates"] = [
             {
                 "id": i,

@@ -1,0 +1,28 @@
+"""For operators: `POST /admin/reload`, index updates without downtime (`service.reload`)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+from service.auth import API_KEY_REQUIRED
+from service.dependencies import LoadedDep, MetricsDep, SettingsDep
+from service.reload import reload_indexes
+from service.schemas import ReloadAnswer
+
+router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[API_KEY_REQUIRED])
+REFUSAL = {
+    "description": "a new build failed a check; the old one is still served",
+    "content": {"application/problem+json": {}},
+}
+
+
+@router.post(
+    "/reload",
+    summary="Reopen the indexes whose directory holds a new build: checked, warmed up, swapped in",
+    response_model=ReloadAnswer,
+    responses={409: REFUSAL},
+)
+async def reload(
+    request: Request, loaded: LoadedDep, settings: SettingsDep, metrics: MetricsDep
+) -> ReloadAnswer:
+    return await reload_indexes(loaded, settings, metrics, request.app.state.tracks)
