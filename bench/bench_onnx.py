@@ -1,0 +1,200 @@
+"""ONNX runtimes vs torch (issue 16): descriptor throughput, int8's accuracy change, the edge's memory.
+
+- speed: images/s of the whole descriptor (`describe`, flip-summed) on torch, onnxruntime fp32 and
+  onnxruntime int8 (dynamic quantization), for the demo model and `vit_small_fsra` at 256 px (random
+  weights with a trained-like final norm, exported the same way), batch 1 and 16. Rounds alternate the
+  three runtimes so machine noise hits all alike; figures are medians and ratios to torch.
+- accuracy (`--eval-root`): drone->satellite and satellite->drone R@1 / AP of the demo model on a test
+  root (the model card's seed-2 split) with each runtime.
+- memory (`--memory-index`): peak resident memory (VmHWM) of `asa-edge localize` and of `asa-serve`
+  (torch, then onnxruntime) answering one query, each in its own process.
+
+Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--eval-root data/demo-synth-test2]
+       [--memory-index data/demo/index-satellite --memory-image PHOTO]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import onnxruntime
+import torch
+from bench_descriptor import trained_like
+from common import machine, report
+
+from index.onnx_model import OnnxDescriber
+from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint, save_checkpoint
+from model.config import ModelConfig
+from model.export import export_onnx
+from model.network import ASANet
+
+REPO = Path(__file__).resolve().parents[1]
+RUNTIMES = ("torch", "onnxruntime fp32", "onnxruntime int8")
+
+
+def paper_checkpoint(folder: Path) -> Path:
+    """`vit_small_fsra` at 256 px as the paper's config builds it, random weights, as an inference file."""
+    torch.manual_seed(0)
+    model = trained_like(ASANet(ModelConfig(backbone="vit_small_fsra", img_size=256), classifiers=False))
+    return save_checkpoint(folder / "vit_small_fsra-256.safetensors", model.eval(), heads=False)
+
+
+def runners(checkpoint: Path, folder: Path, threads: int) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
+    """A describe function per runtime over one checkpoint (exported twice: fp32 and int8, any batch)."""
+    model = load_checkpoint(checkpoint).eval()
+    fp32 = export_onnx(checkpoint, folder / f"{checkpoint.stem}.onnx", dynamic_batch=True).path
+    int8 = export_onnx(
+        checkpoint, folder / f"{checkpoint.stem}.int8.onnx", dynamic_batch=True, int8=True
+    ).path
+    fp32_model = OnnxDescriber(fp32, threads=threads)
+    int8_model = OnnxDescriber(int8, allow_int8=True, threads=threads)
+    return {
+        "torch": lambda x: model.describe(torch.from_numpy(x)).numpy(),
+        "onnxruntime fp32": fp32_model.describe_arrays,
+        "onnxruntime int8": int8_model.describe_arrays,
+    }
+
+
+def speed(
+    name: str, checkpoint: Path, folder: Path, batches: list[int], rounds: int, threads: int
+) -> list[dict]:
+    run = runners(checkpoint, folder, threads)
+    size = load_checkpoint(checkpoint).config.img_size
+    rows = []
+    for batch in batches:
+        images = np.random.default_rng(0).standard_normal((batch, 3, size, size), dtype=np.float32)
+        for describe in run.values():
+            describe(images)  # warm-up: allocators, kernels
+        times: dict[str, list[float]] = {runtime: [] for runtime in run}
+        for _ in range(rounds):
+            for runtime, describe in run.items():
+                start = time.perf_counter()
+                describe(images)
+                times[runtime].append(time.perf_counter() - start)
+        rates = {runtime: batch / statistics.median(t) for runtime, t in times.items()}
+        for runtime, rate in rates.items():
+            row = {"model": name, "img_size": size, "batch": batch, "runtime": runtime}
+            rows.append(
+                row | {"images_per_s": rate, "vs_torch": rate / rates["torch"], "seconds": times[runtime]}
+            )
+            print(f"{name:<16} {size}px batch {batch:>2}  {runtime:<17} {rate:7.2f} img/s  "
+                  f"x{rate / rates['torch']:.2f} torch", flush=True)  # fmt: skip
+    return rows
+
+
+class RuntimeModel(torch.nn.Module):
+    """Just what `model.evaluate.evaluate_model` calls (`describe`, `config`, a parameter's device), over
+    one runtime's describe function."""
+
+    def __init__(self, config: ModelConfig, describe: Callable[[np.ndarray], np.ndarray]) -> None:
+        super().__init__()
+        self.config, self._describe = config, describe
+        self.anchor = torch.nn.Parameter(torch.zeros(1), requires_grad=False)
+
+    def describe(self, images: torch.Tensor, flip: bool = True) -> torch.Tensor:
+        return torch.from_numpy(self._describe(images.numpy()))
+
+
+def accuracy(checkpoint: Path, folder: Path, root: Path, threads: int) -> dict[str, dict]:
+    from model.evaluate import evaluate_model
+
+    config = load_checkpoint(checkpoint).config
+    results = {}
+    for runtime, describe in runners(checkpoint, folder, threads).items():
+        metrics = evaluate_model(RuntimeModel(config, describe), root, batch_size=16, workers=0)
+        results[runtime] = metrics
+        d, s = metrics["drone->satellite"], metrics["satellite->drone"]
+        print(f"{runtime:<17} D->S R@1 {d['R@1']:.2f} / AP {d['AP']:.2f}   "
+              f"S->D R@1 {s['R@1']:.2f} / AP {s['AP']:.2f}", flush=True)  # fmt: skip
+    return results
+
+
+def peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM")
+
+
+def edge_memory(model: Path, index: Path, image: Path) -> float:
+    """Peak RSS of one `asa-edge localize` process (wait4's ru_maxrss of the child)."""
+    command = [sys.executable, "-m", "edge.cli", "localize", "--model", str(model), "--index", str(index)]
+    job = subprocess.Popen([*command, str(image)], cwd=REPO, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(job.pid, 0)
+    if status != 0:
+        raise RuntimeError(f"asa-edge failed ({status})")
+    return usage.ru_maxrss / 1024
+
+
+def serve_memory(index: Path, image: Path, *runtime: str) -> float:
+    """Peak RSS of an `asa-serve` process after start-up, warm-up and one /localize answer."""
+    import httpx
+
+    sys.path.insert(0, str(REPO))
+    from tests.support.servers import start_serve
+
+    job, url = start_serve("--satellite-index", str(index), *runtime)
+    try:
+        with image.open("rb") as f:
+            httpx.post(url + "/localize", files={"image": f}, timeout=60).raise_for_status()
+        return peak_rss_mb(job.pid)
+    finally:
+        job.terminate()
+        job.wait(30)
+
+
+def memory(folder: Path, index: Path, image: Path) -> dict[str, float]:
+    model = export_onnx(DEMO_CHECKPOINT, folder / "demo-mem.onnx", dynamic_batch=True).path
+    result = {
+        "asa-edge localize": edge_memory(model, index, image),
+        "asa-serve (torch)": serve_memory(index, image),
+        "asa-serve (onnxruntime)": serve_memory(
+            index, image, "--runtime", "onnxruntime", "--onnx-model", str(model)
+        ),
+    }
+    for name, mb in result.items():
+        print(f"peak RSS {name:<26} {mb:7.1f} MB", flush=True)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument(
+        "--threads", type=int, default=os.cpu_count() or 1, help="torch and onnxruntime threads"
+    )
+    parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument("--eval-root", type=Path, help="a test root for the accuracy of each runtime")
+    parser.add_argument("--memory-index", type=Path, help="an index of the demo model for the memory figures")
+    parser.add_argument("--memory-image", type=Path, help="the query image of the memory figures")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = {"machine": machine() | {"onnxruntime": onnxruntime.__version__}, "threads": args.threads}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        if not args.skip_speed:
+            results["speed"] = speed(
+                "demo-synth", DEMO_CHECKPOINT, folder, args.batches, args.rounds, args.threads
+            )
+            results["speed"] += speed("vit_small_fsra", paper_checkpoint(folder), folder, args.batches,
+                                      args.rounds, args.threads)  # fmt: skip
+        if args.eval_root:
+            results["accuracy"] = accuracy(DEMO_CHECKPOINT, folder, args.eval_root, args.threads)
+        if args.memory_index:
+            results["memory_mb"] = memory(folder, args.memory_index, args.memory_image)
+    report(results, args.json)
+
+
+if __name__ == "__main__":
+    main()
