@@ -23,7 +23,7 @@ import torch
 from fastapi import FastAPI
 from PIL import Image
 
-from index.embed import Embedder
+from index.embed import Embedder, OnnxEmbedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.live import LiveGallery
@@ -68,6 +68,7 @@ class Loaded:
     def __post_init__(self) -> None:
         self.model_info = {
             "checkpoint_sha256": self.embedder.checkpoint_sha256,
+            "runtime": self.embedder.runtime,
             **self.embedder.config.model_dump(),
         }
 
@@ -149,10 +150,17 @@ def open_versioned(view: str, path: Path, embedder: Embedder, mmap: bool) -> Ser
 
 
 def load_embedder(settings: ServiceSettings) -> Embedder:
+    """The model of `settings.runtime`: the checkpoint on torch, or the exported model on onnxruntime."""
     from model.checkpoint import CheckpointError
+    from model.onnx_format import OnnxModelError
 
     try:
+        if settings.runtime == "onnxruntime":
+            threads = settings.torch_threads or os.cpu_count() or 1
+            return OnnxEmbedder.from_onnx(settings.onnx_model, settings.allow_int8, threads)
         return Embedder.from_checkpoint(settings.checkpoint, settings.device)
+    except OnnxModelError as exc:
+        raise StartupError(f"onnx_model: {exc}") from exc
     except (CheckpointError, RuntimeError) as exc:  # RuntimeError: e.g. an unavailable CUDA device
         raise StartupError(f"checkpoint: {exc}") from exc
 

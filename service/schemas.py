@@ -57,9 +57,11 @@ class Feature(BaseModel):
 
 
 class ModelInfo(ModelConfig):
-    """The checkpoint's model configuration and the checkpoint's SHA-256."""
+    """The checkpoint's model configuration and the checkpoint's SHA-256 (with --runtime onnxruntime: those
+    of the checkpoint the served model was exported from)."""
 
     checkpoint_sha256: str
+    runtime: Literal["torch", "onnxruntime"]
 
 
 class IndexInfo(BaseModel):
