@@ -5,11 +5,11 @@
   weights with a trained-like final norm, exported the same way), batch 1 and 16. Rounds alternate the
   three runtimes so machine noise hits all alike; figures are medians and ratios to torch.
 - accuracy (`--eval-root`): drone->satellite and satellite->drone R@1 / AP of the demo model on a test
-  root (the model card's seed-2 split) with each runtime.
+  root (the model card's seed-2 split, `data/demo-test`) with each runtime.
 - memory (`--memory-index`): peak resident memory (VmHWM) of `asa-edge localize` and of `asa-serve`
   (torch, then onnxruntime) answering one query, each in its own process.
 
-Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--eval-root data/demo-synth-test2]
+Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--eval-root data/demo-test]
        [--memory-index data/demo/index-satellite --memory-image PHOTO]
 """
 
@@ -125,14 +125,22 @@ def peak_rss_mb(pid: int) -> float:
     raise RuntimeError("no VmHWM")
 
 
+# The child reads its own VmHWM: a forked child's ru_maxrss would count the parent's pages before exec.
+EDGE_PEAK = (
+    "import sys\n"
+    "from edge.cli import main\n"
+    "status = main(sys.argv[1:])\n"
+    "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0]\n"
+    "print(int(hwm.split()[1]) / 1024, file=sys.stderr)\n"
+    "raise SystemExit(status)\n"
+)
+
+
 def edge_memory(model: Path, index: Path, image: Path) -> float:
-    """Peak RSS of one `asa-edge localize` process (wait4's ru_maxrss of the child)."""
-    command = [sys.executable, "-m", "edge.cli", "localize", "--model", str(model), "--index", str(index)]
-    job = subprocess.Popen([*command, str(image)], cwd=REPO, stdout=subprocess.DEVNULL)
-    _, status, usage = os.wait4(job.pid, 0)
-    if status != 0:
-        raise RuntimeError(f"asa-edge failed ({status})")
-    return usage.ru_maxrss / 1024
+    """Peak RSS (VmHWM) of one `asa-edge localize` process."""
+    command = [sys.executable, "-c", EDGE_PEAK, "localize", "--model", str(model), "--index", str(index)]
+    done = subprocess.run([*command, str(image)], cwd=REPO, capture_output=True, text=True, check=True)
+    return float(done.stderr.strip().splitlines()[-1])
 
 
 def serve_memory(index: Path, image: Path, *runtime: str) -> float:
