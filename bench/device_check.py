@@ -104,9 +104,11 @@ def synth_set(work: Path, name: str, size: int, train: int, test: int, distracto
     return out
 
 
-def paper_training(data: Path, out: Path, epochs: int, launcher: list[str]) -> subprocess.CompletedProcess:
-    """`asa-train` with the paper's config on `data` (no pretrained weights), `epochs` epochs, on CUDA."""
-    sets = ["optim.epochs=" + str(epochs), "data.workers=2", "run.eval_every=0", "run.device=cuda",
+def paper_training(
+    data: Path, out: Path, epochs: int, launcher: list[str], device: str = "cuda"
+) -> subprocess.CompletedProcess:
+    """`asa-train` with the paper's config on `data` (no pretrained weights), `epochs` epochs."""
+    sets = ["optim.epochs=" + str(epochs), "data.workers=2", "run.eval_every=0", "run.device=" + device,
             "run.checkpoint_every=100", "optim.warmup_epochs=0"]  # fmt: skip
     command = [*launcher, "-m", "model.cli.train", "--config", "configs/asa-u1652-vits-256.yaml",
                "--data", str(data), "--out", str(out), *[a for s in sets for a in ("--set", s)]]  # fmt: skip
@@ -126,16 +128,16 @@ def amp_training(work: Path) -> Result:
     return verdict(ok, steps=steps, epoch_losses=losses, images_per_s=[row["images_per_s"] for row in rows])
 
 
-def ddp(work: Path) -> Result:
+def ddp(work: Path, device: str = "cuda") -> Result:
     data = synth_set(work, "train-amp", 256, train=16, test=0, distractors=0)
     result: Result = {}
     for processes in (1, 2):
-        if processes > torch.cuda.device_count():
+        if device == "cuda" and processes > torch.cuda.device_count():
             result[f"{processes}_process"] = skipped(f"{torch.cuda.device_count()} GPU(s) visible")
             continue
         launcher = [PYTHON, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
         out = work / f"run-ddp{processes}"
-        done = paper_training(data, out, epochs=1, launcher=launcher)
+        done = paper_training(data, out, epochs=1, launcher=launcher, device=device)
         ok = done.returncode == 0 and (out / "log.jsonl").is_file()
         result[f"{processes}_process"] = verdict(ok, **({} if ok else {"error": tail(done)}))
     failed = any(part.get("status") == "failed" for part in result.values())
@@ -143,14 +145,14 @@ def ddp(work: Path) -> Result:
 
 
 # --- (d) ---------------------------------------------------------------------------------------------------
-def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16) -> Result:
+def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16, device: str = "cuda") -> Result:
     from tests.support.servers import start_serve
 
     region = synth_set(work, "region", 160, train=0, test=30, distractors=20)
     index = work / "index-satellite"
     if not (index / "manifest.json").is_file():
         command = [PYTHON, "-m", "index.cli", "build", "--view", "satellite", "--out", str(index), "--device",
-                   "cuda", "--images", str(region / "test" / "gallery_satellite"), "--geotags",
+                   device, "--images", str(region / "test" / "gallery_satellite"), "--geotags",
                    str(region / "geotags.csv")]  # fmt: skip
         done = run(command, 240)
         if done.returncode != 0:
@@ -159,7 +161,7 @@ def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16) -> 
     bodies = [p.read_bytes() for p in photos]
     rates = {}
     for name, batch in (("micro_batched", "16"), ("one_per_request", "1")):
-        env = {"ASA_DEVICE": "cuda", "ASA_MAX_BATCH_SIZE": batch, "ASA_MAX_WAIT_MS": "5"}
+        env = {"ASA_DEVICE": device, "ASA_MAX_BATCH_SIZE": batch, "ASA_MAX_WAIT_MS": "5"}
         job, url = start_serve("--satellite-index", str(index), env=env)
         try:
             rates[name] = load(url, bodies, seconds, concurrency)
