@@ -3,7 +3,10 @@ with the model config, checkpoint hash and input normalisation in the file's met
 
 ASA's k-means runs a fixed number of rounds in the graph (`kmeans_1d(..., until_converged=False)`): an
 assignment that has converged is a fixed point, so with at least as many rounds as the torch model takes the
-descriptors are the same. Needs the `[export]` extra (onnx, onnxruntime).
+descriptors are the same. Each ViT attention is exported as onnxruntime's fused `MultiHeadAttention`
+(com.microsoft domain) unless `standard_ops` asks for standard ONNX operators only (MatMul, Softmax, MatMul
+over a materialised N x N matrix: portable to other runtimes, slower on onnxruntime). Needs the `[export]`
+extra (onnx, onnxruntime).
 """
 
 from __future__ import annotations
@@ -17,11 +20,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.checkpoint import file_sha256, load_checkpoint
 from model.network import ASANet
-from model.onnx_format import INPUT_NAME, OUTPUT_NAME, ExportedModel
+from model.onnx_format import FUSED_ATTENTION, INPUT_NAME, OUTPUT_NAME, ExportedModel
+from model.vit import Attention
 
 DEFAULT_OPSET = 17
 # onnxruntime's fp32 kernels differ from torch's in summation order; the descriptors are unit vectors.
@@ -33,13 +38,50 @@ class ExportError(RuntimeError):
     """The export cannot run here (a missing package) or its result does not match the checkpoint."""
 
 
-class DescriptorGraph(nn.Module):
-    """`ASANet.descriptors` as a module with a fixed k-means length: the module `torch.onnx.export` traces."""
+class _MultiHeadAttention(torch.autograd.Function):
+    """Scaled dot-product attention of [B, N, D] queries, keys and values split into `heads`; exported as
+    one onnxruntime MultiHeadAttention node (same head split: head h owns channels h*D/heads ...)."""
 
-    def __init__(self, model: ASANet, flip: bool, kmeans_rounds: int) -> None:
+    @staticmethod
+    def forward(ctx, q: Tensor, k: Tensor, v: Tensor, heads: int, scale: float | None) -> Tensor:
+        b, n, d = q.shape
+
+        def split(t: Tensor) -> Tensor:
+            return t.reshape(b, n, heads, d // heads).transpose(1, 2)
+
+        out = F.scaled_dot_product_attention(split(q), split(k), split(v), scale=scale)
+        return out.transpose(1, 2).reshape(b, n, d)
+
+    @staticmethod
+    def symbolic(g, q, k, v, heads: int, scale: float | None):
+        attributes = {"num_heads_i": heads} | ({} if scale is None else {"scale_f": scale})
+        return g.op(FUSED_ATTENTION, q, k, v, **attributes)
+
+
+class FusedAttention(nn.Module):
+    """A ViT `Attention` (its own weights) whose attention is `_MultiHeadAttention`: what export swaps in."""
+
+    def __init__(self, attention: Attention) -> None:
+        super().__init__()
+        self.attention = attention
+
+    def forward(self, x: Tensor) -> Tensor:
+        a = self.attention
+        q, k, v = a.qkv(x).chunk(3, dim=-1)  # the [q | k | v] channel order of Attention's reshape
+        return a.proj(_MultiHeadAttention.apply(q, k, v, a.num_heads, a.scale))
+
+
+class DescriptorGraph(nn.Module):
+    """`ASANet.descriptors` as a module with a fixed k-means length (and fused attention unless
+    `standard_ops`): the module `torch.onnx.export` traces."""
+
+    def __init__(self, model: ASANet, flip: bool, kmeans_rounds: int, standard_ops: bool = False) -> None:
         super().__init__()
         self.model = copy.deepcopy(model).eval()
         self.model.asa.iters, self.model.asa.until_converged = kmeans_rounds, False
+        if not standard_ops:
+            for block in self.model.backbone.blocks:
+                block.attn = FusedAttention(block.attn)
         self.flip = flip
 
     def forward(self, images: Tensor) -> Tensor:
@@ -62,6 +104,7 @@ def export_onnx(
     int8: bool = False,
     kmeans_rounds: int | None = None,
     flip: bool = True,
+    standard_ops: bool = False,
 ) -> ExportResult:
     """Export `checkpoint` to `out` (written atomically) and check it against torch with onnxruntime."""
     _require_export_packages()
@@ -79,11 +122,12 @@ def export_onnx(
         kmeans_rounds=rounds,
         batch_size=None if dynamic_batch else FIXED_BATCH,
         opset=opset,
+        attention="standard" if standard_ops else FUSED_ATTENTION,
     )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     graph_path = out.with_name(out.name + ".fp32.tmp")
-    _trace(DescriptorGraph(model, flip, rounds), graph_path, info)
+    _trace(DescriptorGraph(model, flip, rounds, standard_ops), graph_path, info)
     if int8:
         info = replace(info, precision="int8")
         graph_path = _quantize(graph_path, out.with_name(out.name + ".int8.tmp"))
@@ -127,6 +171,7 @@ def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
             output_names=[OUTPUT_NAME],
             dynamic_axes=dynamic,
             opset_version=info.opset,
+            custom_opsets={FUSED_ATTENTION.split("::")[0]: 1},
             dynamo=False,  # the TorchScript exporter: ASA's fixed-round loop unrolls into plain ops
         )
 

@@ -17,6 +17,7 @@ FORMAT = "asa-geoloc.descriptor.onnx/1"
 INPUT_NAME = "images"
 OUTPUT_NAME = "descriptors"
 PREFIX = "asa."  # metadata keys are PREFIX + field name
+FUSED_ATTENTION = "com.microsoft::MultiHeadAttention"  # onnxruntime's fused attention (contrib operator)
 Precision = Literal["fp32", "int8"]
 
 
@@ -39,6 +40,7 @@ class ExportedModel:
     precision: Precision = "fp32"
     batch_size: int | None = None  # None: any batch size (exported with --dynamic-batch)
     opset: int = 17
+    attention: str = FUSED_ATTENTION  # or "standard": MatMul / Softmax / MatMul, any ONNX runtime
     format: str = FORMAT
 
     def metadata(self) -> dict[str, str]:

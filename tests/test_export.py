@@ -121,3 +121,19 @@ def test_cli_writes_a_checked_model_and_reports_errors_in_one_line(tmp_path, cap
     assert err.startswith("asa-export: error:") and err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "x.onnx").exists()
     assert export_main(["onnx", "--out", str(tmp_path / "y.onnx"), "--kmeans-rounds", "0"]) == 2
+
+
+def test_attention_is_fused_for_onnxruntime_unless_standard_ops_are_asked_for(tmp_path, onnx_model, embedder):
+    fused = onnx.load(str(onnx_model))
+    blocks = len(embedder.model.backbone.blocks)
+    assert [n.op_type for n in fused.graph.node].count("MultiHeadAttention") == blocks
+    assert OnnxDescriber(onnx_model).info.attention == "com.microsoft::MultiHeadAttention"
+    standard = export_onnx(DEMO_CHECKPOINT, tmp_path / "std.onnx", dynamic_batch=True, standard_ops=True)
+    graph = onnx.load(str(standard.path)).graph
+    assert {n.domain for n in graph.node} <= {"", "ai.onnx"} and standard.info.attention == "standard"
+    inputs = np.random.default_rng(2).standard_normal(
+        (3, 3, standard.info.img_size, standard.info.img_size), np.float32
+    )
+    ours = OnnxDescriber(standard.path).describe_arrays(inputs)
+    assert np.abs(ours - OnnxDescriber(onnx_model).describe_arrays(inputs)).max() <= PARITY_TOLERANCE
+    assert np.abs(ours - embedder.describe_tensors(torch.from_numpy(inputs))).max() <= PARITY_TOLERANCE

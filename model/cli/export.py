@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"any batch size (default: a fixed batch of {FIXED_BATCH})")  # fmt: skip
     onnx.add_argument("--int8", action="store_true",
                       help="dynamic int8 quantization (loaders refuse it without --allow-int8)")  # fmt: skip
+    standard = "only standard ONNX operators (default: onnxruntime's fused attention)"
+    onnx.add_argument("--standard-ops", action="store_true", help=standard)
     onnx.add_argument("--kmeans-rounds", type=int,
                       help="ASA k-means rounds in the graph (default: the model's kmeans_iters)")  # fmt: skip
     return parser
@@ -42,7 +44,13 @@ def main(argv: list[str] | None = None) -> int:
         if not 7 <= args.opset <= 23:
             raise ExportError(f"--opset {args.opset}: choose 17 or another opset in 7..23")
         result = export_onnx(
-            args.checkpoint, args.out, args.opset, args.dynamic_batch, args.int8, args.kmeans_rounds
+            args.checkpoint,
+            args.out,
+            args.opset,
+            args.dynamic_batch,
+            args.int8,
+            args.kmeans_rounds,
+            standard_ops=args.standard_ops,
         )
     except (CheckpointError, ExportError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
