@@ -40,6 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint  # noqa: E402
+from model.export import nearest_other  # noqa: E402
 
 Result = dict[str, Any]
 PYTHON = sys.executable
@@ -72,16 +73,10 @@ def describe_parity() -> Result:
     cpu = model.describe(images)
     cuda = model.to("cuda").describe(images.to("cuda")).cpu()
     cosine = (cpu * cuda).sum(dim=1) / (cpu.norm(dim=1) * cuda.norm(dim=1))
-    same_nn = bool((nearest(cpu) == nearest(cuda)).all())
+    same_nn = bool((nearest_other(cpu.numpy()) == nearest_other(cuda.numpy())).all())
     max_diff = float((cpu - cuda).abs().max())
     ok = bool(cosine.min() >= 0.999) and max_diff <= 2e-3 and same_nn
     return verdict(ok, max_abs_diff=max_diff, min_cosine=float(cosine.min()), same_nearest=same_nn)
-
-
-def nearest(descriptors: torch.Tensor) -> torch.Tensor:
-    scores = descriptors @ descriptors.T
-    scores.fill_diagonal_(-math.inf)
-    return scores.argmax(dim=1)
 
 
 # --- (b), (c) ----------------------------------------------------------------------------------------------
@@ -252,18 +247,21 @@ def main() -> int:
             "c_ddp_nccl": lambda: ddp(work),
             "d_serve_batching": lambda: serve_batching(work),
         }
+        checks["e_onnx"] = lambda: onnx_check(work, args.onnx_tolerance)
         for name, check in checks.items():
-            results[name] = timed(check) if cuda else no_cuda
+            results[name] = timed(check) if cuda or name == "e_onnx" else no_cuda
             print(f"{name}: {results[name]['status']}", flush=True)
-        results["e_onnx"] = timed(lambda: onnx_check(work, args.onnx_tolerance))
-        print(f"e_onnx: {results['e_onnx']['status']}", flush=True)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(results, indent=2) + "\n")
+            write(args.json, results)  # after every part: a run stopped at its time limit keeps what it has
     failed = [
         name for name, part in results.items() if isinstance(part, dict) and part.get("status") == "failed"
     ]
     print(f"{args.json}: {'failed: ' + ', '.join(failed) if failed else 'every check that ran passed'}")
     return 1 if failed else 0
+
+
+def write(path: Path, results: Result) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=2) + "\n")
 
 
 def timed(check: Callable[[], Result]) -> Result:

@@ -5,8 +5,8 @@
 # Default OUT: $OUT/device_check.json where $OUT is set (the device tool), else bench/results/.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-out="${1:-${OUT:-bench/results}/device_check.json}"
-shift || true
+out="${OUT:-bench/results}/device_check.json"
+if [ $# -gt 0 ] && [ "${1#--}" = "$1" ]; then out="$1"; shift; fi  # a first argument not an option: OUT
 python="${PYTHON:-python3}"
 [ -z "${PYTHON:-}" ] && [ -x .venv/bin/python ] && python=.venv/bin/python
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1

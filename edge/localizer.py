@@ -27,12 +27,17 @@ class EdgeLocalizer:
                 f"{index}: {self.index.dim}-d descriptors, the model makes {self.describer.dim}-d"
             )
 
+    BATCH = 16  # images described at once: bounded memory on board, whatever the number of files
+
     def localize(
         self, paths: Sequence[str | Path], k: int, near: Near | None = None
     ) -> list[list[SearchHit]]:
         """The top-k gallery items of each image file (SourceError names an unreadable one)."""
-        images = open_queries(paths, self.describer.img_size)
-        return self.index.search(self.describer.describe_images(images), k, near=near)
+        hits: list[list[SearchHit]] = []
+        for start in range(0, len(paths), self.BATCH):
+            images = open_queries(paths[start : start + self.BATCH], self.describer.img_size)
+            hits += self.index.search(self.describer.describe_images(images), k, near=near)
+        return hits
 
     def close(self) -> None:
         self.index.close()

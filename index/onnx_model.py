@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 from PIL import Image
@@ -39,6 +40,10 @@ class OnnxDescriber:
         metadata = self.session.get_modelmeta().custom_metadata_map
         self.info = ExportedModel.from_metadata(metadata, str(self.path))
         self.info.check_precision(allow_int8, str(self.path))
+        if self.info.batch_size not in (None, 1):
+            raise OnnxModelError(
+                f"{self.path}: a fixed batch of {self.info.batch_size} (export with --dynamic-batch)"
+            )
 
     @property
     def dim(self) -> int:
@@ -53,18 +58,14 @@ class OnnxDescriber:
         return model_input(image, self.info.img_size, self.info.mean, self.info.std)
 
     def describe_arrays(self, batch: np.ndarray) -> np.ndarray:
-        """[B, 3, S, S] inputs -> [B, dim] float32 descriptors; a fixed-batch model runs in its batch size
-        (the last chunk padded)."""
+        """[B, 3, S, S] inputs -> [B, dim] float32 descriptors; a model exported without --dynamic-batch
+        (batch 1) runs image by image."""
         batch = np.ascontiguousarray(batch, dtype=np.float32)
-        step = self.info.batch_size
-        if step is None or len(batch) == step:
+        if self.info.batch_size is None:
             return self._run(batch)
-        chunks = []
-        for start in range(0, len(batch), step):
-            chunk = batch[start : start + step]
-            padded = np.concatenate([chunk, np.zeros((step - len(chunk), *chunk.shape[1:]), np.float32)])
-            chunks.append(self._run(padded)[: len(chunk)])
-        return np.concatenate(chunks) if chunks else np.zeros((0, self.dim), np.float32)
+        if not len(batch):
+            return np.zeros((0, self.dim), np.float32)
+        return np.concatenate([self._run(batch[i : i + 1]) for i in range(len(batch))])
 
     def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         if not images:
@@ -75,7 +76,7 @@ class OnnxDescriber:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]
 
 
-def _onnxruntime():  # the module, imported when a model is opened
+def _onnxruntime() -> ModuleType:  # imported when a model is opened
     try:
         import onnxruntime
     except ImportError as exc:

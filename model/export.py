@@ -17,6 +17,7 @@ import os
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,6 +30,7 @@ from model.onnx_format import FUSED_ATTENTION, INPUT_NAME, OUTPUT_NAME, Exported
 from model.vit import Attention
 
 DEFAULT_OPSET = 17
+OPSETS = range(14, 21)  # scaled dot-product attention needs 14; the TorchScript exporter stops at 20
 # onnxruntime's fp32 kernels differ from torch's in summation order; the descriptors are unit vectors.
 PARITY_TOLERANCE = 1e-4
 FIXED_BATCH = 1  # the input batch of a graph exported without --dynamic-batch
@@ -53,7 +55,7 @@ class _MultiHeadAttention(torch.autograd.Function):
         return out.transpose(1, 2).reshape(b, n, d)
 
     @staticmethod
-    def symbolic(g, q, k, v, heads: int, scale: float | None):
+    def symbolic(g: Any, q: Any, k: Any, v: Any, heads: int, scale: float | None) -> Any:  # exporter values
         attributes = {"num_heads_i": heads} | ({} if scale is None else {"scale_f": scale})
         return g.op(FUSED_ATTENTION, q, k, v, **attributes)
 
@@ -126,20 +128,35 @@ def export_onnx(
     )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    graph_path = out.with_name(out.name + ".fp32.tmp")
-    _trace(DescriptorGraph(model, flip, rounds, standard_ops), graph_path, info)
-    if int8:
-        info = replace(info, precision="int8")
-        graph_path = _quantize(graph_path, out.with_name(out.name + ".int8.tmp"))
-    _write_metadata(graph_path, info)
-    os.replace(graph_path, out)
-    max_diff, same_top1 = check_parity(model, out, flip)
-    if not int8 and max_diff > PARITY_TOLERANCE:
-        raise ExportError(
-            f"{out}: onnxruntime's descriptors differ from torch's by {max_diff:.2e} "
-            f"(> {PARITY_TOLERANCE:g}); the export is not faithful"
-        )
+    fp32_path, int8_path = out.with_name(out.name + ".fp32.tmp"), out.with_name(out.name + ".int8.tmp")
+    try:
+        graph_path = _build_graph(DescriptorGraph(model, flip, rounds, standard_ops), fp32_path, info)
+        if int8:
+            info = replace(info, precision="int8")
+            graph_path = _quantize(graph_path, int8_path)
+        _write_metadata(graph_path, info)
+        max_diff, same_top1 = check_parity(model, graph_path, flip)
+        if not int8 and max_diff > PARITY_TOLERANCE:
+            raise ExportError(
+                f"onnxruntime's descriptors differ from torch's by {max_diff:.2e} "
+                f"(> {PARITY_TOLERANCE:g}): the export is not faithful, {out} not written"
+            )
+        os.replace(graph_path, out)  # only a checked model reaches `out`
+    finally:
+        fp32_path.unlink(missing_ok=True)
+        int8_path.unlink(missing_ok=True)
     return ExportResult(out, info, max_diff, same_top1)
+
+
+def _build_graph(graph: DescriptorGraph, path: Path, info: ExportedModel) -> Path:
+    """Trace `graph` into `path`; a failure of the exporter is an ExportError (one line for the CLI)."""
+    try:
+        _trace(graph, path, info)
+    except Exception as exc:  # the exporter raises many types; none is the user's to debug
+        raise ExportError(
+            f"the ONNX exporter failed at opset {info.opset}: {type(exc).__name__}: {exc}"
+        ) from exc
+    return path
 
 
 def _require_export_packages() -> None:
@@ -177,7 +194,8 @@ def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
 
 
 def _quantize(graph_path: Path, out: Path) -> Path:
-    """Dynamic int8 quantization of the weights of MatMul / Gemm (activations stay float)."""
+    """Dynamic int8 quantization of the weights of MatMul / Gemm (activations stay float); the float graph
+    is removed."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quiet = logging.getLogger()  # the quantizer logs advice at WARNING on the root logger
@@ -216,10 +234,11 @@ def check_parity(model: ASANet, path: Path, flip: bool, count: int = 4, seed: in
     step = fixed if isinstance(fixed, int) else count
     batches = [images[i : i + step].numpy() for i in range(0, count, step)]
     got = np.concatenate([session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0] for batch in batches])
-    return float(np.abs(got - expected).max()), bool((_top1(got) == _top1(expected)).all())
+    return float(np.abs(got - expected).max()), bool((nearest_other(got) == nearest_other(expected)).all())
 
 
-def _top1(descriptors: np.ndarray) -> np.ndarray:
+def nearest_other(descriptors: np.ndarray) -> np.ndarray:
+    """Index of each descriptor's nearest other descriptor: the ranking check of two runtimes."""
     scores = descriptors @ descriptors.T
     np.fill_diagonal(scores, -np.inf)
     return scores.argmax(axis=1)

@@ -22,7 +22,7 @@ import faiss
 import numpy as np
 import torch
 
-from index.embed import Embedder
+from index.embed import DescriptorModel
 from index.gallery import GalleryIndex, SearchHit
 from service.metrics import ServiceMetrics
 from service.problems import Problem
@@ -56,7 +56,7 @@ class BatchSettings:
 
 
 class MicroBatcher:
-    def __init__(self, embedder: Embedder, settings: BatchSettings, metrics: ServiceMetrics) -> None:
+    def __init__(self, embedder: DescriptorModel, settings: BatchSettings, metrics: ServiceMetrics) -> None:
         self.embedder, self.settings, self.metrics = embedder, settings, metrics
         self.queue: asyncio.Queue[Query] = asyncio.Queue(maxsize=settings.queue_size)
         # OpenMP thread counts are per calling thread: FAISS's must be set on the thread that searches.

@@ -23,7 +23,7 @@ import torch
 from fastapi import FastAPI
 from PIL import Image
 
-from index.embed import Embedder, OnnxEmbedder
+from index.embed import DescriptorModel, Embedder, OnnxEmbedder
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.live import LiveGallery
@@ -55,7 +55,7 @@ class StartupError(RuntimeError):
 
 @dataclass
 class Loaded:
-    embedder: Embedder
+    embedder: DescriptorModel
     served: dict[str, ServedIndex]  # by view: "satellite", and "drone" when configured; a reload swaps them
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
@@ -104,7 +104,7 @@ def index_paths(settings: ServiceSettings) -> list[tuple[str, Path]]:
     return [(view, Path(path)) for view, path in pairs if path is not None]
 
 
-def open_view(view: str, path: Path, embedder: Embedder, mmap: bool) -> GalleryIndex:
+def open_view(view: str, path: Path, embedder: DescriptorModel, mmap: bool) -> GalleryIndex:
     """Open one index and check it against the model: view, descriptor dimension, checkpoint hash."""
     from index.errors import USER_ERRORS
 
@@ -123,7 +123,9 @@ def open_view(view: str, path: Path, embedder: Embedder, mmap: bool) -> GalleryI
     return index
 
 
-def open_checked(settings: ServiceSettings, embedder: Embedder) -> tuple[GalleryIndex, GalleryIndex | None]:
+def open_checked(
+    settings: ServiceSettings, embedder: DescriptorModel
+) -> tuple[GalleryIndex, GalleryIndex | None]:
     """Open the configured indexes, each checked against the model (`open_view`)."""
     opened = {
         view: open_view(view, path, embedder, settings.index_mmap) for view, path in index_paths(settings)
@@ -138,7 +140,7 @@ def current_version(view: str, path: Path) -> IndexVersion:
         raise StartupError(f"{view} index: {exc}") from exc
 
 
-def open_versioned(view: str, path: Path, embedder: Embedder, mmap: bool) -> ServedIndex:
+def open_versioned(view: str, path: Path, embedder: DescriptorModel, mmap: bool) -> ServedIndex:
     """`open_view` with the version of what was opened: read before and after opening, and refused when
     they differ (the directory was replaced while it was being opened: what opened may be either build)."""
     before = current_version(view, path)
@@ -149,7 +151,7 @@ def open_versioned(view: str, path: Path, embedder: Embedder, mmap: bool) -> Ser
     return ServedIndex(view, index, before)
 
 
-def load_embedder(settings: ServiceSettings) -> Embedder:
+def load_embedder(settings: ServiceSettings) -> DescriptorModel:
     """The model of `settings.runtime`: the checkpoint on torch, or the exported model on onnxruntime."""
     from model.checkpoint import CheckpointError
     from model.onnx_format import OnnxModelError

@@ -84,6 +84,8 @@ class ServiceSettings(BaseSettings):
     def _paths_exist(self) -> ServiceSettings:
         if self.runtime == "torch" and not self.checkpoint.is_file():
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
+        if self.runtime == "torch" and (self.onnx_model is not None or self.allow_int8):
+            raise ValueError("onnx_model / allow_int8 are for runtime onnxruntime: add --runtime onnxruntime")
         if self.runtime == "onnxruntime":
             if self.onnx_model is None:
                 raise ValueError("runtime onnxruntime needs onnx_model (from asa-export onnx)")

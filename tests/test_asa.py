@@ -205,12 +205,13 @@ def test_initial_centres_are_the_sorted_values_at_eq5_positions():
 @pytest.mark.parametrize("k", [1, 2, 3, 4])
 def test_fixed_rounds_equal_rounds_until_converged(k):
     """The exported graph runs every round (no data-dependent stop): a converged assignment is a fixed
-    point, so the result is the same as stopping at convergence, on clustered and on structureless Q."""
+    point, so 200 fixed rounds give what stopping at convergence (within 50) gives, on clustered and on
+    structureless Q."""
     generator = torch.Generator().manual_seed(k)
     clustered = torch.cat([torch.randn(16, 30, generator=generator) * 0.1 + c for c in (-2.0, 0.0, 3.0)], 1)
     for q in (clustered, torch.randn(16, 400, generator=generator)):
         converged = kmeans_1d(q, k, iters=50)
-        fixed = kmeans_1d(q, k, iters=50, until_converged=False)
+        fixed = kmeans_1d(q, k, iters=200, until_converged=False)
         assert torch.equal(converged[1], fixed[1]) and torch.equal(converged[0], fixed[0])
 
 

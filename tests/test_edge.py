@@ -17,10 +17,13 @@ from model.export import export_onnx
 from tests.support import REPO
 from tests.support.region import drone_photo
 
-# Runs asa-edge with torch, fastapi and uvicorn made unimportable (None in sys.modules: `import` raises).
+# Runs asa-edge with what the [edge] extra does not install made unimportable (None in sys.modules: `import`
+# raises): torch and the rest of the training and serving stack.
+BLOCKED = ("torch", "fastapi", "uvicorn", "safetensors", "pydantic_settings", "yaml", "tqdm", "rasterio",
+           "pyproj", "cv2", "prometheus_client", "multipart")  # fmt: skip
 NO_TORCH = (
     "import sys\n"
-    "sys.modules.update(torch=None, fastapi=None, uvicorn=None, safetensors=None)\n"
+    f"sys.modules.update(dict.fromkeys({BLOCKED!r}))\n"
     "from edge.cli import main\n"
     "raise SystemExit(main(sys.argv[1:]))\n"
 )

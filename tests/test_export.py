@@ -15,7 +15,7 @@ from index.onnx_model import OnnxDescriber
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256
 from model.cli.export import main as export_main
 from model.config import ModelConfig
-from model.export import PARITY_TOLERANCE, export_onnx
+from model.export import PARITY_TOLERANCE, ExportError, export_onnx
 from model.images import open_rgb
 from model.onnx_format import ExportedModel, OnnxModelError
 
@@ -59,7 +59,7 @@ def test_descriptors_and_rankings_equal_torch_on_the_demo_region(onnx_model, emb
     assert top_onnx == top_torch
 
 
-def test_a_fixed_batch_graph_pads_its_last_chunk(tmp_path, onnx_model):
+def test_a_batch_1_graph_describes_a_batch_image_by_image(tmp_path, onnx_model):
     fixed = OnnxDescriber(export_onnx(DEMO_CHECKPOINT, tmp_path / "b1.onnx").path)
     assert fixed.info.batch_size == 1
     inputs = np.random.default_rng(0).standard_normal((3, 3, fixed.img_size, fixed.img_size), np.float32)
@@ -93,6 +93,15 @@ def test_loaders_refuse_files_that_are_not_our_models(tmp_path, onnx_model):
     onnx.save(proto, str(tmp_path / "anonymous.onnx"))
     with pytest.raises(OnnxModelError, match="not an asa-geoloc descriptor model"):
         OnnxDescriber(tmp_path / "anonymous.onnx")
+
+
+def test_an_unfaithful_export_writes_nothing(tmp_path, monkeypatch):
+    (tmp_path / "m.onnx").write_bytes(b"an earlier model")
+    monkeypatch.setattr("model.export.PARITY_TOLERANCE", 0.0)  # no export is exact to 0
+    with pytest.raises(ExportError, match="not faithful"):
+        export_onnx(DEMO_CHECKPOINT, tmp_path / "m.onnx")
+    assert (tmp_path / "m.onnx").read_bytes() == b"an earlier model"  # not replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]  # no temporary file left
 
 
 def test_metadata_round_trip_and_damage():

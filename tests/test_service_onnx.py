@@ -69,3 +69,5 @@ def test_runtime_settings_are_validated_up_front(region, onnx_model, tmp_path):
         settings(region, runtime="onnxruntime", onnx_model=onnx_model, device="cuda")
     with pytest.raises(ValidationError):
         settings(region, runtime="tensorrt")
+    with pytest.raises(ValidationError, match="for runtime onnxruntime"):
+        settings(region, onnx_model=onnx_model)  # would silently serve the checkpoint

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from model.checkpoint import DEMO_CHECKPOINT, CheckpointError
-from model.export import DEFAULT_OPSET, FIXED_BATCH, PARITY_TOLERANCE, ExportError, export_onnx
+from model.export import DEFAULT_OPSET, FIXED_BATCH, OPSETS, PARITY_TOLERANCE, ExportError, export_onnx
 
 PROG = "asa-export"
 
@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.kmeans_rounds is not None and args.kmeans_rounds < 1:
             raise ExportError("--kmeans-rounds must be >= 1")
-        if not 7 <= args.opset <= 23:
-            raise ExportError(f"--opset {args.opset}: choose 17 or another opset in 7..23")
+        if args.opset not in OPSETS:
+            raise ExportError(f"--opset {args.opset}: choose one in {OPSETS.start}..{OPSETS.stop - 1}")
         result = export_onnx(
             args.checkpoint,
             args.out,
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             args.kmeans_rounds,
             standard_ops=args.standard_ops,
         )
-    except (CheckpointError, ExportError) as exc:
+    except (CheckpointError, ExportError, OSError) as exc:  # OSError: e.g. an unwritable --out
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     info = result.info

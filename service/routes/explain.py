@@ -14,6 +14,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from PIL import Image
 
+from index.embed import Embedder
 from model.explain import as_json, explain, panels
 from service.auth import API_KEY_REQUIRED
 from service.dependencies import LoadedDep, SettingsDep
@@ -38,7 +39,7 @@ router = APIRouter(tags=["explain"], dependencies=[API_KEY_REQUIRED])
 async def explain_image(
     request: Request, loaded: LoadedDep, settings: SettingsDep, part: Part = "all", format: Format = "png"
 ) -> Response:
-    if loaded.embedder.runtime != "torch":
+    if not isinstance(loaded.embedder, Embedder):
         raise Problem(501, "Not available", "heat-maps need the network itself: serve with --runtime torch")
     parts = loaded.embedder.config.num_parts
     chosen = None if part == "all" else int(part)
