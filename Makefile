@@ -66,6 +66,7 @@ bench: setup
 	$(BIN)/python bench/bench_metrics.py --json bench/results/metrics.json
 	$(BIN)/python bench/bench_index_build.py --json bench/results/index_build.json
 	$(BIN)/python bench/bench_load.py --json bench/results/load.json
+	$(BIN)/python bench/bench_onnx.py --json bench/results/onnx.json
 
 docker:
 	docker build -f docker/Dockerfile -t asa-geoloc .
