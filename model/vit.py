@@ -1,14 +1,16 @@
 """Vision Transformer backbone in plain torch, with timm-compatible parameter names.
 
-The names (`patch_embed.proj`, `cls_token`, `pos_embed`, `blocks.N.norm1/attn.qkv/attn.proj/norm2/mlp.fc1/
-mlp.fc2`, `norm`) match timm's, so an ImageNet checkpoint from a local file loads directly with
-`load_pretrained`. Nothing is ever downloaded.
+The names (`patch_embed.proj`, `cls_token`, `reg_token`, `pos_embed`, `blocks.N.norm1/attn.qkv/attn.proj/
+ls1.gamma/norm2/mlp.fc1/mlp.fc2/ls2.gamma`, `norm`) match timm's, so an ImageNet checkpoint from a local
+file loads directly with `load_pretrained`, and so does a DINOv2 checkpoint in timm's layout or in the one
+its authors publish (converted on load: `dinov2_state`). Nothing is ever downloaded.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
@@ -35,6 +37,9 @@ class ViTSpec:
     drop_path: float = 0.1
     norm_eps: float = 1e-6
     stem: Stem = "patchify"
+    layer_scale: float | None = None  # LayerScale's initial gamma (DINOv2: ls1 / ls2); None: none
+    registers: int = 0  # register tokens after CLS, without a position (DINOv2 "_reg4")
+    pos_resample: Literal["bilinear", "bicubic"] = "bilinear"  # how a position grid is resized on load
 
 
 PRESETS: dict[str, ViTSpec] = {
@@ -46,6 +51,16 @@ PRESETS: dict[str, ViTSpec] = {
     # Small enough to train on a 2-core CPU (tests, demos); not an ImageNet shape.
     "vit_micro": ViTSpec(128, 4, 4, 2.0, qkv_bias=True, drop_path=0.0),
 }
+# DINOv2 (Oquab et al. 2023; facebookresearch/dinov2 `vit_small/base/large`): patch 14, LayerScale, qkv bias,
+# head size 64; pre-trained on a 37 x 37 grid (518 px); the "_reg4" variants add 4 register tokens (Darcet et
+# al. 2024). Their position grids resample bicubically, as timm and the authors do.
+_DINOV2 = {"s14": (384, 12, 6), "b14": (768, 12, 12), "l14": (1024, 24, 16)}
+for _name, (_dim, _depth, _heads) in _DINOV2.items():
+    for _suffix, _registers in (("", 0), ("_reg4", 4)):
+        PRESETS[f"dinov2_vit{_name}{_suffix}"] = ViTSpec(
+            _dim, _depth, _heads, 4.0, qkv_bias=True, patch_size=14, drop_path=0.0, layer_scale=1e-5,
+            registers=_registers, pos_resample="bicubic",
+        )  # fmt: skip
 
 
 class PatchEmbed(nn.Module):
@@ -130,6 +145,17 @@ class DropPath(nn.Module):
         return x * mask / keep
 
 
+class LayerScale(nn.Module):
+    """Per-channel scale of a residual branch (CaiT; DINOv2's `ls1` / `ls2`)."""
+
+    def __init__(self, dim: int, init: float) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.full((dim,), init))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * self.gamma
+
+
 class Block(nn.Module):
     def __init__(self, spec: ViTSpec, drop_path: float) -> None:
         super().__init__()
@@ -139,10 +165,13 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(dim, eps=spec.norm_eps)
         self.mlp = Mlp(dim, int(dim * spec.mlp_ratio))
         self.drop_path = DropPath(drop_path)
+        scaled = spec.layer_scale is not None
+        self.ls1 = LayerScale(dim, spec.layer_scale) if scaled else nn.Identity()
+        self.ls2 = LayerScale(dim, spec.layer_scale) if scaled else nn.Identity()
 
     def forward(self, x: Tensor) -> Tensor:
-        x = x + self.drop_path(self.attn(self.norm1(x)))
-        return x + self.drop_path(self.mlp(self.norm2(x)))
+        x = x + self.drop_path(self.ls1(self.attn(self.norm1(x))))
+        return x + self.drop_path(self.ls2(self.mlp(self.norm2(x))))
 
 
 class VisionTransformer(nn.Module):
@@ -159,7 +188,10 @@ class VisionTransformer(nn.Module):
         stem = ConvStem if spec.stem == "conv" else PatchEmbed
         self.patch_embed = stem(spec.patch_size, dim)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, self.grid * self.grid + 1, dim))
+        # With registers, neither CLS nor the registers have a position (timm's `no_embed_class` form, into
+        # which `dinov2_state` folds the authors' CLS position); without, the table's first row is CLS's.
+        self.reg_token = nn.Parameter(torch.zeros(1, spec.registers, dim)) if spec.registers else None
+        self.pos_embed = nn.Parameter(torch.zeros(1, self.grid * self.grid + self.pos_prefix, dim))
         rates = torch.linspace(0, spec.drop_path, spec.depth).tolist()  # timm's linear decay rule
         self.blocks = nn.ModuleList(Block(spec, rate) for rate in rates)
         self.norm = nn.LayerNorm(dim, eps=spec.norm_eps)
@@ -173,9 +205,16 @@ class VisionTransformer(nn.Module):
     def num_patches(self) -> int:
         return self.grid * self.grid
 
+    @property
+    def pos_prefix(self) -> int:
+        """Rows of the position table before the patches': 1 (CLS) or 0 (a model with registers)."""
+        return 0 if self.spec.registers else 1
+
     def _init_weights(self) -> None:
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.trunc_normal_(self.cls_token, std=0.02)
+        if self.reg_token is not None:
+            nn.init.trunc_normal_(self.reg_token, std=0.02)
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 nn.init.trunc_normal_(module.weight, std=0.02)
@@ -195,11 +234,15 @@ class VisionTransformer(nn.Module):
                 f"expected {self.img_size}x{self.img_size} images, got {tuple(images.shape[-2:])}"
             )
         x = self.patch_embed(images)
-        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1) + self.pos_embed
+        cls = self.cls_token.expand(x.shape[0], -1, -1)
+        if self.reg_token is None:
+            x = torch.cat([cls, x], dim=1) + self.pos_embed
+        else:  # [CLS, registers, patches]; only the patches have positions
+            x = torch.cat([cls, self.reg_token.expand(x.shape[0], -1, -1), x + self.pos_embed], dim=1)
         for block in self.blocks:
             x = block(x)
         x = self.norm(x)
-        return x[:, 0], x[:, 1:]
+        return x[:, 0], x[:, 1 + self.spec.registers :]  # registers stay out of ASA's patch set
 
 
 def build_vit(
@@ -233,12 +276,18 @@ class LoadReport:
     unexpected: list[str]
     resampled: list[str]
     skipped: list[str] = dataclasses.field(default_factory=list)
+    ignored: list[str] = dataclasses.field(default_factory=list)  # read and not needed (DINOv2's mask_token)
+    converted: str | None = None  # the layout the file was converted from, if any
 
     def __str__(self) -> str:
         parts = [
             f"missing {len(self.missing)}: {self.missing}",
             f"unexpected {len(self.unexpected)}: {self.unexpected}",
         ]
+        if self.converted:
+            parts.insert(0, f"converted from {self.converted}")
+        if self.ignored:
+            parts.append(f"ignored (pre-training only): {self.ignored}")
         if self.resampled:
             parts.append(f"resampled: {self.resampled}")
         if self.skipped:
@@ -271,9 +320,12 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     return state
 
 
-def resample_pos_embed(pos_embed: Tensor, grid: int) -> Tensor:
-    """Bilinearly resample a [1, 1 + g*g, D] position table to [1, 1 + grid*grid, D]; CLS position kept."""
-    cls_pos, patch_pos = pos_embed[:, :1], pos_embed[:, 1:]
+def resample_pos_embed(
+    pos_embed: Tensor, grid: int, prefix: int = 1, mode: Literal["bilinear", "bicubic"] = "bilinear"
+) -> Tensor:
+    """Resample a [1, prefix + g*g, D] position table to [1, prefix + grid*grid, D]; the `prefix` rows (CLS's
+    position, or none) are kept. Bicubic resampling is antialiased (timm's rule for DINOv2 grids)."""
+    head, patch_pos = pos_embed[:, :prefix], pos_embed[:, prefix:]
     old = math.isqrt(patch_pos.shape[1])
     if old * old != patch_pos.shape[1]:
         raise ValueError(f"position table with {patch_pos.shape[1]} patch positions is not a square grid")
@@ -281,9 +333,37 @@ def resample_pos_embed(pos_embed: Tensor, grid: int) -> Tensor:
         return pos_embed
     d = patch_pos.shape[-1]
     patch_pos = patch_pos.reshape(1, old, old, d).permute(0, 3, 1, 2).float()
-    patch_pos = F.interpolate(patch_pos, size=(grid, grid), mode="bilinear", align_corners=False)
+    if mode == "bicubic":
+        patch_pos = F.interpolate(patch_pos, size=(grid, grid), mode="bicubic", antialias=True)
+    else:
+        patch_pos = F.interpolate(patch_pos, size=(grid, grid), mode="bilinear", align_corners=False)
     patch_pos = patch_pos.permute(0, 2, 3, 1).reshape(1, grid * grid, d).to(pos_embed.dtype)
-    return torch.cat([cls_pos, patch_pos], dim=1)
+    return torch.cat([head, patch_pos], dim=1)
+
+
+def table_prefix(pos_embed: Tensor) -> int:
+    """1 when the table's first row is CLS's (1 + a square number of rows), else 0."""
+    rows = pos_embed.shape[1]
+    return 1 if math.isqrt(rows - 1) ** 2 == rows - 1 else 0
+
+
+DINOV2_AUTHORS = "the DINOv2 authors' layout"
+_CHUNKED_BLOCK = re.compile(r"^blocks\.\d+\.(\d+)\.")
+
+
+def dinov2_state(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], list[str]]:
+    """The DINOv2 authors' checkpoint (`dinov2_vit?14[_reg4]_pretrain.pth`) in timm's layout, which this
+    module uses: `mask_token` dropped (returned as ignored), FSDP-chunked `blocks.C.I.*` renumbered
+    `blocks.I.*`, and with registers `register_tokens` -> `reg_token`, CLS's position folded into
+    `cls_token` (neither CLS nor the registers then have a position row). The forward is unchanged."""
+    state = {_CHUNKED_BLOCK.sub(r"blocks.\1.", k): v for k, v in state.items()}
+    ignored = ["mask_token"] if state.pop("mask_token", None) is not None else []
+    registers = state.pop("register_tokens", None)
+    if registers is not None:
+        state["reg_token"] = registers
+        state["cls_token"] = state["cls_token"] + state["pos_embed"][:, :1]
+        state["pos_embed"] = state["pos_embed"][:, 1:]
+    return state, ignored
 
 
 def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
@@ -295,14 +375,33 @@ def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
     the position grid are errors; the classifier `head.*` of an ImageNet checkpoint is reported as
     unexpected and ignored.
     """
-    state = read_state_dict(path)
+    return load_backbone_state(model, read_state_dict(path), str(path))
+
+
+def load_backbone_state(
+    model: VisionTransformer, state: dict[str, Tensor], source: str = "the weights"
+) -> LoadReport:
+    """`load_pretrained` on a state dict already read (`source` names it in errors)."""
     if any(k.startswith("backbone.") for k in state):  # an asa-geoloc checkpoint: take its backbone
         state = {k.removeprefix("backbone."): v for k, v in state.items() if k.startswith("backbone.")}
+    converted, ignored = None, []
+    if "mask_token" in state:  # only the DINOv2 authors' files have one
+        state, ignored = dinov2_state(state)
+        converted = DINOV2_AUTHORS
     own = model.state_dict()
     skipped = skip_foreign_patch_embedding(state, own)
     resampled = []
     if "pos_embed" in state and state["pos_embed"].shape != own["pos_embed"].shape:
-        state["pos_embed"] = resample_pos_embed(state["pos_embed"], model.grid)
+        prefix = table_prefix(state["pos_embed"])
+        if prefix != model.pos_prefix:
+            raise ValueError(
+                f"{source}: its position table {'has' if prefix else 'has no'} a CLS row and this backbone's "
+                f"{'has' if model.pos_prefix else 'has not'} (a model with register tokens has none): "
+                "load a checkpoint of the same variant"
+            )
+        state["pos_embed"] = resample_pos_embed(
+            state["pos_embed"], model.grid, prefix, model.spec.pos_resample
+        )
         resampled.append("pos_embed")
     bad = [
         f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(own[k].shape)}"
@@ -311,11 +410,11 @@ def load_pretrained(model: VisionTransformer, path: str | Path) -> LoadReport:
     ]
     if bad:
         raise ValueError(
-            f"{path}: tensor shapes do not match this backbone ({model.spec}): " + "; ".join(bad)
+            f"{source}: tensor shapes do not match this backbone ({model.spec}): " + "; ".join(bad)
         )
     result = model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
     unexpected = sorted(k for k in state if k not in own)
-    return LoadReport(sorted(result.missing_keys), unexpected, resampled, skipped)
+    return LoadReport(sorted(result.missing_keys), unexpected, resampled, skipped, ignored, converted)
 
 
 def skip_foreign_patch_embedding(state: dict[str, Tensor], own: dict[str, Tensor]) -> list[str]:
