@@ -34,6 +34,11 @@ class ModelConfig(BaseModel):
     bottleneck_dim: int = Field(512, ge=1)
     dropout: float = Field(0.5, ge=0, lt=1)
     drop_path: float | None = Field(None, ge=0, lt=1, description="None: the preset's rate")
+    lora_rank: int = Field(
+        0, ge=0, le=256, description="LoRA adapters of this rank on every block's attention and MLP "
+        "projections, the rest of the backbone frozen (0: none, the paper)",
+    )  # fmt: skip
+    lora_alpha: float = Field(16.0, gt=0, description="LoRA scale alpha (the update is alpha / rank * B A)")
     mean: Triple = Field(IMAGENET_MEAN, description="per-channel (RGB) input mean, pixels scaled to [0, 1]")
     std: Triple = Field(IMAGENET_STD, description="per-channel (RGB) input standard deviation")
     resize: Literal["squash-bicubic"] = Field(
@@ -123,6 +128,11 @@ class OptimConfig(Strict):
     ema_decay: float | None = Field(
         None, gt=0, lt=1, description="EMA of the weights per step (None: off); checkpoints hold the EMA"
     )
+    trainable_blocks: int | None = Field(
+        None, ge=0, description="train only the last N backbone blocks and the final norm; the patch "
+        "embedding, tokens, positions and earlier blocks frozen (None: all, the paper)",
+    )  # fmt: skip
+    lr_adapters: float | None = Field(None, gt=0, description="LoRA adapters' lr (None: lr_backbone)")
 
     @model_validator(mode="after")
     def _check_milestones(self) -> OptimConfig:
@@ -142,7 +152,13 @@ class LossConfig(Strict):
 
 class RunConfig(Strict):
     seed: int = 0
-    amp: bool = Field(True, description="mixed precision (float16) when training on CUDA; ignored on CPU")
+    amp: bool = Field(True, description="mixed precision when training on CUDA; ignored on CPU")
+    amp_dtype: Literal["float16", "bfloat16"] = Field(
+        "float16", description="CUDA autocast type: float16 (with the grad scaler) or bfloat16 (no scaler)"
+    )
+    grad_checkpointing: bool = Field(
+        False, description="recompute each backbone block in the backward pass: less memory, ~1.3x time"
+    )
     cpu_bf16: bool = Field(
         False, description="bfloat16 autocast when training on CPU (fast on CPUs with AMX); off: float32"
     )

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.checkpoint import file_sha256, load_checkpoint
+from model.lora import merge_lora
 from model.network import ASANet
 from model.onnx_format import FUSED_ATTENTION, INPUT_NAME, OUTPUT_NAME, ExportedModel
 from model.vit import Attention
@@ -80,6 +81,7 @@ class DescriptorGraph(nn.Module):
     def __init__(self, model: ASANet, flip: bool, kmeans_rounds: int, standard_ops: bool = False) -> None:
         super().__init__()
         self.model = copy.deepcopy(model).eval()
+        merge_lora(self.model)  # LoRA adapters folded into plain layers: the same function, fewer nodes
         self.model.asa.iters, self.model.asa.until_converged = kmeans_rounds, False
         if not standard_ops:
             for block in self.model.backbone.blocks:

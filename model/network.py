@@ -11,6 +11,7 @@ from torch import Tensor, nn
 
 from model.asa import AdaptiveSemanticAggregation
 from model.config import ModelConfig
+from model.lora import add_lora
 from model.vit import VisionTransformer, build_vit
 
 
@@ -77,6 +78,8 @@ class ASANet(nn.Module):
         self.backbone: VisionTransformer = build_vit(
             config.backbone, config.img_size, config.drop_path, config.patch_size, config.stem
         )
+        if config.lora_rank:
+            add_lora(self.backbone.blocks, config.lora_rank, config.lora_alpha)
         self.asa = AdaptiveSemanticAggregation(
             config.num_parts, config.strategy, config.alpha, config.beta, config.kmeans_iters
         )

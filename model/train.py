@@ -38,6 +38,7 @@ from model.config import TrainConfig
 from model.data import GeoNeighbourSampler, SatelliteRepeatSampler, University1652Train
 from model.ema import WeightEma
 from model.geotags import GeotagError, read_geotags
+from model.lora import is_adapter
 from model.losses import asa_loss
 from model.network import ASANet
 from model.runtime import Processes, start_processes
@@ -136,16 +137,45 @@ def set_rng_state(state: dict[str, Any]) -> None:
 # --- optimisation -------------------------------------------------------------------------------------------
 
 
+def freeze_for_tuning(model: ASANet, config: TrainConfig) -> None:
+    """What of the backbone trains: with LoRA (`model.lora_rank`) only the adapters; with
+    `optim.trainable_blocks` = N only the last N blocks and the final norm (both: the adapters of those
+    blocks). Heads always train. Frozen parameters get no gradient and no optimizer state."""
+    backbone, n = model.backbone, config.optim.trainable_blocks
+    trainable = {id(p) for p in backbone.parameters()}
+    if model.config.lora_rank:
+        trainable = {id(p) for name, p in backbone.named_parameters() if is_adapter(name)}
+    if n is not None:
+        tail = [*backbone.blocks[len(backbone.blocks) - n :], backbone.norm] if n else []
+        trainable &= {id(p) for module in tail for p in module.parameters()}
+    for p in backbone.parameters():
+        p.requires_grad_(id(p) in trainable)
+
+
+def parameter_counts(model: ASANet) -> tuple[int, int]:
+    """(all, trainable) parameters."""
+    params = list(model.parameters())
+    return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
+
+
 def build_optimizer(model: ASANet, config: TrainConfig) -> torch.optim.Optimizer:
-    """Two groups: the backbone at lr_backbone, everything else (heads, ASA) at lr_heads. SGD (momentum,
-    Nesterov) is the paper's; AdamW trains small backbones from scratch far more reliably."""
+    """Up to three groups of trainable parameters: the backbone at lr_backbone, its LoRA adapters at
+    lr_adapters (default lr_backbone), everything else (heads, ASA) at lr_heads. SGD (momentum, Nesterov)
+    is the paper's; AdamW trains small backbones from scratch far more reliably."""
     o = config.optim
-    backbone = list(model.backbone.parameters())
-    backbone_ids = {id(p) for p in backbone}
-    heads = [p for p in model.parameters() if id(p) not in backbone_ids]
+    backbone_ids = {id(p) for p in model.backbone.parameters()}
+    named = [(name, p) for name, p in model.backbone.named_parameters() if p.requires_grad]
+    backbone = [p for name, p in named if not is_adapter(name)]
+    adapters = [p for name, p in named if is_adapter(name)]
+    heads = [p for p in model.parameters() if id(p) not in backbone_ids and p.requires_grad]
     groups = [
-        {"params": backbone, "lr": o.lr_backbone, "name": "backbone"},
-        {"params": heads, "lr": o.lr_heads, "name": "heads"},
+        {"params": params, "lr": lr, "name": name}
+        for name, params, lr in (
+            ("backbone", backbone, o.lr_backbone),
+            ("adapters", adapters, o.lr_adapters or o.lr_backbone),
+            ("heads", heads, o.lr_heads),
+        )
+        if params
     ]
     if o.optimizer == "adamw":
         return torch.optim.AdamW(groups, lr=o.lr_heads, weight_decay=o.weight_decay)
@@ -189,7 +219,7 @@ class Trainer:
         bfloat16 has float32's range, so no scaler), else none."""
         device, run = self.processes.device.type, self.config.run
         if device == "cuda" and run.amp:
-            return torch.autocast("cuda", dtype=torch.float16)
+            return torch.autocast("cuda", dtype=getattr(torch, run.amp_dtype))
         if device == "cpu" and run.cpu_bf16:
             return torch.autocast("cpu", dtype=torch.bfloat16)
         return nullcontext()
@@ -318,6 +348,11 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         report = load_pretrained(model.backbone, config.run.pretrained)
         if processes.is_main:
             print(f"asa-train: loaded {config.run.pretrained}: {report}", file=sys.stderr)
+    freeze_for_tuning(model, config)
+    model.backbone.grad_checkpointing = config.run.grad_checkpointing
+    if processes.is_main:
+        total, trainable = parameter_counts(model)
+        print(f"asa-train: {trainable / 1e6:.2f}M of {total / 1e6:.2f}M parameters train", file=sys.stderr)
     wrapped = DistributedDataParallel(model) if processes.distributed else model
     sampler = build_sampler(config, dataset, processes)
     loader = torch.utils.data.DataLoader(
@@ -334,8 +369,9 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         )
     optimizer = build_optimizer(model, config)
     scheduler = build_scheduler(optimizer, config)
-    scaler = torch.amp.GradScaler(
-        processes.device.type, enabled=config.run.amp and processes.device.type == "cuda"
+    scaler = torch.amp.GradScaler(  # float16 needs loss scaling; bfloat16 has float32's range
+        processes.device.type,
+        enabled=config.run.amp and config.run.amp_dtype == "float16" and processes.device.type == "cuda",
     )
     ema = WeightEma(model, config.optim.ema_decay) if config.optim.ema_decay else None
     return Trainer(

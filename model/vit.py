@@ -18,6 +18,9 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+from model.lora import is_adapter
 
 Stem = Literal["patchify", "conv"]
 
@@ -195,6 +198,7 @@ class VisionTransformer(nn.Module):
         rates = torch.linspace(0, spec.drop_path, spec.depth).tolist()  # timm's linear decay rule
         self.blocks = nn.ModuleList(Block(spec, rate) for rate in rates)
         self.norm = nn.LayerNorm(dim, eps=spec.norm_eps)
+        self.grad_checkpointing = False  # training: recompute each block in the backward pass
         self._init_weights()
 
     @property
@@ -240,7 +244,10 @@ class VisionTransformer(nn.Module):
         else:  # [CLS, registers, patches]; only the patches have positions
             x = torch.cat([cls, self.reg_token.expand(x.shape[0], -1, -1), x + self.pos_embed], dim=1)
         for block in self.blocks:
-            x = block(x)
+            if self.grad_checkpointing and self.training and torch.is_grad_enabled():
+                x = checkpoint(block, x, use_reentrant=False)
+            else:
+                x = block(x)
         x = self.norm(x)
         return x[:, 0], x[:, 1 + self.spec.registers :]  # registers stay out of ASA's patch set
 
@@ -414,7 +421,8 @@ def load_backbone_state(
         )
     result = model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
     unexpected = sorted(k for k in state if k not in own)
-    return LoadReport(sorted(result.missing_keys), unexpected, resampled, skipped, ignored, converted)
+    missing = sorted(k for k in result.missing_keys if not is_adapter(k))  # adapters start afresh
+    return LoadReport(missing, unexpected, resampled, skipped, ignored, converted)
 
 
 def skip_foreign_patch_embedding(state: dict[str, Tensor], own: dict[str, Tensor]) -> list[str]:
