@@ -12,8 +12,9 @@ from model.export import DescriptorGraph
 from model.lora import LoRALinear, merge_lora
 from model.losses import asa_loss
 from model.network import ASANet
-from model.train import build_optimizer, freeze_for_tuning, parameter_counts
+from model.train import build_optimizer, freeze_for_tuning, load_config, parameter_counts
 from model.vit import load_backbone_state
+from tests.support import REPO
 
 SMALL = {"backbone": "vit_micro", "img_size": 64, "num_classes": 4, "drop_path": 0.0}
 
@@ -123,7 +124,16 @@ def test_gradient_checkpointing_gives_the_same_gradients():
     assert torch.allclose(grads[0], grads[1], atol=1e-6)
 
 
-def test_the_defaults_are_the_papers():
-    config = TrainConfig()
+@pytest.mark.parametrize("config", [TrainConfig(), load_config(REPO / "configs" / "asa-u1652-vits-256.yaml")])
+def test_the_defaults_and_the_paper_config_are_the_papers(config):
     assert config.model.lora_rank == 0 and config.optim.trainable_blocks is None
     assert not config.run.grad_checkpointing and config.run.amp_dtype == "float16"
+
+
+def test_the_dinov2_recipe_builds_an_adapted_vit_b14_with_registers():
+    config = load_config(REPO / "configs" / "asa-u1652-dinov2-vitb14.yaml")
+    model = ASANet(config.model.model_copy(update={"num_classes": 701}))
+    freeze_for_tuning(model, config)
+    total, trainable = parameter_counts(model)
+    assert model.backbone.spec.registers == 4 and model.backbone.num_patches == 400  # 280 px / 14
+    assert 86e6 < total < 95e6 and trainable < 0.1 * total
