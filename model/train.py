@@ -152,6 +152,11 @@ def freeze_for_tuning(model: ASANet, config: TrainConfig) -> None:
         p.requires_grad_(id(p) in trainable)
 
 
+def uses_grad_scaler(config: TrainConfig, device: torch.device) -> bool:
+    """float16 autocast on CUDA needs loss scaling; bfloat16 has float32's range and needs none."""
+    return config.run.amp and config.run.amp_dtype == "float16" and device.type == "cuda"
+
+
 def parameter_counts(model: ASANet) -> tuple[int, int]:
     """(all, trainable) parameters."""
     params = list(model.parameters())
@@ -369,10 +374,7 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         )
     optimizer = build_optimizer(model, config)
     scheduler = build_scheduler(optimizer, config)
-    scaler = torch.amp.GradScaler(  # float16 needs loss scaling; bfloat16 has float32's range
-        processes.device.type,
-        enabled=config.run.amp and config.run.amp_dtype == "float16" and processes.device.type == "cuda",
-    )
+    scaler = torch.amp.GradScaler(processes.device.type, enabled=uses_grad_scaler(config, processes.device))
     ema = WeightEma(model, config.optim.ema_decay) if config.optim.ema_decay else None
     return Trainer(
         config, model, wrapped, optimizer, scheduler, scaler, sampler, loader, processes, out_dir, ema

@@ -72,8 +72,8 @@ def test_training_from_a_local_dinov2_file_runs_and_logs(trained):
     assert model.backbone.blocks[0].attn.qkv.lora_B.abs().sum() > 0  # the adapters trained
 
 
-def test_evaluation_index_service_and_export(trained, synth, tmp_path):
-    checkpoint = trained["checkpoint"]
+def downstream(checkpoint, synth, tmp_path) -> None:
+    """Evaluation, an index build, the service and the ONNX export of one checkpoint."""
     model = load_checkpoint(checkpoint).eval()
     metrics = evaluate_model(model, synth, batch_size=8, workers=0)
     assert 0 <= metrics["drone->satellite"]["R@1"] <= 100 and metrics["drone->satellite"]["queries"] > 0
@@ -89,8 +89,29 @@ def test_evaluation_index_service_and_export(trained, synth, tmp_path):
         answer = client.post("/localize?top_k=3", files={"image": tile.open("rb")})
     assert answer.status_code == 200 and len(answer.json()["features"]) == 3
     assert answer.json()["features"][0]["properties"]["name"] == tile.parent.name  # a tile finds itself
-    exported = export_onnx(checkpoint, tmp_path / "dino.onnx", dynamic_batch=True)
-    assert exported.max_abs_diff <= 1e-4 and exported.info.model_config["backbone"] == "dinov2_vits14_reg4"
+    exported = export_onnx(checkpoint, tmp_path / "model.onnx", dynamic_batch=True)
+    assert exported.max_abs_diff <= 1e-4 and exported.info.model_config["backbone"] == model.config.backbone
+    (tmp_path / "model.onnx").unlink()  # up to 1.2 GB (ViT-L)
+
+
+def test_a_trained_checkpoint_goes_through_evaluation_index_service_and_export(trained, synth, tmp_path):
+    downstream(trained["checkpoint"], synth, tmp_path)
+
+
+@pytest.mark.parametrize(
+    "preset, lora", [("dinov2_vits14", 0), ("dinov2_vitb14_reg4", 4), ("dinov2_vitl14", 4)]
+)
+def test_every_preset_goes_through_evaluation_index_service_and_export(preset, lora, synth, tmp_path):
+    model = ASANet(
+        ModelConfig(backbone=preset, img_size=28, num_classes=4, lora_rank=lora), classifiers=False
+    )
+    generator = torch.Generator().manual_seed(5)
+    with torch.no_grad():  # a trained-like final norm (a fresh one makes ASA's semantic values all zero)
+        model.backbone.norm.weight.copy_(1 + 0.5 * torch.randn(model.backbone.embed_dim, generator=generator))
+        model.backbone.norm.bias.copy_(0.5 * torch.randn(model.backbone.embed_dim, generator=generator))
+        for block in model.backbone.blocks if lora else []:
+            block.attn.qkv.lora_B.normal_(0, 0.01, generator=generator)  # an adapter that changes something
+    downstream(save_checkpoint(tmp_path / "m.safetensors", model.eval(), heads=False), synth, tmp_path)
 
 
 # ViT-L/14 in full would hold ~5 GB of AdamW state on a CI machine; its LoRA and last-block paths run, and

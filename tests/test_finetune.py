@@ -3,6 +3,9 @@ checkpoints round-trip), training only the last blocks, per-group learning rates
 
 from __future__ import annotations
 
+import warnings
+from types import SimpleNamespace
+
 import pytest
 import torch
 
@@ -12,7 +15,14 @@ from model.export import DescriptorGraph
 from model.lora import LoRALinear, merge_lora
 from model.losses import asa_loss
 from model.network import ASANet
-from model.train import build_optimizer, freeze_for_tuning, load_config, parameter_counts
+from model.train import (
+    Trainer,
+    build_optimizer,
+    freeze_for_tuning,
+    load_config,
+    parameter_counts,
+    uses_grad_scaler,
+)
 from model.vit import load_backbone_state
 from tests.support import REPO
 
@@ -137,3 +147,15 @@ def test_the_dinov2_recipe_builds_an_adapted_vit_b14_with_registers():
     total, trainable = parameter_counts(model)
     assert model.backbone.spec.registers == 4 and model.backbone.num_patches == 400  # 280 px / 14
     assert 86e6 < total < 95e6 and trainable < 0.1 * total
+
+
+@pytest.mark.parametrize("amp_dtype, scaled", [("float16", True), ("bfloat16", False)])
+def test_cuda_autocast_runs_in_the_chosen_type_and_only_float16_scales_the_loss(amp_dtype, scaled):
+    config = TrainConfig(run={"amp_dtype": amp_dtype})
+    cuda = torch.device("cuda")
+    fake = SimpleNamespace(processes=SimpleNamespace(device=cuda), config=config)
+    with warnings.catch_warnings():  # this CPU build says CUDA is unavailable; the type is what is checked
+        warnings.simplefilter("ignore")
+        assert Trainer.autocast(fake).fast_dtype == getattr(torch, amp_dtype)
+    assert uses_grad_scaler(config, cuda) == scaled
+    assert not uses_grad_scaler(config, torch.device("cpu"))
