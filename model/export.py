@@ -58,7 +58,9 @@ class _MultiHeadAttention(torch.autograd.Function):
     @staticmethod
     def symbolic(g: Any, q: Any, k: Any, v: Any, heads: int, scale: float | None) -> Any:  # exporter values
         attributes = {"num_heads_i": heads} | ({} if scale is None else {"scale_f": scale})
-        return g.op(FUSED_ATTENTION, q, k, v, **attributes)
+        out = g.op(FUSED_ATTENTION, q, k, v, **attributes)
+        out.setType(q.type())  # [B, N, D] like the queries: the exporter cannot infer a contrib op's shape
+        return out
 
 
 class FusedAttention(nn.Module):
