@@ -29,6 +29,7 @@ OPTIONS = {
 def measure(preset: str, size: int, rounds: int, threads: int) -> dict:
     import torch
     from bench_descriptor import trained_like
+    from common import proc_memory_mb
 
     from model.config import ModelConfig, TrainConfig
     from model.network import ASANet
@@ -46,8 +47,7 @@ def measure(preset: str, size: int, rounds: int, threads: int) -> dict:
             model.describe(images)
             times.append(time.perf_counter() - start)
         rates[batch] = batch / statistics.median(times)
-    status = Path("/proc/self/status").read_text().splitlines()
-    hwm = next(line for line in status if line.startswith("VmHWM:"))  # before the training models below
+    peak = proc_memory_mb()  # before the training models below
     tokens = model.backbone.num_patches
     del model
     counts = {}
@@ -60,7 +60,7 @@ def measure(preset: str, size: int, rounds: int, threads: int) -> dict:
         freeze_for_tuning(trainee, config)
         counts[option] = parameter_counts(trainee)
     return {"preset": preset, "img_size": size, "tokens": tokens,
-            "images_per_s": rates, "peak_rss_mb": int(hwm.split()[1]) / 1024,
+            "images_per_s": rates, "peak_rss_mb": peak,
             "parameters": {k: {"total": t, "trainable": tr} for k, (t, tr) in counts.items()}}  # fmt: skip
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import httpx
 import torch
-from common import machine, report
+from common import machine, proc_memory_mb, report
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -68,10 +68,7 @@ def offline_ceiling(checkpoint: Path, batch: int = 16, rounds: int = 3) -> float
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    return proc_memory_mb("VmRSS", pid)
 
 
 class Server:

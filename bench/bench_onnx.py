@@ -29,7 +29,7 @@ import numpy as np
 import onnxruntime
 import torch
 from bench_descriptor import trained_like
-from common import machine, report
+from common import machine, proc_memory_mb, report
 
 from index.onnx_model import OnnxDescriber
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint, save_checkpoint
@@ -118,19 +118,13 @@ def accuracy(checkpoint: Path, folder: Path, root: Path, threads: int) -> dict[s
     return results
 
 
-def peak_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmHWM")
-
-
-# The child reads its own VmHWM: a forked child's ru_maxrss would count the parent's pages before exec.
+# The child reads its own VmHWM (a forked child's ru_maxrss would count the parent's pages before exec),
+# inline: `common.proc_memory_mb` comes with torch, which the edge must not load.
 EDGE_PEAK = (
     "import sys\n"
     "from edge.cli import main\n"
     "status = main(sys.argv[1:])\n"
-    "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0]\n"
+    "hwm = [line for line in open('/proc/self/status') if line.startswith('VmHWM:')][0]\n"
     "print(int(hwm.split()[1]) / 1024, file=sys.stderr)\n"
     "raise SystemExit(status)\n"
 )
@@ -154,7 +148,7 @@ def serve_memory(index: Path, image: Path, *runtime: str) -> float:
     try:
         with image.open("rb") as f:
             httpx.post(url + "/localize", files={"image": f}, timeout=60).raise_for_status()
-        return peak_rss_mb(job.pid)
+        return proc_memory_mb("VmHWM", job.pid)
     finally:
         job.terminate()
         job.wait(30)

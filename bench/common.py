@@ -31,6 +31,14 @@ def machine() -> dict[str, Any]:
     }
 
 
+def proc_memory_mb(field: str = "VmHWM", pid: int | str = "self") -> float:
+    """A memory figure of a process from /proc (VmHWM: its peak resident set, VmRSS: the current one)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no {field} in /proc/{pid}/status")
+
+
 def report(results: dict[str, Any], json_path: Path | None) -> None:
     """Print the machine line and, when asked, write all results as JSON."""
     print(json.dumps(results["machine"]))

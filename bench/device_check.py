@@ -21,13 +21,13 @@ Usage: python bench/device_check.py --json OUT.json [--onnx-tolerance 1e-4] [--w
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import math
 import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +38,8 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from bench_load import drive  # noqa: E402 - the load generator of the serving benchmark
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint  # noqa: E402
 from model.export import nearest_other  # noqa: E402
@@ -159,43 +161,15 @@ def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16, dev
         env = {"ASA_DEVICE": device, "ASA_MAX_BATCH_SIZE": batch, "ASA_MAX_WAIT_MS": "5"}
         job, url = start_serve("--satellite-index", str(index), env=env)
         try:
-            rates[name] = load(url, bodies, seconds, concurrency)
+            driven = asyncio.run(drive(url, bodies, concurrency, requests=0, seconds=seconds))
+            if driven["errors"]:
+                raise RuntimeError(f"{driven['errors']} failed requests of {driven['requests']}")
+            rates[name] = driven["requests_per_s"]
         finally:
             job.terminate()
             job.wait(30)
     ratio = rates["micro_batched"] / rates["one_per_request"]
     return verdict(ratio > 1.0, requests_per_s=rates, ratio=ratio, concurrency=concurrency, seconds=seconds)
-
-
-def load(url: str, bodies: list[bytes], seconds: float, concurrency: int) -> float:
-    """Requests per second that `concurrency` clients get from /localize over `seconds` (after a warm-up)."""
-    import httpx
-
-    counts, errors = [0] * concurrency, []
-    deadline = [0.0]
-
-    def client(i: int) -> None:
-        with httpx.Client(timeout=60) as http:
-            while time.monotonic() < deadline[0]:
-                body = bodies[(i + counts[i]) % len(bodies)]
-                response = http.post(url + "/localize", content=body, headers={"content-type": "image/jpeg"})
-                if response.status_code != 200:
-                    errors.append(response.status_code)
-                counts[i] += 1
-
-    deadline[0] = time.monotonic() + 2  # warm-up
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(concurrency)]
-    [t.start() for t in threads]
-    [t.join() for t in threads]
-    counts[:] = [0] * concurrency
-    start = time.monotonic()
-    deadline[0] = start + seconds
-    threads = [threading.Thread(target=client, args=(i,)) for i in range(concurrency)]
-    [t.start() for t in threads]
-    [t.join() for t in threads]
-    if errors:
-        raise RuntimeError(f"{len(errors)} failed requests (statuses {sorted(set(errors))})")
-    return sum(counts) / (time.monotonic() - start)
 
 
 # --- (e) ---------------------------------------------------------------------------------------------------

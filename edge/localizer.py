@@ -8,7 +8,7 @@ from pathlib import Path
 from index.faiss_index import IndexConfigError
 from index.gallery import GalleryIndex, Near, SearchHit
 from index.onnx_model import OnnxDescriber
-from index.sources import open_queries
+from index.query import localize_files
 
 
 class EdgeLocalizer:
@@ -27,17 +27,11 @@ class EdgeLocalizer:
                 f"{index}: {self.index.dim}-d descriptors, the model makes {self.describer.dim}-d"
             )
 
-    BATCH = 16  # images described at once: bounded memory on board, whatever the number of files
-
     def localize(
         self, paths: Sequence[str | Path], k: int, near: Near | None = None
     ) -> list[list[SearchHit]]:
         """The top-k gallery items of each image file (SourceError names an unreadable one)."""
-        hits: list[list[SearchHit]] = []
-        for start in range(0, len(paths), self.BATCH):
-            images = open_queries(paths[start : start + self.BATCH], self.describer.img_size)
-            hits += self.index.search(self.describer.describe_images(images), k, near=near)
-        return hits
+        return localize_files(self.describer, self.index, paths, k, near)
 
     def close(self) -> None:
         self.index.close()

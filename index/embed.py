@@ -42,6 +42,10 @@ class DescriptorModel:
     def dim(self) -> int:
         return self.config.descriptor_dim
 
+    @property
+    def img_size(self) -> int:
+        return self.config.img_size
+
     @cached_property
     def transform(self) -> EvalTransform:
         """The model's input preprocessing, made once (picklable: DataLoader workers use it)."""

@@ -24,6 +24,7 @@ from model.train import build_optimizer, freeze_for_tuning, train
 from service.app import create_app
 from service.settings import ServiceSettings
 from tests.support.index import gallery_sources
+from tests.support.models import give_trained_like_final_norm
 from tests.support.u1652 import write_train_root
 
 OPTIONS = {
@@ -105,10 +106,9 @@ def test_every_preset_goes_through_evaluation_index_service_and_export(preset, l
     model = ASANet(
         ModelConfig(backbone=preset, img_size=28, num_classes=4, lora_rank=lora), classifiers=False
     )
+    give_trained_like_final_norm(model, seed=5)
     generator = torch.Generator().manual_seed(5)
-    with torch.no_grad():  # a trained-like final norm (a fresh one makes ASA's semantic values all zero)
-        model.backbone.norm.weight.copy_(1 + 0.5 * torch.randn(model.backbone.embed_dim, generator=generator))
-        model.backbone.norm.bias.copy_(0.5 * torch.randn(model.backbone.embed_dim, generator=generator))
+    with torch.no_grad():
         for block in model.backbone.blocks if lora else []:
             block.attn.qkv.lora_B.normal_(0, 0.01, generator=generator)  # an adapter that changes something
     downstream(save_checkpoint(tmp_path / "m.safetensors", model.eval(), heads=False), synth, tmp_path)

@@ -8,13 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import onnx
 import pytest
 
 from index.cli import main as index_main
 from index.store import haversine_m
 from model.export import export_onnx
 from tests.support import REPO
+from tests.support.exported import with_checkpoint_hash
 from tests.support.region import drone_photo
 
 # Runs asa-edge with what the [edge] extra does not install made unimportable (None in sys.modules: `import`
@@ -75,12 +75,8 @@ def test_near_keeps_the_search_inside_the_radius(region, onnx_model):
 
 
 def test_an_index_of_another_checkpoint_is_refused(region, onnx_model, tmp_path):
-    proto = onnx.load(str(onnx_model))
-    for prop in proto.metadata_props:
-        if prop.key == "asa.checkpoint_sha256":
-            prop.value = json.dumps("0" * 64)
-    onnx.save(proto, str(tmp_path / "other.onnx"))
-    run = edge("localize", "--model", str(tmp_path / "other.onnx"), "--index", str(region / "satellite"),
+    other = with_checkpoint_hash(onnx_model, tmp_path / "other.onnx", "0" * 64)
+    run = edge("localize", "--model", str(other), "--index", str(region / "satellite"),
                str(drone_photo(region)))  # fmt: skip
     assert run.returncode == 2 and run.stderr.startswith("asa-edge: error:")
     assert "checkpoint" in run.stderr and "Traceback" not in run.stderr

@@ -25,6 +25,7 @@ from model.train import (
 )
 from model.vit import load_backbone_state
 from tests.support import REPO
+from tests.support.models import give_trained_like_final_norm
 
 SMALL = {"backbone": "vit_micro", "img_size": 64, "num_classes": 4, "drop_path": 0.0}
 
@@ -79,17 +80,9 @@ def test_a_fresh_adapter_is_the_identity_and_merges_back_exactly():
     assert torch.allclose(merged(x), adapted(x), atol=1e-5)
 
 
-def trained_like_norm(model: ASANet) -> None:
-    """A fresh final LayerNorm makes every patch's semantic value 0, so ASA's parts would hang on rounding
-    noise; a trained norm does not (as in bench/bench_descriptor.py)."""
-    with torch.no_grad():
-        model.backbone.norm.weight.normal_(1.0, 0.5, generator=torch.Generator().manual_seed(3))
-        model.backbone.norm.bias.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(4))
-
-
 def test_an_adapted_checkpoint_reloads_and_describes_identically(tmp_path):
     model, optimizer, _ = model_and_optimizer(lora_rank=4)
-    trained_like_norm(model)
+    give_trained_like_final_norm(model, seed=3)
     one_step(model, optimizer)
     path = save_checkpoint(tmp_path / "adapted.safetensors", model.eval())
     reloaded = load_checkpoint(path).eval()

@@ -3,15 +3,13 @@ recorded checkpoint hash is checked against the indexes; what needs the network 
 
 from __future__ import annotations
 
-import json
-
-import onnx
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
 from service.app import create_app
 from service.lifecycle import StartupError, check_startup
+from tests.support.exported import with_checkpoint_hash
 from tests.support.region import drone_photo, satellite_tile
 from tests.support.service import assert_problem, settings
 
@@ -48,13 +46,9 @@ def test_explain_needs_the_torch_runtime(clients, region):
 
 
 def test_an_exported_model_of_another_checkpoint_does_not_start(region, onnx_model, tmp_path):
-    proto = onnx.load(str(onnx_model))
-    for prop in proto.metadata_props:
-        if prop.key == "asa.checkpoint_sha256":
-            prop.value = json.dumps("f" * 64)
-    onnx.save(proto, str(tmp_path / "other.onnx"))
+    other = with_checkpoint_hash(onnx_model, tmp_path / "other.onnx", "f" * 64)
     with pytest.raises(StartupError, match="checkpoint"):
-        check_startup(settings(region, runtime="onnxruntime", onnx_model=tmp_path / "other.onnx"))
+        check_startup(settings(region, runtime="onnxruntime", onnx_model=other))
     (tmp_path / "junk.onnx").write_bytes(b"junk")
     with pytest.raises(StartupError, match=r"onnx_model: .*not a loadable ONNX model"):
         check_startup(settings(region, runtime="onnxruntime", onnx_model=tmp_path / "junk.onnx"))
