@@ -39,6 +39,7 @@ from model.network import ASANet
 
 REPO = Path(__file__).resolve().parents[1]
 RUNTIMES = ("torch", "onnxruntime fp32", "onnxruntime int8")
+MODELS = ("demo-synth", "vit_small_fsra")
 
 
 def paper_checkpoint(folder: Path) -> Path:
@@ -170,6 +171,7 @@ def memory(folder: Path, index: Path, image: Path) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument(
@@ -186,11 +188,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         if not args.skip_speed:
-            results["speed"] = speed(
-                "demo-synth", DEMO_CHECKPOINT, folder, args.batches, args.rounds, args.threads
-            )
-            results["speed"] += speed("vit_small_fsra", paper_checkpoint(folder), folder, args.batches,
-                                      args.rounds, args.threads)  # fmt: skip
+            checkpoints = {
+                "demo-synth": lambda: DEMO_CHECKPOINT,
+                "vit_small_fsra": lambda: paper_checkpoint(folder),
+            }
+            results["speed"] = [
+                row
+                for name in args.models
+                for row in speed(name, checkpoints[name](), folder, args.batches, args.rounds, args.threads)
+            ]
         if args.eval_root:
             results["accuracy"] = accuracy(DEMO_CHECKPOINT, folder, args.eval_root, args.threads)
         if args.memory_index:

@@ -64,16 +64,29 @@ class _MultiHeadAttention(torch.autograd.Function):
 
 
 class FusedAttention(nn.Module):
-    """A ViT `Attention` (its own weights) whose attention is `_MultiHeadAttention`: what export swaps in."""
+    """A ViT `Attention` (its own weights) whose attention is `_MultiHeadAttention`: what export swaps in.
+    The qkv layer becomes three [D, D] projections, so the graph has three MatMuls and no Slices of a
+    [B, N, 3D] tensor (the [q | k | v] channel order of `Attention`'s reshape)."""
 
     def __init__(self, attention: Attention) -> None:
         super().__init__()
-        self.attention = attention
+        self.heads, self.scale, self.proj = attention.num_heads, attention.scale, attention.proj
+        qkv = attention.qkv
+        biases = qkv.bias.detach().chunk(3) if qkv.bias is not None else (None,) * 3
+        self.q, self.k, self.v = (
+            _linear(weight, bias) for weight, bias in zip(qkv.weight.detach().chunk(3), biases, strict=True)
+        )
 
     def forward(self, x: Tensor) -> Tensor:
-        a = self.attention
-        q, k, v = a.qkv(x).chunk(3, dim=-1)  # the [q | k | v] channel order of Attention's reshape
-        return a.proj(_MultiHeadAttention.apply(q, k, v, a.num_heads, a.scale))
+        return self.proj(_MultiHeadAttention.apply(self.q(x), self.k(x), self.v(x), self.heads, self.scale))
+
+
+def _linear(weight: Tensor, bias: Tensor | None) -> nn.Linear:
+    layer = nn.Linear(weight.shape[1], weight.shape[0], bias=bias is not None)
+    layer.weight.data.copy_(weight)
+    if bias is not None:
+        layer.bias.data.copy_(bias)
+    return layer
 
 
 class DescriptorGraph(nn.Module):
@@ -197,16 +210,20 @@ def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
         )
 
 
+# Convolutions stay fp32: onnxruntime's ConvInteger ran the demo's patch embedding 5x slower than its Conv.
+INT8_OPERATORS = ["MatMul"]
+
+
 def _quantize(graph_path: Path, out: Path) -> Path:
-    """Dynamic int8 quantization of the weights of MatMul / Gemm (activations stay float); the float graph
-    is removed."""
+    """Dynamic int8 quantization of the MatMuls (weights stored int8, activations quantized per call); the
+    float graph is removed."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quiet = logging.getLogger()  # the quantizer logs advice at WARNING on the root logger
     level = quiet.level
     quiet.setLevel(logging.ERROR)
     try:
-        quantize_dynamic(graph_path, out, weight_type=QuantType.QInt8)
+        quantize_dynamic(graph_path, out, weight_type=QuantType.QInt8, op_types_to_quantize=INT8_OPERATORS)
     finally:
         quiet.setLevel(level)
     graph_path.unlink()

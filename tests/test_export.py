@@ -72,6 +72,8 @@ def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model)
     result = export_onnx(DEMO_CHECKPOINT, tmp_path / "q.onnx", dynamic_batch=True, int8=True)
     assert result.info.precision == "int8"
     assert result.path.stat().st_size < 0.6 * onnx_model.stat().st_size  # int8 weights
+    ops = {n.op_type for n in onnx.load(str(result.path)).graph.node}
+    assert "MatMulInteger" in ops and "Conv" in ops and "ConvInteger" not in ops  # convolutions stay fp32
     with pytest.raises(OnnxModelError, match="int8"):
         OnnxDescriber(result.path)
     quantised = OnnxDescriber(result.path, allow_int8=True)
@@ -135,7 +137,9 @@ def test_cli_writes_a_checked_model_and_reports_errors_in_one_line(tmp_path, cap
 def test_attention_is_fused_for_onnxruntime_unless_standard_ops_are_asked_for(tmp_path, onnx_model, embedder):
     fused = onnx.load(str(onnx_model))
     blocks = len(embedder.model.backbone.blocks)
-    assert [n.op_type for n in fused.graph.node].count("MultiHeadAttention") == blocks
+    ops = [n.op_type for n in fused.graph.node]
+    assert ops.count("MultiHeadAttention") == blocks
+    assert ops.count("MatMul") == 6 * blocks  # q, k, v (no Slices of a qkv tensor), proj, fc1, fc2
     assert OnnxDescriber(onnx_model).info.attention == "com.microsoft::MultiHeadAttention"
     standard = export_onnx(DEMO_CHECKPOINT, tmp_path / "std.onnx", dynamic_batch=True, standard_ops=True)
     graph = onnx.load(str(standard.path)).graph
