@@ -9,7 +9,11 @@
 - memory (`--memory-index`): peak resident memory (VmHWM) of `asa-edge localize` and of `asa-serve`
   (torch, then onnxruntime) answering one query, each in its own process.
 
-Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--eval-root data/demo-test]
+- GEMM (`--gemm`): one MatMul of each Linear shape of a ViT block at batch 16, onnxruntime vs torch: the
+  two GEMM libraries' ratio, which bounds the whole graph's where the GEMMs are most of the work.
+
+Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--models ...] [--gemm]
+       [--eval-root data/demo-test]
        [--memory-index data/demo/index-satellite --memory-image PHOTO]
 """
 
@@ -23,6 +27,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -73,14 +78,8 @@ def speed(
     rows = []
     for batch in batches:
         images = np.random.default_rng(0).standard_normal((batch, 3, size, size), dtype=np.float32)
-        for describe in run.values():
-            describe(images)  # warm-up: allocators, kernels
-        times: dict[str, list[float]] = {runtime: [] for runtime in run}
-        for _ in range(rounds):
-            for runtime, describe in run.items():
-                start = time.perf_counter()
-                describe(images)
-                times[runtime].append(time.perf_counter() - start)
+        calls = {runtime: partial(describe, images) for runtime, describe in run.items()}
+        times = _alternate(calls, rounds)
         rates = {runtime: batch / statistics.median(t) for runtime, t in times.items()}
         for runtime, rate in rates.items():
             row = {"model": name, "img_size": size, "batch": batch, "runtime": runtime}
@@ -90,6 +89,59 @@ def speed(
             print(f"{name:<16} {size}px batch {batch:>2}  {runtime:<17} {rate:7.2f} img/s  "
                   f"x{rate / rates['torch']:.2f} torch", flush=True)  # fmt: skip
     return rows
+
+
+def gemm_speed(name: str, checkpoint: Path, batch: int, rounds: int, threads: int) -> list[dict]:
+    """onnxruntime's MatMul vs torch's on each Linear shape of a ViT block, at `batch` flip-summed images
+    (2 x batch x tokens rows): how far the whole-graph ratio is bound by the two GEMM libraries."""
+    model = load_checkpoint(checkpoint)
+    block, tokens = model.backbone.blocks[0], model.backbone.pos_embed.shape[1]
+    rng = np.random.default_rng(0)
+    rows = []
+    for layer in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2"):
+        weight = block.get_submodule(layer).weight.detach().t().contiguous().numpy()  # [in, out]
+        x = rng.standard_normal((2 * batch, tokens, weight.shape[0]), dtype=np.float32)
+        times = _alternate(_matmuls(x, weight, threads), rounds)
+        ratio = statistics.median(times["torch"]) / statistics.median(times["onnxruntime"])
+        shape = f"[{x.shape[0] * x.shape[1]} x {weight.shape[0]}] x [{weight.shape[0]} x {weight.shape[1]}]"
+        rows.append({"model": name, "layer": layer, "shape": shape, "onnxruntime_vs_torch": ratio} | times)
+        print(f"{name:<16} {layer:<10} {shape:<28} onnxruntime x{ratio:.2f} torch", flush=True)
+    return rows
+
+
+def _matmuls(x: np.ndarray, weight: np.ndarray, threads: int) -> dict[str, Callable[[], object]]:
+    """x @ weight in torch and as a one-node onnxruntime graph (the weight a constant, as in the export)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        "gemm",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, list(x.shape))],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        [numpy_helper.from_array(weight, "w")],
+    )
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = threads
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    session = onnxruntime.InferenceSession(model.SerializeToString(), options)
+    x_torch, w_torch = torch.from_numpy(x), torch.from_numpy(weight)
+    return {
+        "torch": partial(torch.matmul, x_torch, w_torch),
+        "onnxruntime": partial(session.run, None, {"x": x}),
+    }
+
+
+def _alternate(run: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
+    """Seconds per call of each function, the functions alternating within each round (after a warm-up)."""
+    for call in run.values():
+        call()
+    times: dict[str, list[float]] = {name: [] for name in run}
+    for _ in range(rounds):
+        for name, call in run.items():
+            start = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
 class RuntimeModel(torch.nn.Module):
@@ -178,6 +230,9 @@ def main() -> None:
         "--threads", type=int, default=os.cpu_count() or 1, help="torch and onnxruntime threads"
     )
     parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument(
+        "--gemm", action="store_true", help="also time one MatMul per Linear shape of a block (batch 16)"
+    )
     parser.add_argument("--eval-root", type=Path, help="a test root for the accuracy of each runtime")
     parser.add_argument("--memory-index", type=Path, help="an index of the demo model for the memory figures")
     parser.add_argument("--memory-image", type=Path, help="the query image of the memory figures")
@@ -187,15 +242,20 @@ def main() -> None:
     results = {"machine": machine() | {"onnxruntime": onnxruntime.__version__}, "threads": args.threads}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        checkpoints = {"demo-synth": DEMO_CHECKPOINT}
+        if "vit_small_fsra" in args.models and not (args.skip_speed and not args.gemm):
+            checkpoints["vit_small_fsra"] = paper_checkpoint(folder)
         if not args.skip_speed:
-            checkpoints = {
-                "demo-synth": lambda: DEMO_CHECKPOINT,
-                "vit_small_fsra": lambda: paper_checkpoint(folder),
-            }
             results["speed"] = [
                 row
                 for name in args.models
-                for row in speed(name, checkpoints[name](), folder, args.batches, args.rounds, args.threads)
+                for row in speed(name, checkpoints[name], folder, args.batches, args.rounds, args.threads)
+            ]
+        if args.gemm:
+            results["gemm"] = [
+                row
+                for name in args.models
+                for row in gemm_speed(name, checkpoints[name], 16, args.rounds, args.threads)
             ]
         if args.eval_root:
             results["accuracy"] = accuracy(DEMO_CHECKPOINT, folder, args.eval_root, args.threads)
