@@ -9,6 +9,8 @@
 - memory (`--memory-index`): peak resident memory (VmHWM) of `asa-edge localize` and of `asa-serve`
   (torch, then onnxruntime) answering one query, each in its own process.
 
+- operators (`--profile`): onnxruntime's kernel time per operator type at batch 16, fp32 and int8, and
+  the GEMMs' share of it, which bounds what int8 weights can gain.
 - GEMM (`--gemm`): one MatMul of each Linear shape of a ViT block at batch 16, onnxruntime vs torch: the
   two GEMM libraries' ratio, which bounds the whole graph's where the GEMMs are most of the work.
 
@@ -20,6 +22,7 @@ Usage: python bench/bench_onnx.py --json bench/results/onnx.json [--models ...] 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -41,6 +44,7 @@ from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint, save_checkpoint
 from model.config import ModelConfig
 from model.export import export_onnx
 from model.network import ASANet
+from model.onnx_format import INPUT_NAME
 
 REPO = Path(__file__).resolve().parents[1]
 RUNTIMES = ("torch", "onnxruntime fp32", "onnxruntime int8")
@@ -88,6 +92,46 @@ def speed(
             )
             print(f"{name:<16} {size}px batch {batch:>2}  {runtime:<17} {rate:7.2f} img/s  "
                   f"x{rate / rates['torch']:.2f} torch", flush=True)  # fmt: skip
+    return rows
+
+
+GEMM_OPERATORS = {
+    "MatMul",
+    "Gemm",
+    "FusedMatMul",
+    "DynamicQuantizeMatMul",
+    "MatMulIntegerToFloat",
+    "MatMulInteger",
+}
+
+
+def operator_shares(name: str, checkpoint: Path, folder: Path, batch: int, threads: int) -> list[dict]:
+    """Where onnxruntime's time goes (its profiler's kernel times per operator type, 3 calls at `batch`),
+    fp32 and int8: the share of the GEMMs bounds what int8 weights can gain (Amdahl)."""
+    rows = []
+    for precision in ("fp32", "int8"):
+        path = folder / f"{checkpoint.stem}.{precision}.profile.onnx"
+        export_onnx(checkpoint, path, dynamic_batch=True, int8=precision == "int8")
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads, options.enable_profiling = threads, True
+        options.profile_file_prefix = str(folder / f"profile-{precision}")
+        session = onnxruntime.InferenceSession(str(path), options)
+        size = session.get_inputs()[0].shape[2]
+        images = np.random.default_rng(0).standard_normal((batch, 3, size, size), dtype=np.float32)
+        for _ in range(4):  # the first is a warm-up, in the profile too: the shares below drop nothing
+            session.run(None, {INPUT_NAME: images})
+        per_type: dict[str, float] = {}
+        for event in json.loads(Path(session.end_profiling()).read_text()):
+            if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+                op = event["args"]["op_name"]
+                per_type[op] = per_type.get(op, 0.0) + event["dur"] / 1e6
+        total = sum(per_type.values())
+        gemm = sum(t for op, t in per_type.items() if op in GEMM_OPERATORS) / total
+        top = sorted(per_type.items(), key=lambda item: -item[1])[:6]
+        rows.append({"model": name, "precision": precision, "batch": batch, "gemm_share": gemm,
+                     "shares": {op: t / total for op, t in per_type.items()}})  # fmt: skip
+        print(f"{name:<16} {precision} batch {batch}: GEMMs {100 * gemm:.0f}% of kernel time; "
+              + ", ".join(f"{op} {100 * t / total:.0f}%" for op, t in top), flush=True)  # fmt: skip
     return rows
 
 
@@ -233,6 +277,7 @@ def main() -> None:
     parser.add_argument(
         "--gemm", action="store_true", help="also time one MatMul per Linear shape of a block (batch 16)"
     )
+    parser.add_argument("--profile", action="store_true", help="also onnxruntime's time per operator type")
     parser.add_argument("--eval-root", type=Path, help="a test root for the accuracy of each runtime")
     parser.add_argument("--memory-index", type=Path, help="an index of the demo model for the memory figures")
     parser.add_argument("--memory-image", type=Path, help="the query image of the memory figures")
@@ -243,7 +288,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         checkpoints = {"demo-synth": DEMO_CHECKPOINT}
-        if "vit_small_fsra" in args.models and not (args.skip_speed and not args.gemm):
+        if "vit_small_fsra" in args.models and not (args.skip_speed and not args.gemm and not args.profile):
             checkpoints["vit_small_fsra"] = paper_checkpoint(folder)
         if not args.skip_speed:
             results["speed"] = [
@@ -256,6 +301,12 @@ def main() -> None:
                 row
                 for name in args.models
                 for row in gemm_speed(name, checkpoints[name], 16, args.rounds, args.threads)
+            ]
+        if args.profile:
+            results["operators"] = [
+                row
+                for name in args.models
+                for row in operator_shares(name, checkpoints[name], folder, 16, args.threads)
             ]
         if args.eval_root:
             results["accuracy"] = accuracy(DEMO_CHECKPOINT, folder, args.eval_root, args.threads)
