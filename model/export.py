@@ -210,20 +210,42 @@ def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
         )
 
 
-# Convolutions stay fp32: onnxruntime's ConvInteger ran the demo's patch embedding 5x slower than its Conv.
-INT8_OPERATORS = ["MatMul"]
+# Only the backbone's MatMuls get int8 weights. Convolutions stay fp32 (onnxruntime's ConvInteger ran the
+# demo's patch embedding 5x slower than its Conv), and so do the heads: int8 in their bottleneck layers (over
+# the pooled part features) took the conv-stem demo candidate from 86.08 to 52.00 drone -> satellite R@1
+# (descriptor cosine to fp32 0.93, against 0.9994 with the heads in fp32).
+INT8_OPERATORS = ("MatMul",)
+
+
+def quantized_products(graph_path: Path) -> list[str]:
+    """The nodes int8 quantizes: the backbone's MatMuls with a constant weight."""
+    import onnx
+
+    graph = onnx.load(str(graph_path)).graph
+    weights = {tensor.name for tensor in graph.initializer}
+    return [
+        n.name
+        for n in graph.node
+        if n.op_type in INT8_OPERATORS and n.name.startswith("/backbone/") and n.input[1] in weights
+    ]
 
 
 def _quantize(graph_path: Path, out: Path) -> Path:
-    """Dynamic int8 quantization of the MatMuls (weights stored int8, activations quantized per call); the
-    float graph is removed."""
+    """Dynamic int8 quantization of `quantized_products` (weights stored int8, activations quantized per
+    call); the float graph is removed."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quiet = logging.getLogger()  # the quantizer logs advice at WARNING on the root logger
     level = quiet.level
     quiet.setLevel(logging.ERROR)
     try:
-        quantize_dynamic(graph_path, out, weight_type=QuantType.QInt8, op_types_to_quantize=INT8_OPERATORS)
+        quantize_dynamic(
+            graph_path,
+            out,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=list(INT8_OPERATORS),
+            nodes_to_quantize=quantized_products(graph_path),
+        )
     finally:
         quiet.setLevel(level)
     graph_path.unlink()
@@ -243,19 +265,41 @@ def _write_metadata(path: Path, info: ExportedModel) -> None:
 
 
 def check_parity(model: ASANet, path: Path, flip: bool, count: int = 4, seed: int = 0) -> tuple[float, bool]:
-    """Max |onnxruntime - torch| over the descriptors of `count` random inputs, and whether both runtimes
-    agree on each input's nearest neighbour among the others."""
+    """Max |onnxruntime - torch| over the descriptors of `count` random image-like inputs on which torch's
+    own float32 and float64 agree, and whether both runtimes agree on each input's nearest neighbour among
+    the others."""
     import onnxruntime
 
-    size = model.config.img_size
-    images = torch.randn(count, 3, size, size, generator=torch.Generator().manual_seed(seed))
+    images = well_conditioned_inputs(model, flip, count, seed)
     expected = model.describe(images, flip=flip).numpy()
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     fixed = session.get_inputs()[0].shape[0]
-    step = fixed if isinstance(fixed, int) else count
-    batches = [images[i : i + step].numpy() for i in range(0, count, step)]
+    step = fixed if isinstance(fixed, int) else len(images)
+    batches = [images[i : i + step].numpy() for i in range(0, len(images), step)]
     got = np.concatenate([session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0] for batch in batches])
     return float(np.abs(got - expected).max()), bool((nearest_other(got) == nearest_other(expected)).all())
+
+
+CONDITIONING_TOLERANCE = 1e-5  # torch float32 vs float64 on an ordinary input: ~1e-6
+
+
+@torch.no_grad()
+def well_conditioned_inputs(model: ASANet, flip: bool, count: int, seed: int = 0) -> Tensor:
+    """`count` of 3 x `count` random smooth colour fields (8 x 8 values, bilinear to the model's size,
+    normalised) on which torch's float32 descriptor is within `CONDITIONING_TOLERANCE` of its float64 one.
+    Some inputs, noise or smooth, sit on a near-tie inside ASA (two k-means centres, an attention argmax)
+    where float32 itself moves the descriptor by up to 2e-3: a parity check on them measures the input,
+    not the export."""
+    config = model.config
+    coarse = torch.rand(3 * count, 3, 8, 8, generator=torch.Generator().manual_seed(seed))
+    fields = F.interpolate(coarse, size=(config.img_size,) * 2, mode="bilinear", align_corners=False)
+    images = (fields - torch.tensor(config.mean).view(1, 3, 1, 1)) / torch.tensor(config.std).view(1, 3, 1, 1)
+    single = model.describe(images, flip=flip)
+    double = copy.deepcopy(model).double().describe(images.double(), flip=flip).float()
+    stable = ((single - double).abs().amax(dim=1) <= CONDITIONING_TOLERANCE).nonzero().flatten()
+    if len(stable) == 0:
+        raise ExportError("every parity input is ill-conditioned for this checkpoint (float32 != float64)")
+    return images[stable[:count]]
 
 
 def nearest_other(descriptors: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from index.onnx_model import OnnxDescriber
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256
 from model.cli.export import main as export_main
 from model.config import ModelConfig
-from model.export import PARITY_TOLERANCE, ExportError, export_onnx
+from model.export import PARITY_TOLERANCE, ExportError, export_onnx, quantized_products
 from model.images import open_rgb
 from model.onnx_format import ExportedModel, OnnxModelError
 
@@ -68,18 +68,23 @@ def test_a_batch_1_graph_describes_a_batch_image_by_image(tmp_path, onnx_model):
     )
 
 
-def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model):
+def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model, region, embedder):
     result = export_onnx(DEMO_CHECKPOINT, tmp_path / "q.onnx", dynamic_batch=True, int8=True)
     assert result.info.precision == "int8"
-    assert result.path.stat().st_size < 0.6 * onnx_model.stat().st_size  # int8 weights
-    ops = {n.op_type for n in onnx.load(str(result.path)).graph.node}
-    assert "MatMulInteger" in ops and "Conv" in ops and "ConvInteger" not in ops  # convolutions stay fp32
+    fp32 = onnx.load(str(onnx_model)).graph
+    quantized = set(quantized_products(onnx_model))
+    assert len(quantized) == 6 * len(embedder.model.backbone.blocks)  # the backbone's MatMuls, not the heads
+    weights = {t.name: t for t in fp32.initializer}
+    saved = sum(4 * np.prod(weights[n.input[1]].dims) for n in fp32.node if n.name in quantized)
+    # more than half of their bytes saved: 1-byte weights (2-byte ones would save exactly half)
+    assert onnx_model.stat().st_size - result.path.stat().st_size > 0.6 * saved
+    ops = [n.op_type for n in onnx.load(str(result.path)).graph.node]
+    assert ops.count("MatMulInteger") == len(quantized) and "Conv" in ops and "ConvInteger" not in ops
     with pytest.raises(OnnxModelError, match="int8"):
         OnnxDescriber(result.path)
     quantised = OnnxDescriber(result.path, allow_int8=True)
-    inputs = np.random.default_rng(1).standard_normal(
-        (2, 3, quantised.img_size, quantised.img_size), np.float32
-    )
+    queries = [open_rgb(p, quantised.img_size) for p in region_images(region, "drone")[:8]]
+    inputs = np.stack([quantised.preprocess(image) for image in queries])
     cosine = (quantised.describe_arrays(inputs) * OnnxDescriber(onnx_model).describe_arrays(inputs)).sum(1)
     assert (cosine > 0.95).all()  # unit vectors: close to the fp32 descriptor, not equal
 
