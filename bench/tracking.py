@@ -57,8 +57,9 @@ ESTIMATES = ("per_frame", "refined", "fused")
 STRANGER_M = 300.0
 
 
-def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float) -> Path:
-    """An asa-synth set with flights and its world GeoTIFF, then its 140 m / 35 m gallery index."""
+def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float, checkpoint: Path) -> Path:
+    """An asa-synth set with flights and its world GeoTIFF, then its 140 m / 35 m gallery index built with
+    `checkpoint`."""
     if not (root / "synth.json").is_file():
         args = ["--out", str(root), "--seed", str(seed), "--train-locations", "0", "--test-locations", "4"]
         args += ["--distractors", "0", "--views", "1", "--size", "160", "--flights", str(flights)]
@@ -68,6 +69,7 @@ def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float)
     index = root / "index"
     if not (index / "manifest.json").is_file():
         build = ["build", "--view", "satellite", "--out", str(index), "--geotiff", str(root / "world.tif")]
+        build += ["--checkpoint", str(checkpoint)]
         if index_main([*build, "--tile-size-m", "140", "--stride-m", "35", "--no-progress"]) != 0:
             raise SystemExit(f"asa-index build failed for {root}")
     return index
@@ -106,10 +108,10 @@ def _metres(latlon: np.ndarray, row: dict[str, str]) -> float:
     return float(haversine_m(latlon[0], latlon[1], float(row["centre_lat"]), float(row["centre_lon"])))
 
 
-def calibrate(embedder: Embedder, root: Path, seed: int, frame_size: int) -> float:
+def calibrate(embedder: Embedder, checkpoint: Path, root: Path, seed: int, frame_size: int) -> float:
     """The temperature that best explains which top-10 tile is nearest the truth, over two oblique flights
     of another world."""
-    index_dir = make_set(root, seed, 2, frame_size, 45.0)
+    index_dir = make_set(root, seed, 2, frame_size, 45.0, checkpoint)
     index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
     try:
         scores, truths = [], []
@@ -228,11 +230,13 @@ def main() -> int:
     oblique = args.work / "oblique"
     nadir = args.work / "nadir"
     indexes = {
-        "oblique": make_set(oblique, args.seed, args.flights, args.frame_size, 45.0),
-        "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0),
+        "oblique": make_set(oblique, args.seed, args.flights, args.frame_size, 45.0, args.checkpoint),
+        "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0, args.checkpoint),
     }
     embedder = Embedder.from_checkpoint(args.checkpoint, "cpu")
-    temperature = calibrate(embedder, args.work / "calibration", args.calibrate_seed, args.frame_size)
+    temperature = calibrate(
+        embedder, args.checkpoint, args.work / "calibration", args.calibrate_seed, args.frame_size
+    )
     print(f"temperature {temperature:g} (fitted on world seed {args.calibrate_seed})")
     conditions: dict[str, dict] = {c: {} for c in ("oblique", "nadir", "outliers") if c in wanted}
     for condition, root in (("oblique", oblique), ("nadir", nadir)):
