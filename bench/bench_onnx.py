@@ -58,15 +58,19 @@ def paper_checkpoint(folder: Path) -> Path:
     return save_checkpoint(folder / "vit_small_fsra-256.safetensors", model.eval(), heads=False)
 
 
+def exported(checkpoint: Path, folder: Path, precision: str) -> Path:
+    """`checkpoint` exported to `folder` (any batch) at `precision` ("fp32" / "int8"), once per run."""
+    path = folder / f"{checkpoint.stem}.{precision}.onnx"
+    if not path.is_file():
+        export_onnx(checkpoint, path, dynamic_batch=True, int8=precision == "int8")
+    return path
+
+
 def runners(checkpoint: Path, folder: Path, threads: int) -> dict[str, Callable[[np.ndarray], np.ndarray]]:
-    """A describe function per runtime over one checkpoint (exported twice: fp32 and int8, any batch)."""
+    """A describe function per runtime over one checkpoint (fp32 and int8 exports)."""
     model = load_checkpoint(checkpoint).eval()
-    fp32 = export_onnx(checkpoint, folder / f"{checkpoint.stem}.onnx", dynamic_batch=True).path
-    int8 = export_onnx(
-        checkpoint, folder / f"{checkpoint.stem}.int8.onnx", dynamic_batch=True, int8=True
-    ).path
-    fp32_model = OnnxDescriber(fp32, threads=threads)
-    int8_model = OnnxDescriber(int8, allow_int8=True, threads=threads)
+    fp32_model = OnnxDescriber(exported(checkpoint, folder, "fp32"), threads=threads)
+    int8_model = OnnxDescriber(exported(checkpoint, folder, "int8"), allow_int8=True, threads=threads)
     return {
         "torch": lambda x: model.describe(torch.from_numpy(x)).numpy(),
         "onnxruntime fp32": fp32_model.describe_arrays,
@@ -110,8 +114,7 @@ def operator_shares(name: str, checkpoint: Path, folder: Path, batch: int, threa
     fp32 and int8: the share of the GEMMs bounds what int8 weights can gain (Amdahl)."""
     rows = []
     for precision in ("fp32", "int8"):
-        path = folder / f"{checkpoint.stem}.{precision}.profile.onnx"
-        export_onnx(checkpoint, path, dynamic_batch=True, int8=precision == "int8")
+        path = exported(checkpoint, folder, precision)
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads, options.enable_profiling = threads, True
         options.profile_file_prefix = str(folder / f"profile-{precision}")
@@ -252,7 +255,7 @@ def serve_memory(index: Path, image: Path, *runtime: str) -> float:
 
 
 def memory(folder: Path, index: Path, image: Path) -> dict[str, float]:
-    model = export_onnx(DEMO_CHECKPOINT, folder / "demo-mem.onnx", dynamic_batch=True).path
+    model = exported(DEMO_CHECKPOINT, folder, "fp32")
     result = {
         "asa-edge localize": edge_memory(model, index, image),
         "asa-serve (torch)": serve_memory(index, image),

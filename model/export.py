@@ -270,8 +270,7 @@ def check_parity(model: ASANet, path: Path, flip: bool, count: int = 4, seed: in
     the others."""
     import onnxruntime
 
-    images = well_conditioned_inputs(model, flip, count, seed)
-    expected = model.describe(images, flip=flip).numpy()
+    images, expected = well_conditioned_inputs(model, flip, count, seed)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     fixed = session.get_inputs()[0].shape[0]
     step = fixed if isinstance(fixed, int) else len(images)
@@ -284,9 +283,12 @@ CONDITIONING_TOLERANCE = 1e-5  # torch float32 vs float64 on an ordinary input: 
 
 
 @torch.no_grad()
-def well_conditioned_inputs(model: ASANet, flip: bool, count: int, seed: int = 0) -> Tensor:
+def well_conditioned_inputs(
+    model: ASANet, flip: bool, count: int, seed: int = 0
+) -> tuple[Tensor, np.ndarray]:
     """`count` of 3 x `count` random smooth colour fields (8 x 8 values, bilinear to the model's size,
-    normalised) on which torch's float32 descriptor is within `CONDITIONING_TOLERANCE` of its float64 one.
+    normalised) on which torch's float32 descriptor is within `CONDITIONING_TOLERANCE` of its float64 one,
+    with those float32 descriptors.
     Some inputs, noise or smooth, sit on a near-tie inside ASA (two k-means centres, an attention argmax)
     where float32 itself moves the descriptor by up to 2e-3: a parity check on them measures the input,
     not the export."""
@@ -299,7 +301,8 @@ def well_conditioned_inputs(model: ASANet, flip: bool, count: int, seed: int = 0
     stable = ((single - double).abs().amax(dim=1) <= CONDITIONING_TOLERANCE).nonzero().flatten()
     if len(stable) == 0:
         raise ExportError("every parity input is ill-conditioned for this checkpoint (float32 != float64)")
-    return images[stable[:count]]
+    chosen = stable[:count]
+    return images[chosen], single[chosen].numpy()
 
 
 def nearest_other(descriptors: np.ndarray) -> np.ndarray:
