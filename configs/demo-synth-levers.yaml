@@ -39,6 +39,7 @@ optim:
   milestones: [120, 140]
   gamma: 0.1
   ema_decay: 0.999           # EMA of the weights per step (~1,000-step horizon); checkpoints hold the EMA
+  bn_recalibration_batches: 50  # the EMA's BatchNorm statistics, re-estimated before each save (model/batchnorm.py)
 loss:
   triplet_margin: 0.3
   triplet_weight: 1.0

@@ -128,6 +128,11 @@ class OptimConfig(Strict):
     ema_decay: float | None = Field(
         None, gt=0, lt=1, description="EMA of the weights per step (None: off); checkpoints hold the EMA"
     )
+    bn_recalibration_batches: int = Field(
+        0, ge=0, description="before each save and evaluation, re-estimate the saved weights' BatchNorm "
+        "statistics on this many fixed training batches of each view (0: keep the running ones, the paper; "
+        "required with ema_decay)",
+    )  # fmt: skip
     trainable_blocks: int | None = Field(
         None, ge=0, description="train only the last N backbone blocks and the final norm; the patch "
         "embedding, tokens, positions and earlier blocks frozen (None: all, the paper)",
@@ -140,6 +145,11 @@ class OptimConfig(Strict):
             raise ValueError(f"milestones must be increasing positive epochs, got {self.milestones}")
         if self.nesterov and self.momentum == 0:
             raise ValueError("nesterov needs momentum > 0")
+        if self.ema_decay is not None and self.bn_recalibration_batches == 0:
+            raise ValueError(
+                "ema_decay needs bn_recalibration_batches >= 1: an EMA of the weights has no BatchNorm "
+                "statistics of its own (model/batchnorm.py)"
+            )
         return self
 
 

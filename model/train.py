@@ -33,6 +33,7 @@ from pydantic import ValidationError
 from safetensors.torch import load_file
 from torch.nn.parallel import DistributedDataParallel
 
+from model.batchnorm import recalibrate_batchnorm, recalibration_seed, training_batches
 from model.checkpoint import CheckpointError, read_header, save_checkpoint
 from model.config import TrainConfig
 from model.data import GeoNeighbourSampler, SatelliteRepeatSampler, University1652Train
@@ -234,9 +235,23 @@ class Trainer:
         """The weights evaluation and checkpoints use: the EMA copy when there is one."""
         return self.model if self.ema is None else self.ema.model
 
+    def recalibrate_batchnorm(self) -> None:
+        """Re-estimate the saved weights' BatchNorm statistics (`optim.bn_recalibration_batches`) on
+        training pairs fixed by the run's seed and epoch, on every process alike."""
+        batches = self.config.optim.bn_recalibration_batches
+        if not batches:
+            return
+        seed = recalibration_seed(self.config.run.seed, self.epoch)
+        images = training_batches(
+            self.loader.dataset, batches, self.config.optim.batch_size, seed, self.config.data.workers
+        )  # float32 statistics, without autocast
+        recalibrate_batchnorm(self.saved_model, (x.to(self.processes.device) for x in images))
+
     def save(self, numbered: bool) -> None:
         """Write `last.*` (and a numbered checkpoint); weights first, then the state that points at them."""
         extra: dict[str, Any] = {"epoch": self.epoch}
+        if self.config.optim.bn_recalibration_batches:
+            extra["bn_recalibration_batches"] = self.config.optim.bn_recalibration_batches
         if self.ema is not None:
             extra |= {"weights": "ema", "ema_decay": self.ema.decay, "ema_updates": self.ema.updates}
         if numbered:
@@ -331,11 +346,12 @@ class Trainer:
         }
 
 
-def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> Trainer:
+def training_dataset(config: TrainConfig) -> University1652Train:
+    """The training pairs of `config.data`, with its augmentations, at the model's size."""
     data = config.data
     if data.root is None:
         raise ConfigError("no training data: set data.root in the config or pass --data ROOT")
-    dataset = University1652Train(
+    return University1652Train(
         data.root,
         size=config.model.img_size,
         pad=data.pad,
@@ -344,6 +360,11 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         std=config.model.std,
         augment=data.augment,
     )
+
+
+def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> Trainer:
+    data = config.data
+    dataset = training_dataset(config)
     config = config.model_copy(
         update={"model": config.model.model_copy(update={"num_classes": dataset.num_classes})}
     )
@@ -443,6 +464,7 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False) -> ASA
         record = {"epoch": trainer.epoch + 1, "lr": trainer.learning_rates()} | trainer.train_epoch()
         trainer.epoch += 1
         trainer.scheduler.step()
+        trainer.recalibrate_batchnorm()
         if config.run.eval_every and trainer.epoch % config.run.eval_every == 0:
             record["eval"] = evaluate_during_training(trainer)
         if processes.is_main:

@@ -9,6 +9,7 @@ from safetensors.torch import load_file
 from torch import nn
 
 from model.checkpoint import read_metadata
+from model.cli.strip import main as strip_main
 from model.config import TrainConfig
 from model.ema import WeightEma
 from model.train import ConfigError, train
@@ -49,7 +50,13 @@ def config(root: Path, epochs: int, **sections) -> TrainConfig:
     tree = {
         "model": {"backbone": "vit_micro", "img_size": 32, "stem": "conv", "patch_size": 8},
         "data": {"root": str(root), "satellite_repeats": 2, "workers": 0},
-        "optim": {"batch_size": 4, "epochs": epochs, "milestones": [2], "ema_decay": 0.8},
+        "optim": {
+            "batch_size": 4,
+            "epochs": epochs,
+            "milestones": [2],
+            "ema_decay": 0.8,
+            "bn_recalibration_batches": 1,
+        },
         "run": {"checkpoint_every": 5, "seed": 1},
     }
     for section, values in sections.items():
@@ -57,7 +64,7 @@ def config(root: Path, epochs: int, **sections) -> TrainConfig:
     return TrainConfig.model_validate(tree)
 
 
-def test_checkpoints_hold_the_ema_weights_and_resume_continues_identically(train_root, tmp_path):
+def test_checkpoints_hold_the_ema_weights_and_resume_continues_identically(train_root, tmp_path, capsys):
     full = config(train_root, 3)
     train(full, tmp_path / "straight")
     train(config(train_root, 1), tmp_path / "split")
@@ -75,6 +82,15 @@ def test_checkpoints_hold_the_ema_weights_and_resume_continues_identically(train
     assert all(torch.equal(states[0]["ema"]["model"][k], weights[0][k]) for k in weights[0])
     with pytest.raises(ConfigError, match="ema_decay"):
         train(config(train_root, 4, optim={"ema_decay": None}), tmp_path / "split", resume=True)
+    # `strip --live` writes the live weights of the EMA run, and refuses a run without an EMA
+    live_file = tmp_path / "live.safetensors"
+    assert strip_main([str(runs[0] / "last.safetensors"), str(live_file), "--live"]) == 0
+    stripped = load_file(str(live_file))
+    assert stripped and all(torch.equal(live[k], v) for k, v in stripped.items())
+    assert read_metadata(live_file)[1] == {"epoch": 3, "weights": "live"}
+    train(config(train_root, 1, optim={"ema_decay": None}), tmp_path / "plain")
+    assert strip_main([str(tmp_path / "plain" / "last.safetensors"), str(live_file), "--live"]) == 2
+    assert "without an EMA" in capsys.readouterr().err
 
 
 def test_infonce_geo_negatives_and_augmentations_train_together(train_root, tmp_path):

@@ -180,6 +180,7 @@ def test_paper_config_keeps_every_lever_off_and_the_levers_config_turns_them_on(
     levers = load_config(REPO / "configs" / "demo-synth-levers.yaml")
     assert (levers.model.stem, levers.model.patch) == ("conv", 8) and levers.loss.infonce_weight > 0
     assert levers.optim.ema_decay and levers.data.geo_hard_negatives and levers.data.augment != Augment()
+    assert paper.optim.bn_recalibration_batches == 0 and levers.optim.bn_recalibration_batches > 0
 
 
 @pytest.mark.parametrize("cpu_bf16", [False, True])

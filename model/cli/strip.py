@@ -1,6 +1,10 @@
 """`python -m model.cli.strip IN OUT`: an inference checkpoint from a training one, without the classifier
 layers (`heads.N.classifier.*`, num_classes x 512 per head), which only training needs. The descriptor, the
-index, the service and `asa-eval` read the result; `asa-train --resume` refuses it."""
+index, the service and `asa-eval` read the result; `asa-train --resume` refuses it.
+
+`--live`: from a run with `optim.ema_decay`, whose checkpoints hold the EMA, write the live (trained)
+weights instead, kept in the `last.state.pt` beside the checkpoint (CHECKPOINT must be that run's
+`last.safetensors`, the same epoch)."""
 
 from __future__ import annotations
 
@@ -18,7 +22,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("checkpoint", type=Path, help="a checkpoint written by asa-train")
     parser.add_argument("out", type=Path, help="the inference checkpoint to write")
+    parser.add_argument(
+        "--live", action="store_true", help="the live weights of an EMA run (from its last.state.pt)"
+    )
     return parser
+
+
+def live_weights(checkpoint: Path) -> dict:
+    """The live model's state of the EMA run that wrote `checkpoint` (its last.safetensors)."""
+    import torch
+
+    state_path = checkpoint.with_name("last.state.pt")
+    if not state_path.is_file():
+        raise CheckpointError(f"--live: no {state_path.name} beside {checkpoint}")
+    state = torch.load(state_path, map_location="cpu", weights_only=False)
+    _, extra = read_metadata(checkpoint)
+    if "live_model" not in state:
+        raise CheckpointError(f"--live: {state_path} is from a run without an EMA: its checkpoint is live")
+    if state["epoch"] != extra.get("epoch"):
+        raise CheckpointError(f"--live: {checkpoint} (epoch {extra.get('epoch')}) and {state_path} disagree")
+    return state["live_model"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
             raise CheckpointError("OUT must differ from the checkpoint (a run's checkpoint stays resumable)")
         model = load_checkpoint(args.checkpoint)
         _, extra = read_metadata(args.checkpoint)
+        if args.live:
+            model.load_state_dict(live_weights(args.checkpoint))
+            extra = {"epoch": extra.get("epoch"), "weights": "live"}
         save_checkpoint(args.out, model, extra, heads=False)
     except CheckpointError as exc:
         print(f"strip: error: {exc}", file=sys.stderr)
