@@ -6,13 +6,16 @@ The grid filter (`index.track`) is robust but coarse: its states are the gallery
 fixes (`index.verify`) are metre-accurate but come for only some frames. This filter takes both, each with
 its own standard deviation, and interpolates between them along the motion; its covariance gives each
 frame's radius. A fix farther than `GATE_SIGMA` standard deviations from the prediction is left out, so one
-bad fix cannot drag the track; after `REINIT_AFTER` such fixes in a row the filter starts again from the
-latest (the track itself was wrong, e.g. from a wrong first fix).
+bad fix cannot drag the track; when `REINIT_AFTER` of the last `REINIT_WINDOW` fixes were left out, the
+filter starts again from the latest (the track itself was wrong, e.g. from a wrong first fix). A majority
+rather than a run: a track that latched onto a minority of stray fixes (every third frame from elsewhere)
+sees the right ones rejected two at a time, each run broken by a stray fix it accepts.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -20,7 +23,8 @@ import numpy as np
 from index.locate import R95
 
 GATE_SIGMA = 4.0  # a fix farther than this many predicted standard deviations is an outlier
-REINIT_AFTER = 3  # gated fixes in a row after which the filter restarts from the latest
+REINIT_AFTER = 3  # gated fixes among the last REINIT_WINDOW after which the filter restarts from the latest
+REINIT_WINDOW = 5
 START_SPEED_SIGMA = 15.0  # m/s: the unknown velocity of a (re)started track
 H = np.eye(2, 4)  # a fix observes the position
 
@@ -64,7 +68,7 @@ class KalmanFilter:
         self.x: np.ndarray | None = None  # (east, north, v_east, v_north)
         self.p: np.ndarray | None = None
         self.time_s: float | None = None
-        self.rejected = 0  # gated fixes in a row
+        self.recent: deque[bool] = deque(maxlen=REINIT_WINDOW)  # whether each of the last fixes was gated
 
     def predict(self, dt_s: float) -> tuple[np.ndarray, float]:
         """Where the track is expected `dt_s` after its last fix, and the 95% radius there."""
@@ -90,21 +94,22 @@ class KalmanFilter:
         fix = np.asarray(fix, np.float64)
         s = H @ self.p @ H.T + sigma_m**2 * np.eye(2)
         innovation = fix - H @ self.x
-        if innovation @ np.linalg.solve(s, innovation) > GATE_SIGMA**2:
-            self.rejected += 1
-            if self.rejected >= REINIT_AFTER:
+        gated = bool(innovation @ np.linalg.solve(s, innovation) > GATE_SIGMA**2)
+        self.recent.append(gated)
+        if gated:
+            if sum(self.recent) >= REINIT_AFTER:
                 self._start(time_s, fix, sigma_m)
                 return replace(prior, used=True)
             return prior
         gain = self.p @ H.T @ np.linalg.inv(s)
         self.x, self.p = self.x + gain @ innovation, (np.eye(4) - gain @ H) @ self.p
-        self.rejected = 0
         return replace(prior, used=True)
 
     def _start(self, time_s: float, fix: np.ndarray, sigma_m: float) -> None:
         self.x = np.array([fix[0], fix[1], 0.0, 0.0])
         self.p = np.diag([sigma_m**2, sigma_m**2, START_SPEED_SIGMA**2, START_SPEED_SIGMA**2])
-        self.time_s, self.rejected = time_s, 0
+        self.time_s = time_s
+        self.recent.clear()
 
     @property
     def position(self) -> np.ndarray:

@@ -80,3 +80,19 @@ def test_a_wrong_start_is_abandoned_when_fixes_keep_disagreeing_with_it():
     assert np.linalg.norm(kf.position - path[-1]) < 5.0
     ahead, radius = kf.predict(DT)
     assert radius > kf.radius_m and np.linalg.norm(ahead - (2 * path[-1] - path[-2])) < 10.0
+
+
+def test_a_track_on_a_minority_of_stray_fixes_goes_back_to_the_majority():
+    """Every third fix from elsewhere (500 m off, consistent with one another) and a wrong start on them:
+    the right fixes are rejected two at a time, each run broken by an accepted stray one; the majority
+    rule still restarts the track on the right ones, and from then on the stray fixes are gated out."""
+    from index.kalman import KalmanFilter
+
+    path = turning_path(30)
+    stray = [t % 3 == 2 for t in range(30)]
+    fixes = [path[t] + ((500.0, 0.0) if stray[t] or t == 0 else (0.0, 0.0)) for t in range(30)]
+    kf = KalmanFilter()
+    used = [kf.step(t * DT, fixes[t], 3.0).used for t in range(30)]
+    assert np.linalg.norm(kf.position - path[-1]) < 5.0
+    assert not any(u for u, s in zip(used[15:], stray[15:], strict=True) if s)  # strays gated
+    assert all(u for u, s in zip(used[15:], stray[15:], strict=True) if not s)
