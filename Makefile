@@ -14,8 +14,8 @@ PORT ?= 8000
 DEMO ?= data/demo
 REGION := $(DEMO)/region
 CHECKPOINT := weights/demo-synth.safetensors
-# A held-out view the committed model places at rank 1 (the region is fixed by its seed; 168 of its 180
-# held-out views are right at rank 1, all 6 of location 0003's).
+# A held-out view the committed model places at rank 1 (the region is fixed by its seed; 165 of its 180
+# held-out views are right at rank 1, 5 of location 0003's 6).
 DEMO_QUERY := $(REGION)/test/query_drone/0003/image-01.jpeg
 
 .PHONY: demo test lint bench docker docker-lint setup clean-demo

@@ -5,6 +5,7 @@
 model:
   backbone: vit_micro
   img_size: 128
+  stem: conv                 # as stage 1
   num_parts: 2
   strategy: soft
   bottleneck_dim: 512

@@ -1,12 +1,14 @@
-# The demo model, stage 3 (issue 13's candidate; docs/models/demo-synth.md, "Stage 3 candidate"): the stage-2
-# demo backbone (weights/demo-synth.safetensors, 128 px, 64 tokens) at 400 tokens (320 px inputs from 160 px
-# files) on 3,200 fresh places x 8 drone views of another world seed, with new 3,200-class heads, CE +
-# triplet + symmetric InfoNCE, EMA of the weights and viewpoint / atmosphere augmentations.
+# The demo model, stage 3 (docs/models/demo-synth.md): the stage-2 demo backbone
+# (configs/demo-synth-finetune.yaml, 128 px, 64 tokens) at 400 tokens (320 px inputs from 160 px files) on
+# 3,200 fresh places x 8 drone views of another world seed, with new 3,200-class heads, CE + triplet +
+# symmetric InfoNCE and viewpoint / atmosphere augmentations. No EMA of the weights: the live weights after
+# the decay score higher here (docs/models/demo-synth.md), and an EMA would need optim.bn_recalibration_batches.
 # Pass the stage-2 checkpoint with --pretrained: its backbone.* tensors initialise the backbone (the position
 # table is resampled from 8x8 to 20x20).
 model:
   backbone: vit_micro
   img_size: 320
+  stem: conv                 # as stages 1 and 2
   num_parts: 2
   strategy: soft
   bottleneck_dim: 512
@@ -29,14 +31,13 @@ data:
 optim:
   optimizer: adamw
   batch_size: 32
-  epochs: 12
+  epochs: 10                 # 10 rather than 12: the conv stem's steps cost ~2.3 s, the 3 stages fit 3 h
   lr_heads: 0.003            # new heads
   lr_backbone: 0.001
   weight_decay: 0.05
   warmup_epochs: 1
-  milestones: [9, 11]
+  milestones: [7, 9]
   gamma: 0.1
-  ema_decay: 0.999           # ~1,000-step horizon; 300 steps an epoch
 loss:
   triplet_margin: 0.3
   triplet_weight: 1.0

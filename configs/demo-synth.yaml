@@ -3,8 +3,9 @@
 # Differences from the paper's recipe, because this backbone has no ImageNet weights and trains from scratch:
 # AdamW with a 5-epoch warm-up instead of SGD, one learning rate for all groups, dropout 0.2 instead of 0.5.
 model:
-  backbone: vit_micro        # 128-d, depth 4, 4 heads, patch 16: 0.65M parameters
+  backbone: vit_micro        # 128-d, depth 4, 4 heads, patch 16: 0.70M parameters with the conv stem
   img_size: 128
+  stem: conv                 # early convolutions: stride-2 3x3 conv+BN+ReLU 16-32-64-128, then a 1x1 to 128-d
   num_parts: 2
   strategy: soft
   bottleneck_dim: 512

@@ -18,6 +18,9 @@ from pyproj import Geod, Transformer
 R95 = math.sqrt(-2 * math.log(0.05) / 2)  # radius of 95% mass of a 2-D Gaussian, per sqrt(E[d^2])
 GEOD = Geod(ellps="WGS84")
 TEMPERATURES = np.geomspace(1e-3, 1.0, 61)  # the calibration grid of softmax temperatures (cosine units)
+# The demo model's, in cosine units: fitted by bench/tracking.py on flights over its first training world
+# (0.0355); fit one for another model or gallery on a flight with ground truth (asa-track --fit-temperature).
+DEFAULT_TEMPERATURE = 0.035
 
 
 @dataclass(frozen=True)

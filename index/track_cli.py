@@ -15,12 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from index.locate import DEFAULT_TEMPERATURE
 from model.checkpoint import DEMO_CHECKPOINT
 
 PROG = "asa-track"
-# cosine units: fitted on flights over a training world of the demo model (bench/tracking.py, 0.0282);
-# fit one for another model or gallery on a flight with ground truth (--fit-temperature)
-DEFAULT_TEMPERATURE = 0.028
 
 
 def build_parser() -> argparse.ArgumentParser:

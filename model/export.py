@@ -212,8 +212,9 @@ def _trace(graph: DescriptorGraph, path: Path, info: ExportedModel) -> None:
 
 # Only the backbone's MatMuls get int8 weights. Convolutions stay fp32 (onnxruntime's ConvInteger ran the
 # demo's patch embedding 5x slower than its Conv), and so do the heads: int8 in their bottleneck layers (over
-# the pooled part features) took the conv-stem demo candidate from 86.08 to 52.00 drone -> satellite R@1
-# (descriptor cosine to fp32 0.93, against 0.9994 with the heads in fp32).
+# the pooled part features) took a conv-stem demo candidate whose heads' inputs barely varied (an EMA copy
+# with averaged BatchNorm statistics, model/batchnorm.py) from 86.08 to 52.00 drone -> satellite R@1
+# (descriptor cosine to fp32 0.93, against 0.9994 with the heads in fp32); they are small anyway.
 INT8_OPERATORS = ("MatMul",)
 
 

@@ -54,6 +54,7 @@ RESUMABLE_CHANGES = {
     ("optim", "milestones"),
     ("run", "eval_every"),
     ("run", "checkpoint_every"),
+    ("optim", "bn_recalibration_batches"),  # touches only the saved statistics, never the training
 }
 
 

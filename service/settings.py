@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from index.locate import DEFAULT_TEMPERATURE
 from model.checkpoint import DEMO_CHECKPOINT
 
 ENV_PREFIX = "ASA_"
@@ -66,7 +67,7 @@ class ServiceSettings(BaseSettings):
     api_keys_file: Path | None = Field(None, description="file of API keys, one per line (# comments)")
     cors_origins: str = Field("", description="comma-separated origins allowed by CORS (default: CORS off)")
     temperature: float = Field(
-        0.028,
+        DEFAULT_TEMPERATURE,
         gt=0,
         le=1,
         description="softmax temperature of the scores (refined positions and tracks; the demo model's, "

@@ -12,8 +12,9 @@ from synth.cli import main as synth_main
 def test_demo_checkpoint_loads_with_the_documented_config():
     model = load_checkpoint(DEMO_CHECKPOINT)
     config = model.config
-    assert (config.backbone, config.img_size, config.num_parts, config.strategy) == (
+    assert (config.backbone, config.stem, config.img_size, config.num_parts, config.strategy) == (
         "vit_micro",
+        "conv",
         320,
         2,
         "soft",
@@ -56,5 +57,5 @@ def test_demo_model_beats_chance_by_far_on_an_unseen_world(tmp_path):
         eval_main(["--data", str(root), "--workers", "0", "--json", str(out)]) == 0
     )  # the default checkpoint
     d2s = json.loads(out.read_text())["drone->satellite"]
-    # 30 gallery tiles: chance is 3.3%. Measured with the committed model: 91.25% (the stage-2 model: 82.5%).
-    assert d2s["R@1"] > 70, d2s
+    # 30 gallery tiles: chance is 3.3%. Measured with the committed model: 97.50% (earlier: 91.25%, 82.5%).
+    assert d2s["R@1"] > 85, d2s

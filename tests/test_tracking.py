@@ -12,6 +12,7 @@ import pytest
 from pyproj import Geod
 
 from index.errors import IndexConfigError
+from index.locate import DEFAULT_TEMPERATURE
 from index.track import MotionModel
 from index.track_cli import main as track_main
 from index.tracking import error_metrics, read_flight, track_flight
@@ -92,7 +93,7 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--json", str(out)]
     assert track_main(args) == 0
     report = json.loads(out.read_text())
-    assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(0.028)  # the default
+    assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(DEFAULT_TEMPERATURE)
     assert set(report["metrics"]) == {"per_frame", "refined", "fused"}
     assert all(row["frames"] == 4 for row in report["metrics"].values())
     assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
