@@ -35,7 +35,7 @@ def test_centre_crop_keeps_the_centre_and_the_size(script):
     assert script.centre_crop(images, 0.9).min() == 0.0  # a larger window still holds the black border
 
 
-def test_variants_partition_rings_and_the_base_row_without_crops_is_the_plain_descriptor(script, synth):
+def test_variants_partition_rings_and_the_base_row_without_crops_is_the_plain_descriptor(script, synth, demo):
     rows = script.variant_metrics(DEMO_CHECKPOINT, synth, sizes=[], crops=[0.6])
     size = load_checkpoint(DEMO_CHECKPOINT).config.img_size
     base, zoomed = rows[f"{size} px"], rows[f"{size} px + gallery crop 0.6"]
@@ -44,4 +44,12 @@ def test_variants_partition_rings_and_the_base_row_without_crops_is_the_plain_de
     for ring in base:
         assert base[ring]["R@1"] == pytest.approx(expected[ring]["R@1"])
         assert base[ring]["AP"] == pytest.approx(expected[ring]["AP"], abs=1e-6)
-    assert zoomed["all"]["AP"] != pytest.approx(base["all"]["AP"], abs=1e-9)  # the crops change the gallery
+    assert set(zoomed) == set(base)
+    # the crop row's gallery: each tile's descriptor summed with its centre crop's (a tiny split's ranks may
+    # not move, so this checks the descriptors themselves)
+    images = torch.rand(2, 3, size, size)
+    plain = script.describe_batched(demo, images)
+    crop = script.describe_batched(demo, script.centre_crop(images, 0.6))
+    summed = script.zoomed_gallery(demo, images, (0.6,))
+    assert torch.allclose(summed, torch.nn.functional.normalize(plain + crop, dim=1), atol=1e-6)
+    assert not torch.allclose(summed, plain, atol=1e-3)

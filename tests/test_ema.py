@@ -76,7 +76,13 @@ def test_checkpoints_hold_the_ema_weights_and_resume_continues_identically(train
     assert all(torch.equal(states[0]["live_model"][k], v) for k, v in states[1]["live_model"].items())
     assert states[0]["ema"]["updates"] == states[1]["ema"]["updates"] == 6  # 2 steps x 3 epochs
     _, extra = read_metadata(runs[0] / "last.safetensors")
-    assert extra == {"epoch": 3, "weights": "ema", "ema_decay": 0.8, "ema_updates": 6}
+    assert extra == {
+        "epoch": 3,
+        "weights": "ema",
+        "ema_decay": 0.8,
+        "ema_updates": 6,
+        "bn_recalibration_batches": 1,
+    }
     live = states[0]["live_model"]
     assert any(not torch.equal(live[k], weights[0][k]) for k in live)  # the EMA is not the live model
     assert all(torch.equal(states[0]["ema"]["model"][k], weights[0][k]) for k in weights[0])

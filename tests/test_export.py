@@ -59,10 +59,13 @@ def test_descriptors_and_rankings_equal_torch_on_the_demo_region(onnx_model, emb
     assert top_onnx == top_torch
 
 
-def test_a_batch_1_graph_describes_a_batch_image_by_image(tmp_path, onnx_model):
+def test_a_batch_1_graph_describes_a_batch_image_by_image(tmp_path, onnx_model, region):
     fixed = OnnxDescriber(export_onnx(DEMO_CHECKPOINT, tmp_path / "b1.onnx").path)
     assert fixed.info.batch_size == 1
-    inputs = np.random.default_rng(0).standard_normal((3, 3, fixed.img_size, fixed.img_size), np.float32)
+    # images, not noise: on N(0, 1) noise ASA sits near ties where the two graphs' float32 kernels already
+    # differ by ~4e-5 (model.export.well_conditioned_inputs); on the region's images by ~3e-6
+    images = [open_rgb(p, fixed.img_size) for p in region_images(region, "drone")[:3]]
+    inputs = np.stack([fixed.preprocess(image) for image in images])
     assert (
         np.abs(fixed.describe_arrays(inputs) - OnnxDescriber(onnx_model).describe_arrays(inputs)).max() < 1e-5
     )

@@ -26,12 +26,15 @@ def test_merge_of_two_shards_equals_one_build(synth, tmp_path):
         half.mkdir()
         for name in names:
             (half / name).symlink_to(gallery / name)
-    build(tmp_path / "shard-a", Sources(images=[(halves[0], table)]), view="drone")
-    build(tmp_path / "shard-b", Sources(images=[(halves[1], table)]), view="drone")
-    build(tmp_path / "whole", Sources(images=[(halves[0], table), (halves[1], table)]), view="drone")
+    # one image per batch in every build: the conv stem's float32 kernels depend on the batch's make-up
+    # (~3e-6), and the merge itself must add nothing, so the vectors must be equal
+    one = {"view": "drone", "batch_size": 1}
+    build(tmp_path / "shard-a", Sources(images=[(halves[0], table)]), **one)
+    build(tmp_path / "shard-b", Sources(images=[(halves[1], table)]), **one)
+    build(tmp_path / "whole", Sources(images=[(halves[0], table), (halves[1], table)]), **one)
     merge_indexes(tmp_path / "merged", [tmp_path / "shard-a", tmp_path / "shard-b"])
     assert names_of(tmp_path / "merged") == names_of(tmp_path / "whole")
-    np.testing.assert_allclose(vectors_of(tmp_path / "merged"), vectors_of(tmp_path / "whole"), atol=1e-6)
+    np.testing.assert_array_equal(vectors_of(tmp_path / "merged"), vectors_of(tmp_path / "whole"))
     merged = GalleryIndex.open(tmp_path / "merged")
     assert len(merged) == 24 and merged.manifest.view == "drone"
 
