@@ -239,14 +239,10 @@ class Trainer:
     def recalibrate_batchnorm(self) -> None:
         """Re-estimate the saved weights' BatchNorm statistics (`optim.bn_recalibration_batches`) on
         training pairs fixed by the run's seed and epoch, on every process alike."""
-        batches = self.config.optim.bn_recalibration_batches
-        if not batches:
-            return
-        seed = recalibration_seed(self.config.run.seed, self.epoch)
-        images = training_batches(
-            self.loader.dataset, batches, self.config.optim.batch_size, seed, self.config.data.workers
-        )  # float32 statistics, without autocast
-        recalibrate_batchnorm(self.saved_model, (x.to(self.processes.device) for x in images))
+        if self.config.optim.bn_recalibration_batches:
+            recalibrate_for_epoch(
+                self.saved_model, self.loader.dataset, self.config, self.epoch, self.processes.device
+            )
 
     def save(self, numbered: bool) -> None:
         """Write `last.*` (and a numbered checkpoint); weights first, then the state that points at them."""
@@ -361,6 +357,21 @@ def training_dataset(config: TrainConfig) -> University1652Train:
         std=config.model.std,
         augment=data.augment,
     )
+
+
+def recalibrate_for_epoch(
+    model: ASANet,
+    dataset: University1652Train,
+    config: TrainConfig,
+    epoch: int,
+    device: torch.device | str = "cpu",
+) -> None:
+    """Re-estimate `model`'s BatchNorm statistics on the `optim.bn_recalibration_batches` batches a run of
+    `config` draws after `epoch` completed epochs (model/batchnorm.py); float32, without autocast."""
+    seed = recalibration_seed(config.run.seed, epoch)
+    o = config.optim
+    images = training_batches(dataset, o.bn_recalibration_batches, o.batch_size, seed, config.data.workers)
+    recalibrate_batchnorm(model, (x.to(device) for x in images))
 
 
 def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> Trainer:

@@ -9,10 +9,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.batchnorm import recalibrate_batchnorm, recalibration_seed, training_batches
 from model.checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
 from model.data import DatasetError
-from model.train import ConfigError, load_config, training_dataset
+from model.train import ConfigError, load_config, recalibrate_for_epoch, training_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,11 +48,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(
                 f"the checkpoint is {model.config.img_size} px, the config's model {config.model.img_size} px"
             )
-        seed = recalibration_seed(config.run.seed, extra["epoch"])
-        dataset = training_dataset(config)
-        recalibrate_batchnorm(
-            model, training_batches(dataset, batches, config.optim.batch_size, seed, config.data.workers)
-        )
+        recalibrate_for_epoch(model, training_dataset(config), config, extra["epoch"])
         save_checkpoint(args.out, model, extra | {"bn_recalibration_batches": batches})
     except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
         print(f"recalibrate: error: {exc}", file=sys.stderr)

@@ -28,19 +28,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def live_weights(checkpoint: Path) -> dict:
-    """The live model's state of the EMA run that wrote `checkpoint` (its last.safetensors)."""
+def live_weights(checkpoint: Path, epoch: int | None) -> dict:
+    """The live model's state of the EMA run that wrote `checkpoint` (its last.safetensors, at `epoch`)."""
     import torch
 
-    state_path = checkpoint.with_name("last.state.pt")
+    from model.train import STATE_FILE
+
+    state_path = checkpoint.with_name(STATE_FILE)
     if not state_path.is_file():
         raise CheckpointError(f"--live: no {state_path.name} beside {checkpoint}")
     state = torch.load(state_path, map_location="cpu", weights_only=False)
-    _, extra = read_metadata(checkpoint)
     if "live_model" not in state:
         raise CheckpointError(f"--live: {state_path} is from a run without an EMA: its checkpoint is live")
-    if state["epoch"] != extra.get("epoch"):
-        raise CheckpointError(f"--live: {checkpoint} (epoch {extra.get('epoch')}) and {state_path} disagree")
+    if state["epoch"] != epoch:
+        raise CheckpointError(f"--live: {checkpoint} (epoch {epoch}) and {state_path} disagree")
     return state["live_model"]
 
 
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         model = load_checkpoint(args.checkpoint)
         _, extra = read_metadata(args.checkpoint)
         if args.live:
-            model.load_state_dict(live_weights(args.checkpoint))
+            model.load_state_dict(live_weights(args.checkpoint, extra.get("epoch")))
             extra = {"epoch": extra.get("epoch"), "weights": "live"}
         save_checkpoint(args.out, model, extra, heads=False)
     except CheckpointError as exc:
