@@ -75,6 +75,18 @@ def test_conv_stem_reaches_the_patch_stride_with_doubling_widths():
             conv_stem_widths(bad, 128)
 
 
+def test_conv_stem_runs_nhwc_and_hands_contiguous_tokens_of_the_nchw_computation():
+    torch.manual_seed(0)
+    stem = ConvStem(16, 128).eval()
+    images = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        tokens = stem(images)
+        nchw = stem.proj(stem.stem(images)).flatten(2).transpose(1, 2)
+    assert tokens.shape == (2, 16, 128)
+    assert tokens.is_contiguous()  # an NCHW output would hand a transposed view on to the blocks
+    torch.testing.assert_close(tokens, nchw, rtol=0, atol=1e-5)
+
+
 def test_patch_size_is_validated_against_the_image_size():
     with pytest.raises(ValidationError, match="divisible by the patch size 12"):
         ModelConfig(backbone="vit_micro", img_size=128, patch_size=12)

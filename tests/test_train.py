@@ -11,7 +11,8 @@ from safetensors.torch import load_file
 
 from model.config import TrainConfig
 from model.network import ASANet
-from model.train import ConfigError, load_config, train
+from model.runtime import Processes
+from model.train import ConfigError, build_trainer, load_config, train, yield_to_the_step
 from tests.support import REPO
 from tests.support.servers import free_port
 from tests.support.u1652 import CLASSES, write_train_root
@@ -110,6 +111,20 @@ def test_resume_equals_uninterrupted_run(train_root, tmp_path):
     assert [r["loss"] for r in read_log(tmp_path / "straight")] == [
         r["loss"] for r in read_log(tmp_path / "split")
     ]
+
+
+def niceness_after_yielding() -> int:
+    yield_to_the_step(0)
+    return os.nice(0)
+
+
+def test_loader_workers_yield_to_the_step_on_the_cpu(train_root, tmp_path):
+    trainer = build_trainer(
+        tiny_config(train_root, data={"workers": 1}), tmp_path, Processes(0, 1, torch.device("cpu"))
+    )
+    assert trainer.loader.worker_init_fn is yield_to_the_step
+    with mp.get_context("fork").Pool(1) as pool:  # a child, as the workers are
+        assert pool.apply(niceness_after_yielding) == 19
 
 
 def test_evaluation_during_training(train_root, tmp_path):
