@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from model.geotags import Geotag, positions, read_geotags
+from model.runtime import worker_init_for
 
 METRIC_KEYS = ("R@1", "R@5", "R@10", "R@top1", "AP")
 GalleryProtocol = Literal["full", "query-only"]
@@ -240,8 +241,9 @@ def describe_dataset(
     """`extract_descriptors` of an (image, label) dataset, batched on the model's device."""
     device = next(model.parameters()).device
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda"
-    )
+        dataset, batch_size=batch_size, num_workers=workers, pin_memory=device.type == "cuda",
+        worker_init_fn=worker_init_for(device),
+    )  # fmt: skip
     return extract_descriptors(model, loader, device, desc=desc, flip=flip)
 
 

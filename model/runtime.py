@@ -7,6 +7,7 @@ and LOCAL_RANK); inference picks its device through the same `resolve_device`.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -18,6 +19,20 @@ def resolve_device(setting: str | torch.device = "auto") -> torch.device:
     if setting == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(setting)
+
+
+def yield_to_the_model(worker_id: int) -> None:
+    """A DataLoader worker at the lowest priority. On the CPU the workers share the cores with the model's
+    threads: at nice 19 they fill its idle moments instead of preempting its parallel regions, where every
+    thread waits for the slowest (a stage-3 training step 2.16 -> 1.77 s on 2 cores, docs/benchmarks.md).
+    What the workers produce is unchanged."""
+    os.nice(19)
+
+
+def worker_init_for(device: torch.device) -> Callable[[int], None] | None:
+    """The `worker_init_fn` of a DataLoader feeding a model on `device`: the workers yield on the CPU; on a
+    GPU they are what keeps it fed."""
+    return yield_to_the_model if device.type == "cpu" else None
 
 
 @dataclass(frozen=True)

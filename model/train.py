@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import bisect
 import json
-import os
 import random
 import sys
 import time
@@ -43,7 +42,7 @@ from model.geotags import GeotagError, read_geotags
 from model.lora import is_adapter
 from model.losses import asa_loss
 from model.network import ASANet
-from model.runtime import Processes, start_processes
+from model.runtime import Processes, start_processes, worker_init_for
 from model.vit import load_pretrained
 
 STATE_FILE = "last.state.pt"
@@ -400,7 +399,7 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
         # Its own generator: worker seeds must not draw from the global RNG, or a resumed run (which
         # creates its iterator at another epoch) would get other dropout masks than an uninterrupted one.
         generator=torch.Generator().manual_seed(config.run.seed),
-        worker_init_fn=yield_to_the_step if processes.device.type == "cpu" else None,
+        worker_init_fn=worker_init_for(processes.device),
     )  # fmt: skip
     if len(loader) == 0:
         raise ConfigError(
@@ -414,13 +413,6 @@ def build_trainer(config: TrainConfig, out_dir: Path, processes: Processes) -> T
     return Trainer(
         config, model, wrapped, optimizer, scheduler, scaler, sampler, loader, processes, out_dir, ema
     )
-
-
-def yield_to_the_step(worker_id: int) -> None:
-    """On the CPU the loader's workers share the cores with the step's threads. At the lowest priority they
-    fill its idle moments instead of preempting its parallel regions, where every thread waits for the
-    slowest: a stage-3 step 2.23 -> 1.95 s on 2 cores (docs/benchmarks.md). The data are unchanged."""
-    os.nice(19)
 
 
 def build_sampler(

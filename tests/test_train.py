@@ -11,8 +11,8 @@ from safetensors.torch import load_file
 
 from model.config import TrainConfig
 from model.network import ASANet
-from model.runtime import Processes
-from model.train import ConfigError, build_trainer, load_config, train, yield_to_the_step
+from model.runtime import Processes, yield_to_the_model
+from model.train import ConfigError, build_trainer, load_config, train
 from tests.support import REPO
 from tests.support.servers import free_port
 from tests.support.u1652 import CLASSES, write_train_root
@@ -113,18 +113,10 @@ def test_resume_equals_uninterrupted_run(train_root, tmp_path):
     ]
 
 
-def niceness_after_yielding() -> int:
-    yield_to_the_step(0)
-    return os.nice(0)
-
-
-def test_loader_workers_yield_to_the_step_on_the_cpu(train_root, tmp_path):
-    trainer = build_trainer(
-        tiny_config(train_root, data={"workers": 1}), tmp_path, Processes(0, 1, torch.device("cpu"))
-    )
-    assert trainer.loader.worker_init_fn is yield_to_the_step
-    with mp.get_context("fork").Pool(1) as pool:  # a child, as the workers are
-        assert pool.apply(niceness_after_yielding) == 19
+def test_the_training_loader_yields_to_the_model_on_the_cpu(train_root, tmp_path):
+    config = tiny_config(train_root, data={"workers": 1})
+    trainer = build_trainer(config, tmp_path, Processes(0, 1, torch.device("cpu")))
+    assert trainer.loader.worker_init_fn is yield_to_the_model  # tests/test_runtime.py: what it does
 
 
 def test_evaluation_during_training(train_root, tmp_path):

@@ -16,6 +16,7 @@ from index.build.plan import BuildRun, Partitions
 from index.records import GalleryRecord
 from index.sources import SourceError, load_item_image
 from model.images import DECODE_ERRORS
+from model.runtime import worker_init_for
 from model.transforms import EvalTransform
 
 Chunk = tuple[np.ndarray, np.ndarray, np.ndarray]  # descriptors, record positions, ok flags of one batch
@@ -81,6 +82,7 @@ def embed_partitions(run: BuildRun) -> None:
         batch_sampler=PartitionBatches(partitions, todo, run.options.batch_size),
         num_workers=run.options.workers,
         persistent_workers=False,
+        worker_init_fn=worker_init_for(run.processes.device),
     )
     pending: dict[int, list[Chunk]] = {}
     bar = tqdm(
