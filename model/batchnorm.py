@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader
 
 from model.data import TrainSample, University1652Train
 from model.network import ASANet
+from model.runtime import worker_init_for
 
 
 def batchnorm_layers(model: nn.Module) -> list[_BatchNorm]:
@@ -61,7 +62,12 @@ def recalibration_seed(run_seed: int, epoch: int) -> int:
 
 
 def training_batches(
-    dataset: University1652Train, batches: int, batch_size: int, seed: int, workers: int = 0
+    dataset: University1652Train,
+    batches: int,
+    batch_size: int,
+    seed: int,
+    workers: int = 0,
+    device: torch.device | str = "cpu",
 ) -> Iterator[Tensor]:
     """The satellite and the drone images of `batches x batch_size` training pairs drawn (places and
     augmentations) from `seed`, one view's batch at a time: the same images on every call and on every
@@ -71,8 +77,9 @@ def training_batches(
     keys = [TrainSample(place, seed * 1_000_003 + i) for i, place in enumerate(places)]
     # its own generator: a loader without one draws its workers' base seed from the global RNG
     loader = DataLoader(
-        dataset, batch_size=batch_size, sampler=keys, num_workers=workers, generator=generator
-    )
+        dataset, batch_size=batch_size, sampler=keys, num_workers=workers, generator=generator,
+        worker_init_fn=worker_init_for(torch.device(device)),  # `device`: where the model runs
+    )  # fmt: skip
     for satellite, drone, _ in loader:
         yield satellite
         yield drone

@@ -370,7 +370,9 @@ def recalibrate_for_epoch(
     `config` draws after `epoch` completed epochs (model/batchnorm.py); float32, without autocast."""
     seed = recalibration_seed(config.run.seed, epoch)
     o = config.optim
-    images = training_batches(dataset, o.bn_recalibration_batches, o.batch_size, seed, config.data.workers)
+    images = training_batches(
+        dataset, o.bn_recalibration_batches, o.batch_size, seed, config.data.workers, device
+    )
     recalibrate_batchnorm(model, (x.to(device) for x in images))
 
 
