@@ -31,12 +31,12 @@ data:
 optim:
   optimizer: adamw
   batch_size: 32
-  epochs: 10                 # 10 rather than 12: the conv stem's steps cost ~2.3 s, the 3 stages fit 3 h
+  epochs: 12                 # ~1.8 s a step on 2 cores: the three stages fit 3 h (docs/models/demo-synth.md)
   lr_heads: 0.003            # new heads
   lr_backbone: 0.001
   weight_decay: 0.05
   warmup_epochs: 1
-  milestones: [7, 9]
+  milestones: [9, 11]
   gamma: 0.1
 loss:
   triplet_margin: 0.3
