@@ -19,8 +19,8 @@ R95 = math.sqrt(-2 * math.log(0.05) / 2)  # radius of 95% mass of a 2-D Gaussian
 GEOD = Geod(ellps="WGS84")
 TEMPERATURES = np.geomspace(1e-3, 1.0, 61)  # the calibration grid of softmax temperatures (cosine units)
 # The demo model's, in cosine units: fitted by bench/tracking.py on flights over its first training world
-# (0.0355); fit one for another model or gallery on a flight with ground truth (asa-track --fit-temperature).
-DEFAULT_TEMPERATURE = 0.035
+# (0.0447); fit one for another model or gallery on a flight with ground truth (asa-track --fit-temperature).
+DEFAULT_TEMPERATURE = 0.045
 
 
 @dataclass(frozen=True)
