@@ -24,7 +24,8 @@ def resolve_device(setting: str | torch.device = "auto") -> torch.device:
 def yield_to_the_model(worker_id: int) -> None:
     """A DataLoader worker at the lowest priority. On the CPU the workers share the cores with the model's
     threads: at nice 19 they fill its idle moments instead of preempting its parallel regions, where every
-    thread waits for the slowest (a stage-3 training step 2.16 -> 1.77 s on 2 cores, docs/benchmarks.md).
+    thread waits for the slowest (with the NHWC conv stem, a stage-3 step 1.1-1.2x faster on 2 cores,
+    docs/benchmarks.md).
     What the workers produce is unchanged."""
     os.nice(19)
 

@@ -104,7 +104,7 @@ class ConvStem(nn.Module):
         self.proj = nn.Conv2d(channels, embed_dim, kernel_size=1)
 
     def forward(self, x: Tensor) -> Tensor:
-        # oneDNN's convolutions run faster on NHWC (a stage-3 training step 7% faster, docs/benchmarks.md),
+        # oneDNN's convolutions run faster on NHWC (the step's compute 1.58 -> 1.46 s, docs/benchmarks.md),
         # and an NHWC output flattens to contiguous [B, N, D] tokens without a copy.
         x = self.proj(self.stem(x.contiguous(memory_format=torch.channels_last)))
         return x.flatten(2).transpose(1, 2)  # [B, N, D]
