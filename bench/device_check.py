@@ -176,18 +176,20 @@ def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16, dev
 def onnx_check(work: Path, tolerance: float | None) -> Result:
     import onnxruntime
 
-    from model.export import export_onnx
+    from model.export import export_onnx, well_conditioned_inputs
 
     path = export_onnx(DEMO_CHECKPOINT, work / "demo.onnx", dynamic_batch=True).path
     cuda = "CUDAExecutionProvider" in onnxruntime.get_available_providers()
     provider = "CUDAExecutionProvider" if cuda else "CPUExecutionProvider"
     limit = tolerance if tolerance is not None else (2e-3 if cuda else 1e-4)
     model = load_checkpoint(DEMO_CHECKPOINT).eval()
-    size = model.config.img_size
-    images = torch.randn(8, 3, size, size, generator=torch.Generator().manual_seed(1))
+    # image-like inputs on which torch's own float32 and float64 agree: N(0,1) noise sits on ASA near-ties,
+    # where float32 alone moves the descriptor by more than the limit (model.export)
+    with torch.no_grad():
+        images, expected = well_conditioned_inputs(model, flip=True, count=8, seed=1)
     session = onnxruntime.InferenceSession(str(path), providers=[provider])
     got = session.run(["descriptors"], {"images": images.numpy()})[0]
-    max_diff = float(np.abs(got - model.describe(images).numpy()).max())
+    max_diff = float(np.abs(got - expected).max())
     result = verdict(max_diff <= limit, provider=provider, max_abs_diff=max_diff, tolerance=limit)
     if not cuda:
         result["note"] = (
