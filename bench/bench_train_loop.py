@@ -25,7 +25,6 @@ import torch
 from common import machine, report
 
 import model.train as training
-from model.losses import asa_loss
 from model.runtime import Processes
 from model.vit import ConvStem
 
@@ -53,15 +52,10 @@ def seconds_per_step(config, nhwc: bool, nice: bool, steps: int, warmup: int) ->
         if not nice:
             trainer.loader.worker_init_fn = None
         trainer.model.train()
-        loss = config.loss
+        autocast = trainer.autocast()
         times, last = [], time.perf_counter()
         for satellite, drone, labels in trainer.loader:
-            outputs = trainer.model(satellite, drone)
-            terms = asa_loss(outputs, labels, loss.triplet_margin, loss.triplet_weight,
-                             loss.infonce_weight, loss.infonce_temperature)  # fmt: skip
-            trainer.optimizer.zero_grad(set_to_none=True)
-            terms.total.backward()
-            trainer.optimizer.step()
+            trainer.step(satellite, drone, labels, autocast)  # asa-train's own step
             now = time.perf_counter()
             times.append(now - last)
             last = now

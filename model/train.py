@@ -31,6 +31,7 @@ import torch
 import yaml
 from pydantic import ValidationError
 from safetensors.torch import load_file
+from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
 from model.batchnorm import recalibrate_batchnorm, recalibration_seed, training_batches
@@ -40,7 +41,7 @@ from model.data import GeoNeighbourSampler, SatelliteRepeatSampler, University16
 from model.ema import WeightEma
 from model.geotags import GeotagError, read_geotags
 from model.lora import is_adapter
-from model.losses import asa_loss
+from model.losses import LossTerms, asa_loss
 from model.network import ASANet
 from model.runtime import Processes, start_processes, worker_init_for
 from model.vit import load_pretrained
@@ -302,13 +303,31 @@ class Trainer:
     def learning_rates(self) -> dict[str, float]:
         return {g["name"]: g["lr"] for g in self.optimizer.param_groups}
 
+    def step(
+        self, satellite: Tensor, drone: Tensor, labels: Tensor, autocast: AbstractContextManager
+    ) -> LossTerms:
+        """One optimisation step on a batch (and the EMA's update); returns the loss terms."""
+        device, loss_cfg = self.processes.device, self.config.loss
+        satellite, drone = satellite.to(device, non_blocking=True), drone.to(device, non_blocking=True)
+        labels = labels.to(device, non_blocking=True)
+        with autocast:
+            terms = asa_loss(self.wrapped(satellite, drone), labels, loss_cfg.triplet_margin,
+                             loss_cfg.triplet_weight, loss_cfg.infonce_weight,
+                             loss_cfg.infonce_temperature)  # fmt: skip
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(terms.total).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        if self.ema is not None:
+            self.ema.update(self.model)
+        return terms
+
     def train_epoch(self) -> dict[str, Any]:
         """One pass over the sampler's epoch; returns mean loss terms and throughput."""
         from tqdm import tqdm
 
         self.wrapped.train()
         self.sampler.set_epoch(self.epoch)
-        device, loss_cfg = self.processes.device, self.config.loss
         autocast = self.autocast()
         sums: dict[str, float] = {}
         steps, images, start = 0, 0, time.perf_counter()
@@ -317,18 +336,7 @@ class Trainer:
             leave=False, file=sys.stderr, disable=not self.processes.is_main,
         )  # fmt: skip
         for satellite, drone, labels in progress:
-            satellite, drone = satellite.to(device, non_blocking=True), drone.to(device, non_blocking=True)
-            labels = labels.to(device, non_blocking=True)
-            with autocast:
-                terms = asa_loss(self.wrapped(satellite, drone), labels, loss_cfg.triplet_margin,
-                                 loss_cfg.triplet_weight, loss_cfg.infonce_weight,
-                                 loss_cfg.infonce_temperature)  # fmt: skip
-            self.optimizer.zero_grad(set_to_none=True)
-            self.scaler.scale(terms.total).backward()
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-            if self.ema is not None:
-                self.ema.update(self.model)
+            terms = self.step(satellite, drone, labels, autocast)
             for key, value in terms.as_floats().items():
                 sums[key] = sums.get(key, 0.0) + value
             steps += 1
