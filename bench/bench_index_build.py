@@ -28,8 +28,8 @@ from rasterio.transform import from_origin
 from index.build.embedding import embed_partitions
 from index.build.options import BuildOptions
 from index.build.plan import BuildRun
-from index.embed import Embedder
 from index.geotiff import plan_tiles
+from index.torch_describer import TorchDescriber
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256, save_checkpoint
 from model.config import ModelConfig
 from model.network import ASANet
@@ -66,36 +66,36 @@ def write_raster(path: Path, tiles: int, seed: int = 0) -> None:
         dst.write(pixels)
 
 
-def embedder_for(model: str, size: int, folder: Path) -> Embedder:
+def describer_for(model: str, size: int, folder: Path) -> TorchDescriber:
     if model == "demo":
-        return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+        return TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
     torch.manual_seed(0)
     path = save_checkpoint(
         folder / f"{model}.safetensors", ASANet(ModelConfig(backbone=model, img_size=size))
     )
-    return Embedder.from_checkpoint(path, "cpu")
+    return TorchDescriber.from_checkpoint(path, "cpu")
 
 
 def bench_model(
     model: str, size: int, raster: Path, tiles: int, batch: int, workers: int, folder: Path
 ) -> dict:
-    embedder = embedder_for(model, size, folder)
+    describer = describer_for(model, size, folder)
     records = plan_tiles(raster, TILE_M, STRIDE_M)[:tiles]
     options = BuildOptions(view="satellite", batch_size=batch, workers=workers, partition_size=batch * 8)
-    processes = Processes(rank=0, world_size=1, device=embedder.device)
-    images = torch.randn(batch, 3, embedder.config.img_size, embedder.config.img_size)
-    embedder.describe_tensors(images)  # warm-up
+    processes = Processes(rank=0, world_size=1, device=describer.device)
+    images = torch.randn(batch, 3, describer.config.img_size, describer.config.img_size)
+    describer.describe_batch(images)  # warm-up
 
     def bare() -> float:
         start = time.perf_counter()
         for _ in range(math.ceil(len(records) / batch)):
-            embedder.describe_tensors(images)
+            describer.describe_batch(images)
         return len(records) / (time.perf_counter() - start)
 
     def build() -> float:
         with tempfile.TemporaryDirectory(dir=folder) as work:
             out = Path(work) / "index"  # never written: only the embedding stage runs
-            run = BuildRun(out, records, embedder, options, Path(work), processes, progress=False)
+            run = BuildRun(out, records, describer, options, Path(work), processes, progress=False)
             start = time.perf_counter()
             embed_partitions(run)
             return len(records) / (time.perf_counter() - start)
@@ -107,7 +107,7 @@ def bench_model(
     bare_rate, build_rate = max(bare_rates), max(build_rates)
     return {
         "model": model,
-        "img_size": embedder.config.img_size,
+        "img_size": describer.config.img_size,
         "tiles": len(records),
         "batch": batch,
         "workers": workers,

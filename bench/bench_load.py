@@ -34,8 +34,8 @@ sys.path.insert(0, str(REPO))
 
 from index.build.options import BuildOptions  # noqa: E402
 from index.build.runner import build_index  # noqa: E402
-from index.embed import Embedder  # noqa: E402
 from index.sources import Sources  # noqa: E402
+from index.torch_describer import TorchDescriber  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT, save_checkpoint  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.network import ASANet  # noqa: E402
@@ -55,14 +55,14 @@ def checkpoint_for(model: str, folder: Path) -> Path:
 
 
 def offline_ceiling(checkpoint: Path, batch: int = 16, rounds: int = 3) -> float:
-    embedder = Embedder.from_checkpoint(checkpoint, "cpu")
-    size = embedder.config.img_size
+    describer = TorchDescriber.from_checkpoint(checkpoint, "cpu")
+    size = describer.config.img_size
     images = torch.randn(batch, 3, size, size)
-    embedder.describe_tensors(images)
+    describer.describe_batch(images)
     best = 0.0
     for _ in range(rounds):
         start = time.perf_counter()
-        embedder.describe_tensors(images)
+        describer.describe_batch(images)
         best = max(best, batch / (time.perf_counter() - start))
     return best
 

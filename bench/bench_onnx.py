@@ -39,7 +39,7 @@ import torch
 from bench_descriptor import trained_like
 from common import machine, proc_memory_mb, report
 
-from index.onnx_model import OnnxDescriber
+from index.onnx_describer import OnnxDescriber
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint, save_checkpoint
 from model.config import ModelConfig
 from model.export import export_onnx
@@ -73,8 +73,8 @@ def runners(checkpoint: Path, folder: Path, threads: int) -> dict[str, Callable[
     int8_model = OnnxDescriber(exported(checkpoint, folder, "int8"), allow_int8=True, threads=threads)
     return {
         "torch": lambda x: model.describe(torch.from_numpy(x)).numpy(),
-        "onnxruntime fp32": fp32_model.describe_arrays,
-        "onnxruntime int8": int8_model.describe_arrays,
+        "onnxruntime fp32": fp32_model.describe_batch,
+        "onnxruntime int8": int8_model.describe_batch,
     }
 
 

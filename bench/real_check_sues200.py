@@ -39,7 +39,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.checkpoint import DEMO_CHECKPOINT, CheckpointError, file_sha256
+from model.checkpoint import DEMO_CHECKPOINT, file_sha256
+from model.errors import CheckpointError
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path(os.environ.get("ASA_SHARED_DATA") or REPO.parent / "shared" / "data")
@@ -75,7 +76,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def distractor_pool(geotiffs: list[Path], tile_m: float, stride_m: float) -> tuple[list[Any], dict[str, str]]:
     """Every tile of the grid of each raster (path order), and the rasters that hold none, with why."""
-    from index.geotiff import GeoTiffError, plan_tiles
+    from index.errors import GeoTiffError
+    from index.geotiff import plan_tiles
 
     pool, skipped = [], {}
     for path in geotiffs:
@@ -118,14 +120,14 @@ def ranks_of_true_tile(queries: np.ndarray, gallery: np.ndarray) -> tuple[list[i
 
 
 def describer(args: argparse.Namespace) -> tuple[Any, int]:
-    """What turns images into descriptors (the checkpoint through the index's `Embedder`, or the baseline)
-    and the image size it reads them at."""
+    """What turns images into descriptors (the checkpoint through the index's `TorchDescriber`, or the
+    baseline) and the image size it reads them at."""
     if args.baseline:
         return HsvHistogram(), HsvHistogram.img_size
-    from index.embed import Embedder
+    from index.torch_describer import TorchDescriber
 
-    embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
-    return embedder, embedder.config.img_size
+    describer = TorchDescriber.from_checkpoint(args.checkpoint, args.device)
+    return describer, describer.config.img_size
 
 
 def photo_rows(paths: list[Path], gallery: np.ndarray, queries: np.ndarray, tiles: list[Any]) -> list[dict]:

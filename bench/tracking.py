@@ -6,11 +6,11 @@ gallery of the exported world cut into 140 m tiles every 35 m:
 - `nadir`: the same flights looking straight down (a world of its own: a nadir frame sees less ground);
 - `outliers`: the first oblique flight with every third frame replaced by a frame of another flight taken
   at least 300 m away (the truth stays where the drone was: the filter must not follow the stranger).
-The softmax temperature is fitted (`index.tracking.fit_temperature`) on two oblique flights over the
+The softmax temperature is fitted (`locate.flight.fit_temperature`) on two oblique flights over the
 world of `--calibrate-seed` (default 1, the demo model's first training world), not on the test world.
 Frames are `--frame-size` px (a real camera's frames are larger than the model's input; the model
 resizes, verification uses them whole). Every estimate is reported with `asa-track`'s metrics, and the
-flight replayed frame by frame through a live track (`index.live`, what `/tracks` runs: online, no
+flight replayed frame by frame through a live track (`locate.live`, what `/tracks` runs: online, no
 smoothing) too; the cost per frame is split into describing a frame (the model + scoring every gallery
 item), verification, the filters, and a live track's step.
 
@@ -23,7 +23,6 @@ flights of each condition) make a short run, e.g. the quiet timing run of docs/b
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
@@ -36,21 +35,23 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from index.cli import main as index_main  # noqa: E402
-from index.embed import Embedder  # noqa: E402
 from index.gallery import GalleryIndex  # noqa: E402
-from index.live import LiveGallery, LiveTrack  # noqa: E402
 from index.store import haversine_m  # noqa: E402
-from index.track import MotionModel  # noqa: E402
-from index.tracking import (  # noqa: E402
+from index.torch_describer import TorchDescriber  # noqa: E402
+from locate.flight import (  # noqa: E402
     FrameVerifier,
-    error_metrics,
     fit_temperature,
     frame_scores,
-    read_flight,
+    read_frames,
     recall_at_1,
     track_flight,
 )
+from locate.grid import MotionModel  # noqa: E402
+from locate.live import LiveTrack  # noqa: E402
+from locate.states import GalleryStates  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
+from model.metres import metre_errors  # noqa: E402
+from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
 from synth.cli import main as synth_main  # noqa: E402
 
 ESTIMATES = ("per_frame", "refined", "fused")
@@ -78,88 +79,82 @@ def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float,
 def strangers_flight(root: Path) -> Path:
     """flight-01 with every third frame replaced by a frame of another flight >= STRANGER_M away."""
     out = root / "flights-outliers" / "flight-01"
-    if (out / "poses.csv").is_file():
+    if (out / POSES_FILE).is_file():
         return out
     out.mkdir(parents=True, exist_ok=True)
-    own = _poses(root / "flights" / "flight-01")
+    own = read_poses(root / "flights" / "flight-01" / POSES_FILE).values()
     others = [
-        (folder, row) for folder in sorted((root / "flights").iterdir()) if folder.name != "flight-01"
-        for row in _poses(folder)
+        (folder, pose) for folder in sorted((root / "flights").iterdir()) if folder.name != "flight-01"
+        for pose in read_poses(folder / POSES_FILE).values()
     ]  # fmt: skip
-    for k, row in enumerate(own):
-        source = root / "flights" / "flight-01" / row["file"]
+    for k, pose in enumerate(own):
+        source = root / "flights" / "flight-01" / pose.file
         if k % 3 == 2:
-            here = np.array([float(row["centre_lat"]), float(row["centre_lon"])])
-            folder, stranger = max(others, key=lambda o: _metres(here, o[1]))
-            if _metres(here, stranger) < STRANGER_M:
+            folder, stranger = max(others, key=lambda o: _metres(pose, o[1]))
+            if _metres(pose, stranger) < STRANGER_M:
                 raise SystemExit("no frame of another flight is far enough: use more --flights")
-            source = folder / stranger["file"]
-        shutil.copyfile(source, out / row["file"])
-    shutil.copyfile(root / "flights" / "flight-01" / "poses.csv", out / "poses.csv")
+            source = folder / stranger.file
+        shutil.copyfile(source, out / pose.file)
+    shutil.copyfile(root / "flights" / "flight-01" / POSES_FILE, out / POSES_FILE)
     return out
 
 
-def _poses(folder: Path) -> list[dict[str, str]]:
-    with (folder / "poses.csv").open(newline="") as f:
-        return list(csv.DictReader(f))
+def _metres(a: Pose, b: Pose) -> float:
+    return float(haversine_m(a.centre_lat, a.centre_lon, b.centre_lat, b.centre_lon))
 
 
-def _metres(latlon: np.ndarray, row: dict[str, str]) -> float:
-    return float(haversine_m(latlon[0], latlon[1], float(row["centre_lat"]), float(row["centre_lon"])))
-
-
-def calibrate(embedder: Embedder, checkpoint: Path, root: Path, seed: int, frame_size: int) -> float:
+def calibrate(describer: TorchDescriber, checkpoint: Path, root: Path, seed: int, frame_size: int) -> float:
     """The temperature that best explains which top-10 tile is nearest the truth, over two oblique flights
     of another world."""
     index_dir = make_set(root, seed, 2, frame_size, 45.0, checkpoint)
-    index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
+    index = GalleryIndex.open(index_dir, describer.checkpoint_sha256)
     try:
         scores, truths = [], []
         for folder in sorted((root / "flights").iterdir()):
-            flight = read_flight(folder, folder / "poses.csv")
-            states = frame_scores(embedder, index, flight)
-            scores.append(states.scores)
+            flight = read_frames(folder, folder / POSES_FILE)
+            scored = frame_scores(describer, index, flight)
+            scores.append(scored.scores)
             truths.append(flight.truth)
     finally:
         index.close()
-    return fit_temperature(np.concatenate(scores), states.latlon, np.concatenate(truths))
+    return fit_temperature(np.concatenate(scores), scored.latlon, np.concatenate(truths))
 
 
-def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: float) -> dict:
-    flight = read_flight(folder, folder / "poses.csv")
-    index = GalleryIndex.open(index_dir, embedder.checkpoint_sha256)
+def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, temperature: float) -> dict:
+    flight = read_frames(folder, folder / POSES_FILE)
+    index = GalleryIndex.open(index_dir, describer.checkpoint_sha256)
     try:
         started = time.perf_counter()
-        states = frame_scores(embedder, index, flight)
+        scored = frame_scores(describer, index, flight)
         describe_s = time.perf_counter() - started
         motion = MotionModel()
         started = time.perf_counter()
-        plain = track_flight(states.latlon, states.scores, flight.times_s, temperature, motion)
+        plain = track_flight(scored.latlon, scored.scores, flight.times_s, temperature, motion)
         filter_s = time.perf_counter() - started
-        verifier = FrameVerifier(index, flight, states)
+        verifier = FrameVerifier(flight, scored.states)
         started = time.perf_counter()
         refined = track_flight(
-            states.latlon, states.scores, flight.times_s, temperature, motion, 10, verifier
+            scored.latlon, scored.scores, flight.times_s, temperature, motion, 10, verifier
         )
         refine_total_s = time.perf_counter() - started
-        gallery = LiveGallery(index)  # loaded once at a server's start-up: not part of a frame's cost
+        gallery = GalleryStates.of(index)  # loaded once at a server's start-up: not part of a frame's cost
         started = time.perf_counter()
-        live = live_replay(gallery, flight, states, temperature, motion, verifier)
+        live = live_replay(gallery, flight, scored, temperature, motion, verifier)
         live_s = time.perf_counter() - started
     finally:
         index.close()
     n = len(flight.paths)
     row = {
         "frames": n,
-        "retrieval_only": {k: error_metrics(plain[k], flight.truth) for k in ("refined", "fused")},
-        "metrics": {k: error_metrics(refined[k], flight.truth) for k in ESTIMATES},
-        "live": error_metrics(live, flight.truth),
+        "retrieval_only": {k: metre_errors(plain[k], flight.truth) for k in ("refined", "fused")},
+        "metrics": {k: metre_errors(refined[k], flight.truth) for k in ESTIMATES},
+        "live": metre_errors(live, flight.truth),
         "verified_percent": {
             "candidates": float(100 * refined["refined_verified"].mean()),
             "fused": float(100 * refined["fused_verified"].mean()),
         },
-        "recall_at_1": recall_at_1(refined["top1"], states.latlon, flight.truth),
-        "recall_at_1_reranked": recall_at_1(refined["reranked_top1"], states.latlon, flight.truth),
+        "recall_at_1": recall_at_1(refined["top1"], scored.latlon, flight.truth),
+        "recall_at_1_reranked": recall_at_1(refined["reranked_top1"], scored.latlon, flight.truth),
         "ms_per_frame": {
             "describe": 1000 * describe_s / n,
             "grid_filter": 1000 * filter_s / n,
@@ -171,12 +166,12 @@ def run_flight(embedder: Embedder, index_dir: Path, folder: Path, temperature: f
     return row
 
 
-def live_replay(gallery, flight, states, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
-    """The flight replayed frame by frame through a live track (`index.live`, what `/tracks` runs):
+def live_replay(gallery, flight, scored, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
+    """The flight replayed frame by frame through a live track (`locate.live`, what `/tracks` runs):
     [frames, 2] its online estimates (each frame's time includes reading it from disk)."""
     track = LiveTrack(gallery, motion, temperature, max_frames=len(flight.paths))
     out = []
-    for t, descriptor in enumerate(states.descriptors):
+    for t, descriptor in enumerate(scored.descriptors):
         fix = track.step(descriptor, verifier.image(t), float(flight.times_s[t]))
         out.append((fix.lat, fix.lon))
     return np.array(out)
@@ -189,7 +184,7 @@ def pooled(rows: list[dict]) -> dict:
     for k in ESTIMATES:
         out[k] = {
             m: sum(r["metrics"][k][m] * r["frames"] for r in rows) / total
-            for m in ("median_m", "mean_m", "p95_m", "within_25m", "within_50m")
+            for m in ("median_m", "mean_m", "p95_m", "MA@25m", "MA@50m")
         }
     return out
 
@@ -205,7 +200,7 @@ def markdown(results: dict) -> str:
                 m = row["metrics"][k]
                 lines.append(
                     f"| {condition} | {name} | {k} | {m['median_m']:.1f} | {m['mean_m']:.1f} | "
-                    f"{m['p95_m']:.1f} | {m['within_25m']:.1f} % | {m['within_50m']:.1f} % |"
+                    f"{m['p95_m']:.1f} | {m['MA@25m']:.1f} % | {m['MA@50m']:.1f} % |"
                 )
     return "\n".join(lines)
 
@@ -233,9 +228,9 @@ def main() -> int:
         "oblique": make_set(oblique, args.seed, args.flights, args.frame_size, 45.0, args.checkpoint),
         "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0, args.checkpoint),
     }
-    embedder = Embedder.from_checkpoint(args.checkpoint, "cpu")
+    describer = TorchDescriber.from_checkpoint(args.checkpoint, "cpu")
     temperature = calibrate(
-        embedder, args.checkpoint, args.work / "calibration", args.calibrate_seed, args.frame_size
+        describer, args.checkpoint, args.work / "calibration", args.calibrate_seed, args.frame_size
     )
     print(f"temperature {temperature:g} (fitted on world seed {args.calibrate_seed})")
     conditions: dict[str, dict] = {c: {} for c in ("oblique", "nadir", "outliers") if c in wanted}
@@ -244,14 +239,14 @@ def main() -> int:
             continue
         folders = sorted((root / "flights").iterdir())
         for folder in folders[: args.limit or None]:
-            conditions[condition][folder.name] = run_flight(embedder, indexes[condition], folder, temperature)
-            row = conditions[condition][folder.name]
+            row = run_flight(describer, indexes[condition], folder, temperature)
+            conditions[condition][folder.name] = row
             print(
                 condition, folder.name, json.dumps(row["metrics"]["fused"]), "live", json.dumps(row["live"])
             )
     if "outliers" in wanted:
         outliers = strangers_flight(oblique)
-        conditions["outliers"]["flight-01"] = run_flight(embedder, indexes["oblique"], outliers, temperature)
+        conditions["outliers"]["flight-01"] = run_flight(describer, indexes["oblique"], outliers, temperature)
     results = {
         "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
         "temperature": temperature,

@@ -8,19 +8,15 @@ Bad arguments end with one `asa-edge: error: ...` line and exit 2.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from index.arguments import NEAR_HELP, near_argument, positive_int
-from index.faiss_index import IndexConfigError
-from index.features import print_results
+from index.errors import SourceError
 from index.gallery import Near
-from index.sources import SourceError
-from index.store import IndexFormatError
-from model.onnx_format import OnnxModelError
+from index.geojson import print_results
+from model.errors import exit_code_of
 
 PROG = "asa-edge"
-EDGE_ERRORS = (IndexConfigError, IndexFormatError, OnnxModelError, SourceError)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,11 +53,7 @@ def run_localize(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return run_localize(args)
-    except EDGE_ERRORS as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of(PROG, lambda: run_localize(args))
 
 
 if __name__ == "__main__":

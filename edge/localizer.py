@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from index.faiss_index import IndexConfigError
+from index.errors import IndexConfigError
 from index.gallery import GalleryIndex, Near, SearchHit
-from index.onnx_model import OnnxDescriber
+from index.onnx_describer import OnnxDescriber
 from index.query import localize_files
 
 

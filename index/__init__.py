@@ -1,8 +1,9 @@
 """The gallery index: ingestion (image folders, GeoTIFF tiles, flight records), the build job, and the
 FAISS + SQLite store that the service searches. Depends on `model`, never on `service`."""
 
+from index.errors import IndexFormatError
 from index.gallery import GalleryIndex, Near, SearchHit
 from index.records import GalleryRecord, Window
-from index.store import IndexFormatError, Manifest
+from index.store import Manifest
 
 __all__ = ["GalleryIndex", "GalleryRecord", "IndexFormatError", "Manifest", "Near", "SearchHit", "Window"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -12,6 +11,7 @@ from typing import TYPE_CHECKING
 from index.arguments import NEAR_HELP, near_argument, positive_float, positive_int
 from index.build.options import BuildOptions
 from model.checkpoint import DEMO_CHECKPOINT
+from model.errors import exit_code_of
 
 if TYPE_CHECKING:
     from index.sources import Sources
@@ -134,7 +134,7 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def _check_build_arguments(args: argparse.Namespace) -> None:
-    from index.sources import SourceError
+    from index.errors import SourceError
 
     if len(args.images) != len(args.geotags):
         raise SourceError(
@@ -147,7 +147,8 @@ def _check_build_arguments(args: argparse.Namespace) -> None:
 
 
 def _build_sources(args: argparse.Namespace) -> Sources:
-    from index.sources import GeoTiffOptions, SourceError, Sources
+    from index.errors import SourceError
+    from index.sources import GeoTiffOptions, Sources
 
     tiling = None
     if args.geotiff:
@@ -216,21 +217,21 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_query(args: argparse.Namespace) -> int:
-    from index.embed import Embedder
-    from index.faiss_index import IndexConfigError
-    from index.features import print_results
+    from index.errors import IndexConfigError
     from index.gallery import GalleryIndex, Near
+    from index.geojson import print_results
     from index.query import localize_files
+    from index.torch_describer import TorchDescriber
 
     if args.top_k < 1:
         raise IndexConfigError(f"--top-k must be >= 1, got {args.top_k}")
     missing = [str(p) for p in args.images if not p.is_file()]
     if missing:
         raise IndexConfigError(f"image(s) not found: {', '.join(missing)}")
-    embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
-    index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
+    describer = TorchDescriber.from_checkpoint(args.checkpoint, args.device)
+    index = GalleryIndex.open(args.index, describer.checkpoint_sha256)
     near = Near(*args.near) if args.near else None
-    results = localize_files(embedder, index, [str(p) for p in args.images], args.top_k, near)
+    results = localize_files(describer, index, [str(p) for p in args.images], args.top_k, near)
     print_results(args.images, results, args.json)
     index.close()
     return 0
@@ -245,15 +246,9 @@ def run_merge(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from index.errors import USER_ERRORS
-
     args = build_parser().parse_args(argv)
     handler = {"build": run_build, "info": run_info, "query": run_query, "merge": run_merge}[args.command]
-    try:
-        return handler(args)
-    except USER_ERRORS as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of(PROG, lambda: handler(args))
 
 
 if __name__ == "__main__":

@@ -1,22 +1,26 @@
-"""The errors a user's input can cause (bad paths, tables, rasters, options): the CLIs and the service report
-them as one line, never as a traceback."""
+"""The user errors of the gallery index and of positioning (torch-free; `model.errors.UserError` is their
+base, which every command line and the service report in one line)."""
 
 from __future__ import annotations
 
-from index.faiss_index import IndexConfigError
-from index.flights import FlightRecordError
-from index.geotiff import GeoTiffError
-from index.sources import SourceError
-from index.store import IndexFormatError
-from model.checkpoint import CheckpointError
-from model.geotags import GeotagError
+from model.errors import UserError
 
-USER_ERRORS: tuple[type[Exception], ...] = (
-    CheckpointError,
-    FlightRecordError,
-    GeotagError,
-    GeoTiffError,
-    IndexConfigError,
-    IndexFormatError,
-    SourceError,
-)
+
+class FlightRecordError(UserError):
+    """A flight folder, pose table or frame time that cannot be used."""
+
+
+class GeoTiffError(UserError):
+    """A raster that cannot be tiled or read, or bad tiling parameters."""
+
+
+class IndexConfigError(UserError):
+    """A factory string, memory budget, search or tracking parameter, or a missing optional extra."""
+
+
+class IndexFormatError(UserError):
+    """An index directory that cannot be used; the message names the file and the mismatch."""
+
+
+class SourceError(UserError):
+    """A gallery source that cannot be read; the message names the file and the problem."""

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import faiss
 import numpy as np
 
+from index.errors import IndexConfigError
 from index.store import Recall
 
 RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
@@ -24,9 +25,6 @@ HNSW_DEFAULT_EF = 64
 IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
 
-
-class IndexConfigError(ValueError):
-    """A factory string, memory budget or search parameter that cannot be used."""
 
 
 def parse_memory(text: str) -> int:

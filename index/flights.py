@@ -7,7 +7,7 @@ Rules:
   data counts as having no EXIF.
 - Unreadable files (not an image, or a header Pillow cannot parse) are skipped and named in one
   `FlightRecordWarning`. A file whose header parses but whose pixel data is truncated is kept: that only
-  shows when the embedder decodes it.
+  shows when the describer decodes it.
 - Position: EXIF GPS (degrees/minutes/seconds with N/S/E/W refs; altitude negative when GPSAltitudeRef is
   1). A GPS block with latitude and longitude both exactly 0 is a receiver without a fix: no position.
   Heading is GPSImgDirection (the camera's direction); GPSTrack (direction of travel) only goes to
@@ -39,6 +39,7 @@ from typing import Any
 
 from PIL import Image
 
+from index.errors import FlightRecordError
 from index.records import GalleryRecord
 from model.images import PIL_FORMATS, is_image_name
 
@@ -59,9 +60,6 @@ _TABLE_NUMBERS = (
     "roll",
 )
 
-
-class FlightRecordError(ValueError):
-    """A flight folder or pose table that cannot be read."""
 
 
 class FlightRecordWarning(UserWarning):

@@ -8,9 +8,10 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from index.faiss_index import IndexConfigError, enable_reconstruction, search_parameters, widest_search_params
+from index.errors import IndexConfigError, IndexFormatError
+from index.faiss_index import enable_reconstruction, search_parameters, widest_search_params
 from index.records import GalleryRecord
-from index.store import FAISS_FILE, SQLITE_FILE, GalleryTable, IndexFormatError, Manifest, read_manifest
+from index.store import FAISS_FILE, SQLITE_FILE, GalleryTable, Manifest, read_manifest
 
 NEAR_EXACT_LIMIT = 20_000  # allowed ids compared exactly (20k x 1536-d floats = 123 MB at most)
 

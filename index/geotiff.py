@@ -43,6 +43,7 @@ from rasterio.enums import ColorInterp, MaskFlags, Resampling
 from rasterio.errors import CRSError, NotGeoreferencedWarning, RasterioError
 from rasterio.transform import Affine
 
+from index.errors import GeoTiffError
 from index.records import GalleryRecord, Window
 
 _MASK_MAX_SIDE = 4096  # planning mask cells on the long side: <= 16 MiB whatever the raster size
@@ -50,9 +51,6 @@ _STRETCH_MAX_SIDE = 512  # decimated read for the non-uint8 percentile stretch
 _STRETCH_PERCENTILES = (2.0, 98.0)
 _CACHE_SIZE = 8  # open datasets per process and thread
 
-
-class GeoTiffError(ValueError):
-    """A raster that cannot be tiled or read, or bad tiling parameters."""
 
 
 def plan_tiles(

@@ -9,9 +9,10 @@ from pathlib import Path
 import faiss
 from pydantic import ValidationError
 
+from index.errors import IndexFormatError
 from index.gallery import GalleryIndex
 from index.publish import check_replaceable, publish_index
-from index.store import TRAINED_FILE, IndexFormatError, Manifest
+from index.store import TRAINED_FILE, Manifest
 from model.config import ModelConfig
 
 # Manifest fields that must agree for shards to be one index.

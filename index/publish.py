@@ -14,6 +14,7 @@ from pathlib import Path
 
 import faiss
 
+from index.errors import IndexFormatError
 from index.records import GalleryRecord
 from index.store import (
     FAISS_FILE,
@@ -21,7 +22,6 @@ from index.store import (
     MANIFEST_FILE,
     SQLITE_FILE,
     TRAINED_FILE,
-    IndexFormatError,
     Manifest,
     write_gallery,
     write_manifest,

@@ -1,36 +1,19 @@
 """From query image files to ranked hits: the path shared by `asa-index query`, `asa-track` and `asa-edge`
-(the hits become GeoJSON in `index.features`). Torch-free: it takes any describer, the checkpoint's
-`index.embed.DescriptorModel` or the exported model's `index.onnx_model.OnnxDescriber`."""
+(the hits become GeoJSON in `index.geojson`). Torch-free: it takes any `index.describer.Describer`."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
 
-import numpy as np
-from PIL import Image
-
+from index.describer import Describer, describe_files
 from index.gallery import GalleryIndex, Near, SearchHit
-from index.sources import open_queries
 
 BATCH = 16  # images decoded and described at once: memory bounded whatever the number of files
 
 
-class ImageDescriber(Protocol):
-    @property
-    def img_size(self) -> int: ...
-
-    def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray: ...
-
-
-def describe_files(describer: ImageDescriber, paths: Sequence[str | Path]) -> np.ndarray:
-    """Descriptors of image files, decoded as the service decodes uploads."""
-    return describer.describe_images(open_queries(paths, describer.img_size))
-
-
 def localize_files(
-    describer: ImageDescriber,
+    describer: Describer,
     index: GalleryIndex,
     paths: Sequence[str | Path],
     k: int,

@@ -10,13 +10,10 @@ from pathlib import Path
 
 from PIL import Image
 
+from index.errors import SourceError
 from index.records import GalleryRecord
 from model.geotags import Geotag, read_geotag_table
 from model.images import DECODE_ERRORS, IMAGE_SUFFIXES, is_image_name, open_rgb
-
-
-class SourceError(ValueError):
-    """A gallery source that cannot be read; the message names the file and the problem."""
 
 
 def open_queries(paths: Sequence[str | Path], size: int) -> list[Image.Image]:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from index.errors import IndexFormatError
 from index.records import GalleryRecord, Window
 
 FORMAT = "asa-geoloc-index"
@@ -31,9 +32,6 @@ SQLITE_FILE = "gallery.sqlite"
 TRAINED_FILE = "trained.faiss"  # the empty trained index (IVF/PQ only): what shards must share to merge
 EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius (IUGG)
 
-
-class IndexFormatError(ValueError):
-    """An index directory that cannot be used; the message names the file and the mismatch."""
 
 
 class Recall(BaseModel):

@@ -14,6 +14,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from model.config import ModelConfig
+from model.errors import CheckpointError
 from model.network import ASANet
 
 FORMAT = "asa-geoloc-checkpoint"
@@ -21,9 +22,6 @@ FORMAT_VERSION = "1"
 # The committed demo model (docs/models/demo-synth.md): the default checkpoint of the command-line tools.
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "demo-synth.safetensors"
 
-
-class CheckpointError(ValueError):
-    """A file that is not a loadable asa-geoloc checkpoint; the message says why."""
 
 
 # Header flag of a checkpoint saved without the classifier layers (`save_checkpoint(..., heads=False)`).

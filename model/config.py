@@ -7,9 +7,11 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.asa import Strategy
-from model.evaluate import GalleryProtocol
 from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Augment, Triple
 from model.vit import PRESETS, Stem, conv_stem_widths
+
+# Which gallery a direction ranks against (`model.evaluate`: "full" or the query-only protocol).
+GalleryProtocol = Literal["full", "query-only"]
 
 
 class ModelConfig(BaseModel):

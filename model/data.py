@@ -20,6 +20,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
+from model.errors import DatasetError
 from model.images import IMAGE_SUFFIXES, is_image_name, open_rgb
 from model.transforms import IMAGENET_MEAN, IMAGENET_STD, Augment, EvalTransform, TrainTransform, Triple
 
@@ -30,9 +31,6 @@ EvalImageTransform = Callable[[Image.Image], torch.Tensor]
 
 _BUILDING_ID = re.compile(r"[0-9]+")
 
-
-class DatasetError(ValueError):
-    """The dataset folder does not look like University-1652; says where and why."""
 
 
 @dataclass(frozen=True)

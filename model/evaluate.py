@@ -14,17 +14,18 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Literal, get_args
+from typing import get_args
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from model.config import GalleryProtocol
 from model.geotags import Geotag, positions, read_geotags
+from model.metres import metre_errors
 from model.runtime import worker_init_for
 
 METRIC_KEYS = ("R@1", "R@5", "R@10", "R@top1", "AP")
-GalleryProtocol = Literal["full", "query-only"]
 GALLERY_PROTOCOLS: tuple[GalleryProtocol, ...] = get_args(GalleryProtocol)
 # Who ranks against which gallery (notes §7): said in asa-eval's table so figures are compared like for like.
 GALLERY_DESCRIPTIONS = {
@@ -253,7 +254,6 @@ DIRECTIONS = {
 }
 
 
-METRE_THRESHOLDS = (5, 25, 100)
 
 
 def top1_indices(query_features: Tensor, gallery_features: Tensor) -> Tensor:
@@ -274,16 +274,10 @@ def localization_errors(
     gallery_labels: Tensor,
     geotags: dict[int, Geotag],
 ) -> dict[str, float]:
-    """Metres between each query's true location and its top-1 gallery location (WGS-84 geodesic):
-    mean and median, and MA@K = percentage of queries whose top-1 lies within K metres."""
-    from pyproj import Geod
-
+    """`model.metres.metre_errors` between each query's true location and its top-1 gallery location."""
     top1 = gallery_labels[top1_indices(query_features.float(), gallery_features.float())]
     truth, found = positions(geotags, query_labels.numpy()), positions(geotags, top1.numpy())
-    _, _, metres = Geod(ellps="WGS84").inv(truth[:, 1], truth[:, 0], found[:, 1], found[:, 0])
-    metres = np.asarray(metres)
-    errors = {"mean_m": float(metres.mean()), "median_m": float(np.median(metres))}
-    return errors | {f"MA@{k}m": float(100.0 * (metres <= k).mean()) for k in METRE_THRESHOLDS}
+    return metre_errors(found, truth)
 
 
 def evaluate_direction(
@@ -314,7 +308,8 @@ def evaluate_model(
     """Both retrieval directions of a model on a University-1652-layout test root, each ranked against the
     `gallery` protocol's gallery; with geotags, the drone->satellite direction also gets metre-level errors.
     Besides the metrics each direction says `gallery` (the protocol), `queries` and `gallery_size`."""
-    from model.data import DatasetError, University1652Test
+    from model.data import University1652Test
+    from model.errors import DatasetError
     from model.transforms import EvalTransform
 
     check_gallery_protocol(gallery)  # before any inference

@@ -16,11 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model.errors import GeotagError
+
 COLUMNS = ("id", "split", "lat", "lon", "footprint")
 
-
-class GeotagError(ValueError):
-    """A geotag table that cannot be read; the message names the file, row and problem."""
 
 
 @dataclass(frozen=True)

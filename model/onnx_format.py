@@ -1,5 +1,6 @@
 """The exported descriptor model's contract: what `model.export` writes into an ONNX file's metadata and what
-every ONNX reader (`index.onnx_model`, `asa-edge`) reads back. Torch-free, so the edge runtime can import it.
+every ONNX reader (`index.onnx_describer`, `asa-edge`) reads back. Torch-free, so the edge runtime can
+import it.
 
 The graph has one input, `images` (float32 [B, 3, S, S], resized to S and normalised with the recorded mean
 and std, exactly as `model.transforms.EvalTransform` does), and one output, `descriptors` (float32
@@ -13,6 +14,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
+from model.errors import OnnxModelError
+
 FORMAT = "asa-geoloc.descriptor.onnx/1"
 INPUT_NAME = "images"
 OUTPUT_NAME = "descriptors"
@@ -20,9 +23,6 @@ PREFIX = "asa."  # metadata keys are PREFIX + field name
 FUSED_ATTENTION = "com.microsoft::MultiHeadAttention"  # onnxruntime's fused attention (contrib operator)
 Precision = Literal["fp32", "int8"]
 
-
-class OnnxModelError(ValueError):
-    """An ONNX file that is not an asa-geoloc descriptor model, or one the caller did not ask for."""
 
 
 @dataclass(frozen=True)

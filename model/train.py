@@ -35,11 +35,12 @@ from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
 from model.batchnorm import recalibrate_batchnorm, recalibration_seed, training_batches
-from model.checkpoint import CheckpointError, read_header, save_checkpoint
+from model.checkpoint import read_header, save_checkpoint
 from model.config import TrainConfig
 from model.data import GeoNeighbourSampler, SatelliteRepeatSampler, University1652Train
 from model.ema import WeightEma
-from model.geotags import GeotagError, read_geotags
+from model.errors import CheckpointError, ConfigError, GeotagError
+from model.geotags import read_geotags
 from model.lora import is_adapter
 from model.losses import LossTerms, asa_loss
 from model.network import ASANet
@@ -58,9 +59,6 @@ RESUMABLE_CHANGES = {
     ("optim", "bn_recalibration_batches"),  # touches only the saved statistics, never the training
 }
 
-
-class ConfigError(ValueError):
-    """A training configuration that cannot be used; the message says which key and why."""
 
 
 # --- configuration ------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ import faiss
 import numpy as np
 import torch
 
-from index.embed import DescriptorModel
+from index.describer import Describer
 from index.gallery import GalleryIndex, SearchHit
 from service.metrics import ServiceMetrics
 from service.problems import Problem
@@ -56,8 +56,8 @@ class BatchSettings:
 
 
 class MicroBatcher:
-    def __init__(self, embedder: DescriptorModel, settings: BatchSettings, metrics: ServiceMetrics) -> None:
-        self.embedder, self.settings, self.metrics = embedder, settings, metrics
+    def __init__(self, describer: Describer, settings: BatchSettings, metrics: ServiceMetrics) -> None:
+        self.describer, self.settings, self.metrics = describer, settings, metrics
         self.queue: asyncio.Queue[Query] = asyncio.Queue(maxsize=settings.queue_size)
         # OpenMP thread counts are per calling thread: FAISS's must be set on the thread that searches.
         self.executor = ThreadPoolExecutor(
@@ -169,7 +169,7 @@ class MicroBatcher:
     def _infer(self, batch: list[Query]) -> list[Answer]:
         """Runs on the inference thread: one forward for the batch, one search per (index, prior) group."""
         started = time.perf_counter()
-        descriptors = self.embedder.describe_tensors(torch.stack([q.image for q in batch]))
+        descriptors = self.describer.describe_batch([q.image for q in batch])
         inferred = time.perf_counter()
         hits: list[list[SearchHit]] = [[] for _ in batch]
         groups: dict[int, list[int]] = defaultdict(list)  # queries without a prior, by index: one search each

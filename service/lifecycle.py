@@ -22,12 +22,16 @@ from typing import Any
 import torch
 from fastapi import FastAPI
 from PIL import Image
+from pydantic import ValidationError
 
-from index.embed import DescriptorModel, Embedder, OnnxEmbedder
-from index.errors import IndexConfigError
+from index.describer import Describer
+from index.errors import IndexConfigError, IndexFormatError
 from index.gallery import GalleryIndex
-from index.live import LiveGallery
-from index.store import IndexFormatError
+from index.onnx_describer import OnnxDescriber
+from index.torch_describer import TorchDescriber
+from locate.states import GalleryStates
+from model.config import ModelConfig
+from model.errors import CheckpointError, OnnxModelError, UserError
 from service.batching import BatchSettings, MicroBatcher
 from service.images import ImageLimits
 from service.metrics import ServiceMetrics
@@ -55,21 +59,21 @@ class StartupError(RuntimeError):
 
 @dataclass
 class Loaded:
-    embedder: DescriptorModel
+    describer: Describer
     served: dict[str, ServedIndex]  # by view: "satellite", and "drone" when configured; a reload swaps them
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
     limits: ImageLimits
-    live: LiveGallery | None = None  # the satellite gallery as live tracks need it (None: not trackable)
+    live: GalleryStates | None = None  # the satellite gallery as live tracks need it (None: not trackable)
     ready: bool = False
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # one reload at a time
     model_info: dict[str, Any] = field(init=False)  # the answers' `model` member, the same for every query
 
     def __post_init__(self) -> None:
         self.model_info = {
-            "checkpoint_sha256": self.embedder.checkpoint_sha256,
-            "runtime": self.embedder.runtime,
-            **self.embedder.config.model_dump(),
+            "checkpoint_sha256": self.describer.checkpoint_sha256,
+            "runtime": self.describer.runtime,
+            **self.describer.model_config,
         }
 
     @property
@@ -104,19 +108,17 @@ def index_paths(settings: ServiceSettings) -> list[tuple[str, Path]]:
     return [(view, Path(path)) for view, path in pairs if path is not None]
 
 
-def open_view(view: str, path: Path, embedder: DescriptorModel, mmap: bool) -> GalleryIndex:
+def open_view(view: str, path: Path, describer: Describer, mmap: bool) -> GalleryIndex:
     """Open one index and check it against the model: view, descriptor dimension, checkpoint hash."""
-    from index.errors import USER_ERRORS
-
     try:
-        index = GalleryIndex.open(path, embedder.checkpoint_sha256, mmap=mmap)
-    except USER_ERRORS as exc:
+        index = GalleryIndex.open(path, describer.checkpoint_sha256, mmap=mmap)
+    except UserError as exc:
         raise StartupError(f"{view} index: {exc}") from exc
     problem = None
     if index.manifest.view != view:
         problem = f"{path} is a {index.manifest.view} index; --{view}-index needs a {view} one"
-    elif index.dim != embedder.dim:
-        problem = f"{path}: {index.dim}-d descriptors, the model makes {embedder.dim}-d"
+    elif index.dim != describer.dim:
+        problem = f"{path}: {index.dim}-d descriptors, the model makes {describer.dim}-d"
     if problem is not None:
         index.close()
         raise StartupError(problem)
@@ -124,11 +126,11 @@ def open_view(view: str, path: Path, embedder: DescriptorModel, mmap: bool) -> G
 
 
 def open_checked(
-    settings: ServiceSettings, embedder: DescriptorModel
+    settings: ServiceSettings, describer: Describer
 ) -> tuple[GalleryIndex, GalleryIndex | None]:
     """Open the configured indexes, each checked against the model (`open_view`)."""
     opened = {
-        view: open_view(view, path, embedder, settings.index_mmap) for view, path in index_paths(settings)
+        view: open_view(view, path, describer, settings.index_mmap) for view, path in index_paths(settings)
     }
     return opened["satellite"], opened.get("drone")
 
@@ -140,36 +142,43 @@ def current_version(view: str, path: Path) -> IndexVersion:
         raise StartupError(f"{view} index: {exc}") from exc
 
 
-def open_versioned(view: str, path: Path, embedder: DescriptorModel, mmap: bool) -> ServedIndex:
+def open_versioned(view: str, path: Path, describer: Describer, mmap: bool) -> ServedIndex:
     """`open_view` with the version of what was opened: read before and after opening, and refused when
     they differ (the directory was replaced while it was being opened: what opened may be either build)."""
     before = current_version(view, path)
-    index = open_view(view, path, embedder, mmap)
+    index = open_view(view, path, describer, mmap)
     if current_version(view, path) != before:
         index.close()
         raise StartupError(f"{view} index: {path} was replaced while it was being opened; try again")
     return ServedIndex(view, index, before)
 
 
-def load_embedder(settings: ServiceSettings) -> DescriptorModel:
+def load_describer(settings: ServiceSettings) -> Describer:
     """The model of `settings.runtime`: the checkpoint on torch, or the exported model on onnxruntime."""
-    from model.checkpoint import CheckpointError
-    from model.onnx_format import OnnxModelError
-
     try:
         if settings.runtime == "onnxruntime":
             threads = settings.torch_threads or os.cpu_count() or 1
-            return OnnxEmbedder.from_onnx(settings.onnx_model, settings.allow_int8, threads)
-        return Embedder.from_checkpoint(settings.checkpoint, settings.device)
+            return with_valid_config(OnnxDescriber(settings.onnx_model, settings.allow_int8, threads))
+        return TorchDescriber.from_checkpoint(settings.checkpoint, settings.device)
     except OnnxModelError as exc:
         raise StartupError(f"onnx_model: {exc}") from exc
     except (CheckpointError, RuntimeError) as exc:  # RuntimeError: e.g. an unavailable CUDA device
         raise StartupError(f"checkpoint: {exc}") from exc
 
 
+def with_valid_config(describer: OnnxDescriber) -> OnnxDescriber:
+    """The exported model, once its recorded model config validates here (the answers' `model` member
+    repeats it; a model exported by a newer asa-geoloc may have other keys)."""
+    try:
+        ModelConfig.model_validate(describer.model_config)
+    except ValidationError as exc:
+        raise OnnxModelError(f"{describer.path}: its model config does not validate here ({exc})") from exc
+    return describer
+
+
 def check_startup(settings: ServiceSettings) -> None:
     """Everything the lifespan will load, loaded and checked once: a StartupError names what is wrong."""
-    for index in open_checked(settings, load_embedder(settings)):
+    for index in open_checked(settings, load_describer(settings)):
         if index is not None:
             index.close()
 
@@ -188,15 +197,15 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     torch.set_num_threads(settings.torch_threads or os.cpu_count() or 1)
     Image.MAX_IMAGE_PIXELS = settings.max_pixels  # Pillow's own bomb check agrees with ours (413 above it)
     warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # check_dimensions answers those
-    embedder = load_embedder(settings)
+    describer = load_describer(settings)
     served = {
-        view: open_versioned(view, path, embedder, settings.index_mmap)
+        view: open_versioned(view, path, describer, settings.index_mmap)
         for view, path in index_paths(settings)
     }
-    batcher = MicroBatcher(embedder, batch_settings(settings), metrics)
+    batcher = MicroBatcher(describer, batch_settings(settings), metrics)
     decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
     limits = ImageLimits(settings.max_pixels, settings.min_side)
-    loaded = Loaded(embedder, served, batcher, decoder, limits, live_gallery(served["satellite"].index))
+    loaded = Loaded(describer, served, batcher, decoder, limits, live_gallery(served["satellite"].index))
     for view, one in served.items():
         metrics.show_index(view, one.version.name, len(one.index))
     for name in GAUGED_SETTINGS:
@@ -204,11 +213,11 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     return loaded
 
 
-def live_gallery(satellite: GalleryIndex) -> LiveGallery | None:
+def live_gallery(satellite: GalleryIndex) -> GalleryStates | None:
     """Every positioned satellite item for the live tracks, loaded once; None (and /tracks answers 501)
     when the gallery has no positions or more than the grid filter holds."""
     try:
-        return LiveGallery(satellite)
+        return GalleryStates.of(satellite)
     except IndexConfigError as exc:
         log.warning("live tracks are off: %s", exc)
         return None
@@ -221,8 +230,8 @@ async def warm_up(loaded: Loaded) -> None:
 
 async def warm_up_index(loaded: Loaded, index: GalleryIndex) -> None:
     """One real query through the batcher (first oneDNN kernels, FAISS and SQLite paths)."""
-    size = loaded.embedder.config.img_size
-    tensor = loaded.embedder.preprocess(Image.new("RGB", (size, size), (128, 128, 128)))
+    size = loaded.describer.img_size
+    tensor = loaded.describer.preprocess(Image.new("RGB", (size, size), (128, 128, 128)))
     await loaded.batcher.submit(tensor, index, 1, None)
 
 

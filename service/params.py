@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import Query
 
-from index.locate import camera_position
+from locate.plane import camera_position
 from service.problems import Problem
 
 Altitude = Annotated[

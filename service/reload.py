@@ -23,7 +23,7 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 
-from index.live import LiveGallery
+from locate.states import GalleryStates
 from service.lifecycle import (
     Loaded,
     StartupError,
@@ -86,12 +86,12 @@ def open_if_changed(loaded: Loaded, view: str, path: Path, mmap: bool) -> Served
     try:
         if current_version(view, path) == loaded.served[view].version:
             return None
-        return open_versioned(view, path, loaded.embedder, mmap)
+        return open_versioned(view, path, loaded.describer, mmap)
     except StartupError as exc:
         raise refused(loaded, view, path, str(exc)) from None
 
 
-async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> LiveGallery | None:
+async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> GalleryStates | None:
     """A real query on each new build; the live tracks' gallery of a new satellite build (None: no new
     satellite build, or one that cannot be tracked over)."""
     for view, served in fresh.items():
@@ -110,7 +110,7 @@ async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> LiveGa
 def swap(
     loaded: Loaded,
     fresh: dict[str, ServedIndex],
-    live: LiveGallery | None,
+    live: GalleryStates | None,
     metrics: ServiceMetrics,
     tracks: TrackStore,
 ) -> dict[str, str]:

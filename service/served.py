@@ -15,8 +15,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from index.errors import IndexFormatError
 from index.gallery import GalleryIndex
-from index.store import MANIFEST_FILE, IndexFormatError
+from index.store import MANIFEST_FILE
 from service.schemas import IndexVersionInfo
 
 VERSION_DIGITS = 12

@@ -13,7 +13,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from index.locate import DEFAULT_TEMPERATURE
+from locate.posterior import DEFAULT_TEMPERATURE
 from model.checkpoint import DEMO_CHECKPOINT
 
 ENV_PREFIX = "ASA_"

@@ -3,7 +3,7 @@
 - A track id is 128 random bits (URL-safe), bound to the API key that created it when keys are on;
   another key's track answers 404 as an unknown one does (its existence is not disclosed).
 - At most `max_tracks` live at once (429 beyond); each keeps its last `track_max_frames` fixes
-  (`index.live.LiveTrack`); one idle for `track_ttl_s` is dropped and its id answers 410 afterwards
+  (`locate.live.LiveTrack`); one idle for `track_ttl_s` is dropped and its id answers 410 afterwards
   (remembered among the last `GONE_REMEMBERED` dropped ids).
 - Frames of one track are folded in one at a time (a lock per track), frames of different tracks in
   parallel on the decode threads.
@@ -18,8 +18,9 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from datetime import datetime
 
-from index.live import LiveGallery, LiveTrack
-from index.track import MotionModel, Transition
+from locate.grid import MotionModel, Transition
+from locate.live import LiveTrack
+from locate.states import GalleryStates
 from service.problems import Problem
 from service.settings import ServiceSettings
 
@@ -40,14 +41,14 @@ class TrackEntry:
 
 
 class TrackStore:
-    def __init__(self, gallery: LiveGallery | None, settings: ServiceSettings) -> None:
+    def __init__(self, gallery: GalleryStates | None, settings: ServiceSettings) -> None:
         self.settings = settings
         self.motion = MotionModel(max_speed_m_s=settings.track_max_speed_m_s)
         self.use_gallery(gallery)
         self.tracks: dict[str, TrackEntry] = {}
         self.gone: OrderedDict[str, None] = OrderedDict()
 
-    def use_gallery(self, gallery: LiveGallery | None) -> None:
+    def use_gallery(self, gallery: GalleryStates | None) -> None:
         """The gallery new tracks use (None: no track can be opened, 501). A track keeps the gallery it
         was opened with: its belief is over that gallery's items, so after a reload it finishes there."""
         self.gallery = gallery

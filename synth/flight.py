@@ -9,7 +9,6 @@ leaves its box turns back towards the box's centre at the tightest radius. Frame
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from model.poses import POSES_FILE, Pose, write_poses
 from synth.camera import View, drone_look, heading_camera
 from synth.scene import SynthError
 
@@ -30,9 +30,6 @@ LEG_M = (100.0, 300.0)  # length of a straight leg or a turn
 FOV_DEG = 55.0
 EDGE_MARGIN_M = 60.0  # painted ground kept beyond the farthest ground a frame sees
 FAR_ELEVATION_DEG = 10.0  # the far reach of an oblique frame is taken at no flatter a ray than this
-POSE_COLUMNS = (
-    "file", "time_s", "lat", "lon", "altitude_m", "heading_deg", "pitch_deg", "centre_lat", "centre_lon",
-)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -173,8 +170,7 @@ def write_flights(world: World, seed: int, spec: FlightSpec, size: int, out: Pat
     square, or `size` (the set's) when that is 0."""
     from tqdm import tqdm
 
-    from synth.render import render_view
-    from synth.writer import jpeg_bytes
+    from synth.render import jpeg_bytes, render_view
 
     box = paths_box(world, spec)
     size = spec.size_px or size
@@ -187,22 +183,19 @@ def write_flights(world: World, seed: int, spec: FlightSpec, size: int, out: Pat
         for index, frame in enumerate(frames):
             view = frame_view(seed, k, index, frame, size)
             (folder / frame.file).write_bytes(jpeg_bytes(render_view(world, world.ground, view)))
-            rows.append(_pose_row(world, frame, spec.look_ahead_m))
+            rows.append(_pose(world, frame, spec.look_ahead_m))
             bar.update()
-        with (folder / "poses.csv").open("w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(POSE_COLUMNS)
-            writer.writerows(rows)
+        write_poses(folder / POSES_FILE, rows)
     bar.close()
 
 
-def _pose_row(world: World, frame: Frame, look_ahead_m: float) -> list[str]:
+def _pose(world: World, frame: Frame, look_ahead_m: float) -> Pose:
     centre = frame.centre_ground(look_ahead_m)
     lon, lat = world.frame.to_lonlat(np.array([frame.east, centre[0]]), np.array([frame.north, centre[1]]))
-    return [
-        frame.file, f"{frame.time_s:.3f}", f"{lat[0]:.8f}", f"{lon[0]:.8f}", f"{frame.altitude_m:.2f}",
-        f"{frame.heading_deg:.3f}", f"{frame.pitch_deg:.3f}", f"{lat[1]:.8f}", f"{lon[1]:.8f}",
-    ]  # fmt: skip
+    return Pose(
+        frame.file, frame.time_s, float(lat[0]), float(lon[0]), frame.altitude_m, frame.heading_deg,
+        frame.pitch_deg, float(lat[1]), float(lon[1]),
+    )  # fmt: skip
 
 
 def flights_metadata(spec: FlightSpec) -> dict:

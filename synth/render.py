@@ -7,6 +7,7 @@ and trees are drawn at that size and everything is box-reduced, which anti-alias
 
 from __future__ import annotations
 
+import io
 import math
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -21,6 +22,7 @@ from synth.scene import GroundPatch
 if TYPE_CHECKING:
     from synth.world import World
 
+JPEG_QUALITY = 90
 SUPERSAMPLE = 2
 BLEND = 0.25  # half-width, in pyramid levels, of the soft switch between two levels
 NOISE_TILE, NOISE_SIGMA, NOISE_SEED = 1024, 32.0, 302
@@ -171,3 +173,10 @@ def _photometric(image: Image.Image, look: Look) -> Image.Image:
     if look.noise > 0:
         image = ImageChops.add(image, _sensor_noise(size, look), 1.0, -128)
     return image
+
+
+def jpeg_bytes(image: Image.Image) -> bytes:
+    """A rendered view as the JPEG file every image of a set is written as."""
+    buffer = io.BytesIO()
+    image.save(buffer, "JPEG", quality=JPEG_QUALITY)
+    return buffer.getvalue()

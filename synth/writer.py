@@ -7,7 +7,6 @@ files are the same bytes whichever worker renders which location.
 from __future__ import annotations
 
 import csv
-import io
 import json
 import multiprocessing
 import os
@@ -18,7 +17,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from PIL import Image
 from tqdm import tqdm
 
 from model.geotags import COLUMNS as GEOTAG_COLUMNS
@@ -27,12 +25,11 @@ from synth.camera import RINGS, drone_views, satellite_view
 from synth.export import check_export, export_world  # rasterio is imported only when exporting
 from synth.flight import FlightSpec, flights_metadata
 from synth.geo import footprint_geojson
-from synth.render import SUPERSAMPLE, render_view
+from synth.render import JPEG_QUALITY, SUPERSAMPLE, jpeg_bytes, render_view
 from synth.scene import Location, SynthError
 from synth.world import World, build_world
 
 VERSION = 1
-JPEG_QUALITY = 90
 OUTPUTS = ("train", "test", "flights", "geotags.csv", "synth.json")
 MIN_SIZE = 32
 
@@ -153,12 +150,6 @@ def metadata(world: World, config: SynthConfig) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- rendering and files
-
-
-def jpeg_bytes(image: Image.Image) -> bytes:
-    buffer = io.BytesIO()
-    image.save(buffer, "JPEG", quality=JPEG_QUALITY)
-    return buffer.getvalue()
 
 
 def location_files(world: World, location: Location, config: SynthConfig) -> dict[str, bytes]:

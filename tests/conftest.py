@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from model.checkpoint import DEMO_CHECKPOINT
 from service.settings import ENV_PREFIX, ServiceSettings
 from synth.writer import SynthConfig, generate
@@ -32,9 +32,9 @@ def region(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def embedder() -> Embedder:
+def describer() -> TorchDescriber:
     """The committed demo model, on the CPU."""
-    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    return TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
 
 
 @pytest.fixture(scope="session")

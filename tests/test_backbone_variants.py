@@ -1,5 +1,5 @@
 """The backbone levers: conv stem and patch size, through the network, the checkpoint, pretrained loading
-and the index's embedder; and inference checkpoints without classifier layers."""
+and the index's describer; and inference checkpoints without classifier layers."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ from pydantic import ValidationError
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from model.checkpoint import (
     CheckpointError,
     is_inference_only,
@@ -58,8 +58,8 @@ def test_each_variant_describes_and_round_trips(name, tmp_path):
     config, _ = read_metadata(path)
     assert (config.stem, config.patch) == (model.config.stem, patch)
     assert torch.equal(load_checkpoint(path).describe(images), descriptors)
-    embedder = Embedder.from_checkpoint(path, "cpu")  # the index and the service load through it
-    assert embedder.model.config == model.config
+    describer = TorchDescriber.from_checkpoint(path, "cpu")  # the index and the service load through it
+    assert describer.model.config == model.config
 
 
 def test_conv_stem_reaches_the_patch_stride_with_doubling_widths():
@@ -136,7 +136,7 @@ def test_inference_checkpoint_has_no_classifiers_and_describes_the_same(tmp_path
     images = torch.randn(2, 3, 64, 64)
     assert torch.equal(loaded.describe(images), model.describe(images))
     assert torch.equal(
-        Embedder.from_checkpoint(stripped, "cpu").model.describe(images), model.describe(images)
+        TorchDescriber.from_checkpoint(stripped, "cpu").model.describe(images), model.describe(images)
     )
     with pytest.raises(RuntimeError, match="no classifier heads"):
         loaded.train()(images, images)

@@ -9,15 +9,15 @@ import pytest
 import torch
 from PIL import Image
 
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from model.asa import aggregate_parts
 from model.checkpoint import DEMO_CHECKPOINT
 from model.explain import as_json, colour, explain, panels
 
 
 @pytest.fixture(scope="module")
-def embedder() -> Embedder:
-    return Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+def describer() -> TorchDescriber:
+    return TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
 
 
 def photo(seed: int, size: int = 200) -> Image.Image:
@@ -28,8 +28,8 @@ def photo(seed: int, size: int = 200) -> Image.Image:
     return Image.fromarray(np.clip(base + rng.normal(0, 20, base.shape), 0, 255).astype(np.uint8))
 
 
-def test_the_part_maps_are_the_weights_asa_aggregates_with(embedder):
-    model, images = embedder.model, torch.stack([embedder.preprocess(photo(s)) for s in (1, 2, 3)])
+def test_the_part_maps_are_the_weights_asa_aggregates_with(describer):
+    model, images = describer.model, torch.stack([describer.preprocess(photo(s)) for s in (1, 2, 3)])
     explained = explain(model, images)
     k, grid = model.config.num_parts, model.backbone.grid
     assert explained.weights.shape == (3, k, grid, grid) and explained.grid == (grid, grid)
@@ -47,10 +47,10 @@ def test_the_part_maps_are_the_weights_asa_aggregates_with(embedder):
     assert set(explained.assignment.unique().tolist()) <= set(range(k))
 
 
-def test_panels_and_json_of_one_image(embedder):
+def test_panels_and_json_of_one_image(describer):
     image = photo(4, 180)
-    explained = explain(embedder.model, embedder.preprocess(image).unsqueeze(0))
-    k = embedder.config.num_parts
+    explained = explain(describer.model, describer.preprocess(image).unsqueeze(0))
+    k = describer.config.num_parts
     sheet = panels(image, explained)
     assert sheet.size == (180 * (k + 1), 180)
     assert np.array_equal(np.asarray(sheet)[:, :180], np.asarray(image))  # the photo itself first

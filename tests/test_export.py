@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from index.gallery import GalleryIndex
-from index.onnx_model import OnnxDescriber
+from index.onnx_describer import OnnxDescriber
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256
 from model.cli.export import main as export_main
 from model.config import ModelConfig
@@ -25,32 +25,32 @@ def region_images(region: Path, view: str) -> list[Path]:
     return sorted((region / "synth" / "test" / folder).rglob("*.jp*g"))
 
 
-def test_metadata_records_the_checkpoint_config_and_input(onnx_model, embedder):
+def test_metadata_records_the_checkpoint_config_and_input(onnx_model, describer):
     info = OnnxDescriber(onnx_model).info
     assert info.checkpoint_sha256 == file_sha256(DEMO_CHECKPOINT)
-    assert ModelConfig.model_validate(info.model_config) == embedder.config
+    assert ModelConfig.model_validate(info.model_config) == describer.config
     assert (info.img_size, info.mean, info.std) == (
-        embedder.config.img_size,
-        embedder.config.mean,
-        embedder.config.std,
+        describer.config.img_size,
+        describer.config.mean,
+        describer.config.std,
     )
-    assert info.descriptor_dim == embedder.dim and info.precision == "fp32" and info.batch_size is None
-    assert info.kmeans_rounds == embedder.config.kmeans_iters
+    assert info.descriptor_dim == describer.dim and info.precision == "fp32" and info.batch_size is None
+    assert info.kmeans_rounds == describer.config.kmeans_iters
     proto = onnx.load(str(onnx_model))
     assert [i.name for i in proto.graph.input] == ["images"] and [o.name for o in proto.graph.output] == [
         "descriptors"
     ]
 
 
-def test_descriptors_and_rankings_equal_torch_on_the_demo_region(onnx_model, embedder, region):
+def test_descriptors_and_rankings_equal_torch_on_the_demo_region(onnx_model, describer, region):
     """Every drone query of the region: fp32 descriptors within 1e-4 of torch's, the same top-1 tile."""
-    describer = OnnxDescriber(onnx_model)
-    size = embedder.config.img_size
+    exported = OnnxDescriber(onnx_model)
+    size = describer.config.img_size
     queries = [open_rgb(p, size) for p in region_images(region, "drone")]
     assert len(queries) >= 10
-    batch = torch.stack([embedder.preprocess(image) for image in queries])
-    assert np.array_equal(np.stack([describer.preprocess(image) for image in queries]), batch.numpy())
-    ours, theirs = describer.describe_arrays(batch.numpy()), embedder.describe_tensors(batch)
+    batch = torch.stack([describer.preprocess(image) for image in queries])
+    assert np.array_equal(np.stack([exported.preprocess(image) for image in queries]), batch.numpy())
+    ours, theirs = exported.describe_batch(batch.numpy()), describer.describe_batch(batch)
     assert np.abs(ours - theirs).max() <= PARITY_TOLERANCE
     index = GalleryIndex.open(region / "satellite", file_sha256(DEMO_CHECKPOINT))
     top_onnx = [hits[0].id for hits in index.search(ours, 1)]
@@ -67,16 +67,16 @@ def test_a_batch_1_graph_describes_a_batch_image_by_image(tmp_path, onnx_model, 
     images = [open_rgb(p, fixed.img_size) for p in region_images(region, "drone")[:3]]
     inputs = np.stack([fixed.preprocess(image) for image in images])
     assert (
-        np.abs(fixed.describe_arrays(inputs) - OnnxDescriber(onnx_model).describe_arrays(inputs)).max() < 1e-5
+        np.abs(fixed.describe_batch(inputs) - OnnxDescriber(onnx_model).describe_batch(inputs)).max() < 1e-5
     )
 
 
-def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model, region, embedder):
+def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model, region, describer):
     result = export_onnx(DEMO_CHECKPOINT, tmp_path / "q.onnx", dynamic_batch=True, int8=True)
     assert result.info.precision == "int8"
     fp32 = onnx.load(str(onnx_model)).graph
     quantized = set(quantized_products(onnx_model))
-    assert len(quantized) == 6 * len(embedder.model.backbone.blocks)  # the backbone's MatMuls, not the heads
+    assert len(quantized) == 6 * len(describer.model.backbone.blocks)  # the backbone's MatMuls, not the heads
     weights = {t.name: t for t in fp32.initializer}
     saved = sum(4 * np.prod(weights[n.input[1]].dims) for n in fp32.node if n.name in quantized)
     # more than half of their bytes saved: 1-byte weights (2-byte ones would save exactly half)
@@ -88,7 +88,7 @@ def test_int8_is_marked_close_and_refused_unless_asked_for(tmp_path, onnx_model,
     quantised = OnnxDescriber(result.path, allow_int8=True)
     queries = [open_rgb(p, quantised.img_size) for p in region_images(region, "drone")[:8]]
     inputs = np.stack([quantised.preprocess(image) for image in queries])
-    cosine = (quantised.describe_arrays(inputs) * OnnxDescriber(onnx_model).describe_arrays(inputs)).sum(1)
+    cosine = (quantised.describe_batch(inputs) * OnnxDescriber(onnx_model).describe_batch(inputs)).sum(1)
     assert (cosine > 0.95).all()  # unit vectors: close to the fp32 descriptor, not equal
 
 
@@ -142,9 +142,11 @@ def test_cli_writes_a_checked_model_and_reports_errors_in_one_line(tmp_path, cap
     assert export_main(["onnx", "--out", str(tmp_path / "y.onnx"), "--kmeans-rounds", "0"]) == 2
 
 
-def test_attention_is_fused_for_onnxruntime_unless_standard_ops_are_asked_for(tmp_path, onnx_model, embedder):
+def test_attention_is_fused_for_onnxruntime_unless_standard_ops_are_asked_for(
+    tmp_path, onnx_model, describer
+):
     fused = onnx.load(str(onnx_model))
-    blocks = len(embedder.model.backbone.blocks)
+    blocks = len(describer.model.backbone.blocks)
     ops = [n.op_type for n in fused.graph.node]
     assert ops.count("MultiHeadAttention") == blocks
     assert ops.count("MatMul") == 6 * blocks  # q, k, v (no Slices of a qkv tensor), proj, fc1, fc2
@@ -155,6 +157,6 @@ def test_attention_is_fused_for_onnxruntime_unless_standard_ops_are_asked_for(tm
     inputs = np.random.default_rng(2).standard_normal(
         (3, 3, standard.info.img_size, standard.info.img_size), np.float32
     )
-    ours = OnnxDescriber(standard.path).describe_arrays(inputs)
-    assert np.abs(ours - OnnxDescriber(onnx_model).describe_arrays(inputs)).max() <= PARITY_TOLERANCE
-    assert np.abs(ours - embedder.describe_tensors(torch.from_numpy(inputs))).max() <= PARITY_TOLERANCE
+    ours = OnnxDescriber(standard.path).describe_batch(inputs)
+    assert np.abs(ours - OnnxDescriber(onnx_model).describe_batch(inputs)).max() <= PARITY_TOLERANCE
+    assert np.abs(ours - describer.describe_batch(torch.from_numpy(inputs))).max() <= PARITY_TOLERANCE

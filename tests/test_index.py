@@ -18,11 +18,11 @@ from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine
 from tests.support.index import build, gallery_sources
 
 
-def test_gallery_item_finds_itself_first(synth, satellite_index, embedder):
-    index = GalleryIndex.open(satellite_index, embedder.checkpoint_sha256)
+def test_gallery_item_finds_itself_first(synth, satellite_index, describer):
+    index = GalleryIndex.open(satellite_index, describer.checkpoint_sha256)
     records = index.table.records(range(len(index)))
-    images = [load_item_image(records[i], embedder.config.img_size) for i in range(len(index))]
-    results = index.search(embedder.describe_images(images), k=3)
+    images = [load_item_image(records[i], describer.config.img_size) for i in range(len(index))]
+    results = index.search(describer.describe_images(images), k=3)
     assert [hits[0].id for hits in results] == list(range(len(index)))
     assert all(abs(hits[0].score - 1.0) < 1e-4 for hits in results)
     assert all(hits[0].score > hits[1].score for hits in results)
@@ -40,13 +40,13 @@ def test_records_carry_geotags(synth, satellite_index):
         assert record.footprint["type"] == "Polygon"
 
 
-def test_near_filter_restricts_to_radius(satellite_index, embedder):
+def test_near_filter_restricts_to_radius(satellite_index, describer):
     index = GalleryIndex.open(satellite_index)
     records = list(index.table.all_records())
     centre = records[0]
     distances = sorted(haversine_m(centre.lat, centre.lon, r.lat, r.lon) for r in records[1:])
     radius = (distances[1] + distances[2]) / 2  # the item, and the two nearest neighbours' footprints at most
-    query = embedder.describe_images([load_item_image(records[5], embedder.config.img_size)])
+    query = describer.describe_images([load_item_image(records[5], describer.config.img_size)])
     hits = index.search(query, k=12, near=Near(centre.lat, centre.lon, radius))[0]
     allowed = set(index.table.ids_near(centre.lat, centre.lon, radius))
     assert {h.id for h in hits} == allowed and 0 in allowed and len(allowed) < len(records)
@@ -173,14 +173,14 @@ def test_cli_user_errors_are_one_line(argv, message, satellite_index, synth, tmp
 
 
 @pytest.mark.parametrize("factory", ["HNSW8,Flat", "IVF8,Flat"])
-def test_near_finds_every_allowed_item_on_approximate_indexes(synth, tmp_path, embedder, factory):
+def test_near_finds_every_allowed_item_on_approximate_indexes(synth, tmp_path, describer, factory):
     build(tmp_path / "approx", gallery_sources(synth, "drone"), view="drone", factory=factory)
     index = GalleryIndex.open(tmp_path / "approx")
     records = list(index.table.all_records())
     centre = next(r for r in records if r.has_position)
     near = Near(centre.lat, centre.lon, 200.0)
     allowed = index.table.ids_near(near.lat, near.lon, near.radius_m)
-    query = embedder.describe_images([load_item_image(records[-1], embedder.config.img_size)])
+    query = describer.describe_images([load_item_image(records[-1], describer.config.img_size)])
     hits = index.search(query, k=len(records), near=near)[0]
     assert sorted(h.id for h in hits) == allowed  # all of them, whatever lists or graph the query reaches
     exact = {i: float(((index.index.reconstruct(i) - query[0]) ** 2).sum()) for i in allowed}
@@ -196,7 +196,7 @@ def test_query_with_a_file_that_is_not_an_image(satellite_index, tmp_path, capsy
 
 
 @pytest.mark.parametrize("factory", ["Flat", "HNSW8,Flat", "IVF8,Flat", "IVF4,SQ8"])
-def test_memory_mapped_index_searches_like_one_read_into_memory(synth, tmp_path, embedder, factory):
+def test_memory_mapped_index_searches_like_one_read_into_memory(synth, tmp_path, describer, factory):
     out = tmp_path / "index"
     build(out, gallery_sources(synth, "drone"), view="drone", factory=factory)
     read, mapped = GalleryIndex.open(out, mmap=False), GalleryIndex.open(out)
@@ -204,7 +204,7 @@ def test_memory_mapped_index_searches_like_one_read_into_memory(synth, tmp_path,
     if maps.exists():  # Linux: the file backs the mapped index's memory, not a copy
         assert str((out / "index.faiss").resolve()) in maps.read_text()
     records = list(read.table.all_records())
-    queries = embedder.describe_images([load_item_image(r, embedder.config.img_size) for r in records[:4]])
+    queries = describer.describe_images([load_item_image(r, describer.config.img_size) for r in records[:4]])
     centre = next(r for r in records if r.has_position)
     for near in (None, Near(centre.lat, centre.lon, 300.0)):
         expected, got = read.search(queries, k=5, near=near), mapped.search(queries, k=5, near=near)

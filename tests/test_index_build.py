@@ -22,7 +22,7 @@ from index.build.options import BuildOptions
 from index.build.plan import plan_hash, work_directory
 from index.build.runner import build_index
 from index.cli import main as index_main
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from index.gallery import GalleryIndex
 from index.sources import Sources
 from model.checkpoint import DEMO_CHECKPOINT
@@ -135,8 +135,8 @@ RESUME_OPTIONS = BuildOptions(view="drone", workers=0, batch_size=2, partition_s
 
 def plant_finished_partition(out: Path, sources: Sources) -> None:
     """A "finished" partition 0 (vectors all 7.0, recognisable) in the work folder of building `out`."""
-    embedder = Embedder.from_checkpoint(DEMO_CHECKPOINT, "cpu")
-    work = work_directory(out.resolve(), plan_hash(sources.records(), embedder, RESUME_OPTIONS))
+    describer = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    work = work_directory(out.resolve(), plan_hash(sources.records(), describer, RESUME_OPTIONS))
     work.mkdir(parents=True)
     marker = np.full((4, 1536), 7.0, dtype=np.float32)
     np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))

@@ -1,4 +1,4 @@
-"""index.embed: the embedder preprocesses as its checkpoint records (size, mean, std); so does the build."""
+"""index.torch_describer: preprocessing as the checkpoint records it (size, mean, std); so does the build."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.runner import build_index
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from index.sources import Sources
 from model.checkpoint import save_checkpoint
 from model.config import ModelConfig
@@ -31,10 +31,10 @@ def checkpoint(path: Path, config: ModelConfig) -> Path:
 
 
 @pytest.fixture(scope="module")
-def embedders(tmp_path_factory) -> tuple[Embedder, Embedder]:
+def describers(tmp_path_factory) -> tuple[TorchDescriber, TorchDescriber]:
     folder = tmp_path_factory.mktemp("checkpoints")
-    default = Embedder.from_checkpoint(checkpoint(folder / "default.safetensors", CONFIG))
-    custom = Embedder.from_checkpoint(checkpoint(folder / "custom.safetensors", CUSTOM))
+    default = TorchDescriber.from_checkpoint(checkpoint(folder / "default.safetensors", CONFIG))
+    custom = TorchDescriber.from_checkpoint(checkpoint(folder / "custom.safetensors", CUSTOM))
     return default, custom
 
 
@@ -43,8 +43,8 @@ def noise(seed: int, size: tuple[int, int] = (45, 37)) -> Image.Image:
     return Image.fromarray(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8))
 
 
-def test_preprocess_uses_the_checkpoints_normalisation(embedders):
-    default, custom = embedders
+def test_preprocess_uses_the_checkpoints_normalisation(describers):
+    default, custom = describers
     image = noise(0)
     assert (custom.config.mean, custom.config.std) == (CUSTOM.mean, CUSTOM.std)
     assert torch.equal(default.preprocess(image), EvalTransform(SIZE)(image))
@@ -55,16 +55,16 @@ def test_preprocess_uses_the_checkpoints_normalisation(embedders):
     assert torch.equal(custom.preprocess(decoded), custom.preprocess(image))  # no second resampling
 
 
-def test_descriptors_follow_the_preprocessing(embedders):
-    default, custom = embedders
+def test_descriptors_follow_the_preprocessing(describers):
+    default, custom = describers
     images = [noise(1), noise(2)]
-    expected = custom.describe_tensors(torch.stack([custom.preprocess(i) for i in images]))
+    expected = custom.describe_batch(torch.stack([custom.preprocess(i) for i in images]))
     np.testing.assert_array_equal(custom.describe_images(images), expected)
     assert not np.allclose(custom.describe_images(images), default.describe_images(images))
 
 
-def test_index_build_embeds_with_the_checkpoints_normalisation(embedders, tmp_path):
-    _, custom = embedders
+def test_index_build_embeds_with_the_checkpoints_normalisation(describers, tmp_path):
+    _, custom = describers
     gallery = tmp_path / "gallery"
     for n in range(3):
         (gallery / f"{n:04d}").mkdir(parents=True)

@@ -25,7 +25,7 @@ def build(out: Path, sources: Sources, view: str) -> GalleryIndex:
     return GalleryIndex.open(out)
 
 
-def test_geotiff_gallery_localizes_its_own_tiles(tmp_path, embedder):
+def test_geotiff_gallery_localizes_its_own_tiles(tmp_path, describer):
     rasters = [
         shared_path("geotiff/lausanne_1091-322_00.tif"),
         shared_path("geotiff/denver_hro_2014_0.15m.tif"),
@@ -39,10 +39,10 @@ def test_geotiff_gallery_localizes_its_own_tiles(tmp_path, embedder):
     ]
     probes = [0, len(stored) // 2, len(stored) - 1]  # a Lausanne tile, one in the middle, a Denver tile
     images = [read_tile(stored[i].path, stored[i].window) for i in probes]
-    results = index.search(embedder.describe_images(images), k=3)
+    results = index.search(describer.describe_images(images), k=3)
     assert [hits[0].id for hits in results] == probes
     first = stored[0]
-    near = index.search(embedder.describe_images(images[:1]), k=50, near=Near(first.lat, first.lon, 30.0))[0]
+    near = index.search(describer.describe_images(images[:1]), k=50, near=Near(first.lat, first.lon, 30.0))[0]
     assert near and all(h.record.path == first.path for h in near)  # Denver is 8,000 km away
 
 
@@ -55,7 +55,7 @@ def test_alpha_raster_skips_nodata_tiles(tmp_path):
     assert all(r.extra["nodata"] <= 0.5 for r in index.table.all_records())
 
 
-def test_flight_records_index_with_and_without_positions(tmp_path, embedder):
+def test_flight_records_index_with_and_without_positions(tmp_path, describer):
     keio = shared_path("drone/keio")
     flight = tmp_path / "flight"
     flight.mkdir()
@@ -69,7 +69,7 @@ def test_flight_records_index_with_and_without_positions(tmp_path, embedder):
     assert [r.name for r in records] == ["IMG_2312.JPG", "IMG_2314.JPG", "IMG_9999.JPG"]
     assert all(r.has_position and r.timestamp and r.flight == "flight" for r in records[:2])
     assert not records[2].has_position  # kept, with a null position
-    query = embedder.describe_images([open_rgb(flight / "IMG_2314.JPG")])
+    query = describer.describe_images([open_rgb(flight / "IMG_2314.JPG")])
     assert index.search(query, k=1)[0][0].record.name == "IMG_2314.JPG"
 
 

@@ -1,11 +1,11 @@
-"""index.kalman: the constant-velocity smoother through fixes of mixed quality."""
+"""locate.kalman: the constant-velocity smoother through fixes of mixed quality."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from index.kalman import kalman_track
+from locate.kalman import kalman_track
 
 DT = 3.0
 
@@ -69,7 +69,7 @@ def test_bad_inputs_are_refused():
 
 
 def test_a_wrong_start_is_abandoned_when_fixes_keep_disagreeing_with_it():
-    from index.kalman import REINIT_AFTER, KalmanFilter
+    from locate.kalman import REINIT_AFTER, KalmanFilter
 
     path = turning_path(12)
     kf = KalmanFilter()
@@ -86,7 +86,7 @@ def test_a_track_on_a_minority_of_stray_fixes_goes_back_to_the_majority():
     """Every third fix from elsewhere (500 m off, consistent with one another) and a wrong start on them:
     the right fixes are rejected two at a time, each run broken by an accepted stray one; the majority
     rule still restarts the track on the right ones, and from then on the stray fixes are gated out."""
-    from index.kalman import KalmanFilter
+    from locate.kalman import KalmanFilter
 
     path = turning_path(30)
     stray = [t % 3 == 2 for t in range(30)]

@@ -1,4 +1,4 @@
-"""index.refine and index.geotiff.read_ground: a query placed in metres by verification against the
+"""locate.refine and index.geotiff.read_ground: a query placed in metres by verification against the
 gallery's own pixels, on a real orthophoto (../shared/data/geotiff)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from PIL import Image
 from pyproj import Geod
 
 from index.geotiff import GeoTiffError, plan_tiles, read_ground
-from index.refine import reference_of, refine_candidates
+from locate.refine import reference_of, refine_candidates
 from tests.support.shared_data import shared_path
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")

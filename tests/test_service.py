@@ -242,8 +242,8 @@ def test_multipart_problems(client):
 
 
 def test_unexpected_error_is_a_500_problem_and_the_server_goes_on(client, region):
-    embedder = client.app.state.loaded.embedder
-    real = embedder.describe_tensors
+    describer = client.app.state.loaded.describer
+    real = describer.describe_batch
     calls = []
 
     def fail_once(batch):
@@ -252,13 +252,13 @@ def test_unexpected_error_is_a_500_problem_and_the_server_goes_on(client, region
             raise RuntimeError("secret internal detail")
         return real(batch)
 
-    embedder.describe_tensors = fail_once
+    describer.describe_batch = fail_once
     try:
         body = assert_problem(client.post("/localize", content=drone_photo(region).read_bytes()), 500)
         assert "secret" not in json.dumps(body)
         assert client.post("/localize", content=drone_photo(region).read_bytes()).status_code == 200
     finally:
-        del embedder.describe_tensors
+        del describer.describe_batch
 
 
 # --- throughput and back-pressure ---------------------------------------------------------------------------
@@ -288,14 +288,14 @@ def test_concurrent_requests_are_batched_with_the_same_answers(region):
 
 
 def slow_inference(client: TestClient, seconds: float) -> None:
-    embedder = client.app.state.loaded.embedder
-    real = embedder.describe_tensors
+    describer = client.app.state.loaded.describer
+    real = describer.describe_batch
 
     def slow(batch):
         time.sleep(seconds)
         return real(batch)
 
-    embedder.describe_tensors = slow
+    describer.describe_batch = slow
 
 
 def test_full_queue_answers_503_with_retry_after(region):
@@ -378,7 +378,7 @@ def test_unexpected_errors_are_counted(region):
         def boom(batch):
             raise RuntimeError("kaput")
 
-        c.app.state.loaded.embedder.describe_tensors = boom
+        c.app.state.loaded.describer.describe_batch = boom
         response = c.post("/localize", content=drone_photo(region).read_bytes())
         assert_problem(response, 500)
         assert 'asa_requests_total{endpoint="/localize",status="500"} 1.0' in c.get("/metrics").text

@@ -29,7 +29,7 @@ def test_explain_answers_a_panel_per_part_as_png(client, region):
     answer = client.post("/explain", content=photo)
     assert answer.status_code == 200 and answer.headers["content-type"] == "image/png"
     sheet = Image.open(io.BytesIO(answer.content))
-    parts = client.app.state.loaded.embedder.config.num_parts
+    parts = client.app.state.loaded.describer.config.num_parts
     assert abs(sheet.size[0] - side[0] * (parts + 1)) <= parts + 1 and abs(sheet.size[1] - side[1]) <= 1
     one = Image.open(io.BytesIO(client.post("/explain", params={"part": "1"}, content=photo).content))
     assert abs(one.size[0] - 2 * side[0]) <= 2  # the image and that part's overlay
@@ -39,7 +39,7 @@ def test_explain_json_gives_the_raw_grids(client, region):
     answer = client.post("/explain", params={"format": "json"}, content=drone_photo(region).read_bytes())
     assert answer.status_code == 200
     body = answer.json()
-    config = client.app.state.loaded.embedder.config
+    config = client.app.state.loaded.describer.config
     side = config.img_size // 16
     assert body["grid"] == [side, side] and body["parts"] == config.num_parts
     assert len(body["weights"]) == config.num_parts and len(body["weights"][0]) == side

@@ -1,4 +1,4 @@
-"""index.verify: SIFT + RANSAC homography of a query against an orthophoto window (OpenCV)."""
+"""locate.verify: SIFT + RANSAC homography of a query against an orthophoto window (OpenCV)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import rasterio
 
-from index.verify import MIN_INLIERS, verify
+from locate.verify import MIN_INLIERS, verify
 from tests.support.shared_data import shared_path
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")

@@ -18,16 +18,16 @@ from index.store import TRAINED_FILE, Manifest, read_manifest
 
 def assemble_index(run: BuildRun, records: list[GalleryRecord], vectors: np.ndarray) -> Manifest:
     """Train (if needed), fill, measure and write the index into a temporary sibling, then publish it."""
-    options, embedder = run.options, run.embedder
+    options, describer = run.options, run.describer
     index, trained, train_vectors = _filled_index(vectors, options)
     params, recall = tune_search_params(index, vectors)
     if recall is None and options.factory != "Flat":
         recall = measure_recall(index, RecallSample.draw(vectors), params)
     manifest = Manifest(
         view=options.view,
-        checkpoint_sha256=embedder.checkpoint_sha256,
-        model=embedder.config.model_dump(mode="json"),
-        flip=embedder.flip,
+        checkpoint_sha256=describer.checkpoint_sha256,
+        model=describer.config.model_dump(mode="json"),
+        flip=describer.flip,
         dim=int(vectors.shape[1]),
         factory=options.factory,
         search_params=params,

@@ -13,8 +13,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from index.build.plan import BuildRun, Partitions
+from index.errors import SourceError
 from index.records import GalleryRecord
-from index.sources import SourceError, load_item_image
+from index.sources import load_item_image
 from model.images import DECODE_ERRORS
 from model.runtime import worker_init_for
 from model.transforms import EvalTransform
@@ -78,7 +79,7 @@ def embed_partitions(run: BuildRun) -> None:
     if not todo:
         return
     loader = DataLoader(
-        ItemImages(run.records, run.embedder.transform),
+        ItemImages(run.records, run.describer.transform),
         batch_sampler=PartitionBatches(partitions, todo, run.options.batch_size),
         num_workers=run.options.workers,
         persistent_workers=False,
@@ -95,7 +96,7 @@ def embed_partitions(run: BuildRun) -> None:
     )
     for images, positions, ok in loader:
         p = int(positions[0]) // partitions.size
-        chunk = (run.embedder.describe_tensors(images), positions.numpy(), ok.numpy())
+        chunk = (run.describer.describe_batch(images), positions.numpy(), ok.numpy())
         pending.setdefault(p, []).append(chunk)
         bar.update(len(positions))
         done = sum(len(chunk[1]) for chunk in pending[p])

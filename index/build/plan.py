@@ -12,12 +12,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from index.build.options import BuildOptions
-from index.embed import Embedder
+from index.errors import IndexFormatError
 from index.faiss_index import auto_factory, check_sample_size, new_index
 from index.publish import check_replaceable
 from index.records import GalleryRecord
 from index.sources import Sources
-from index.store import TRAINED_FILE, IndexFormatError, read_manifest
+from index.store import TRAINED_FILE, read_manifest
+from index.torch_describer import TorchDescriber
 from model.runtime import Processes
 
 
@@ -41,7 +42,7 @@ class BuildRun:
 
     out: Path  # the index directory to publish
     records: list[GalleryRecord]
-    embedder: Embedder
+    describer: TorchDescriber
     options: BuildOptions  # with "auto" resolved to a factory string
     work: Path  # the embedded partitions, kept until the index is published
     processes: Processes
@@ -66,14 +67,14 @@ def plan_build(
 ) -> BuildRun:
     """The run, with all that can be checked before embedding checked, and its work folder created."""
     check_replaceable(out)  # before any work: never embed for minutes, then refuse
-    embedder = Embedder.from_checkpoint(checkpoint, processes.device)
+    describer = TorchDescriber.from_checkpoint(checkpoint, processes.device)
     if options.trained_from is not None:
-        check_trained_from(options.trained_from, embedder)
+        check_trained_from(options.trained_from, describer)
     records = sources.records()
-    options = _resolve_factory(options, len(records), embedder.dim)
-    work = work_directory(out, plan_hash(records, embedder, options))
+    options = _resolve_factory(options, len(records), describer.dim)
+    work = work_directory(out, plan_hash(records, describer, options))
     work.mkdir(parents=True, exist_ok=True)
-    return BuildRun(out, records, embedder, options, work, processes, sources.describe(), progress, started)
+    return BuildRun(out, records, describer, options, work, processes, sources.describe(), progress, started)
 
 
 def _resolve_factory(options: BuildOptions, count: int, dim: int) -> BuildOptions:
@@ -85,25 +86,25 @@ def _resolve_factory(options: BuildOptions, count: int, dim: int) -> BuildOption
     return options
 
 
-def check_trained_from(source: Path, embedder: Embedder) -> None:
+def check_trained_from(source: Path, describer: TorchDescriber) -> None:
     """The index whose trained quantizer a shard reuses must have one, and fit this model."""
     manifest = read_manifest(source)
     if not (source / TRAINED_FILE).is_file():
         raise IndexFormatError(
             f"--trained-from {source}: a {manifest.factory} index has no trained quantizer"
         )
-    if manifest.dim != embedder.dim or manifest.checkpoint_sha256 != embedder.checkpoint_sha256:
+    if manifest.dim != describer.dim or manifest.checkpoint_sha256 != describer.checkpoint_sha256:
         raise IndexFormatError(f"--trained-from {source}: built with another checkpoint or dimension")
 
 
-def plan_hash(records: list[GalleryRecord], embedder: Embedder, options: BuildOptions) -> str:
+def plan_hash(records: list[GalleryRecord], describer: TorchDescriber, options: BuildOptions) -> str:
     """Identifies the work: same records (files unchanged), checkpoint, preprocessing and partitioning ->
     same partitions. A file rewritten under its old name changes the plan: no stale partition is reused."""
     digest = hashlib.sha256()
     header = [
-        embedder.checkpoint_sha256,
-        embedder.flip,
-        embedder.config.img_size,
+        describer.checkpoint_sha256,
+        describer.flip,
+        describer.config.img_size,
         options.partition_size,
         options.batch_size,
     ]

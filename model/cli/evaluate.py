@@ -10,10 +10,10 @@ from pathlib import Path
 from model.evaluate import (
     GALLERY_DESCRIPTIONS,
     GALLERY_PROTOCOLS,
-    METRE_THRESHOLDS,
     METRIC_KEYS,
     evaluate_checkpoint,
 )
+from model.metres import METRE_THRESHOLDS
 
 
 def format_table(results: dict[str, dict[str, float | int | str]]) -> str:
@@ -73,9 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
-    from model.checkpoint import CheckpointError
-    from model.data import DatasetError
-    from model.geotags import GeotagError
+    from model.errors import CheckpointError, DatasetError, GeotagError
 
     try:
         results = evaluate_checkpoint(

@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 from PIL import Image, UnidentifiedImageError
 
-from model.checkpoint import DEMO_CHECKPOINT, CheckpointError, load_checkpoint
+from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint
+from model.errors import CheckpointError
 from model.explain import as_json, explain, panels
 from model.images import open_rgb
 from model.transforms import EvalTransform

@@ -11,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.checkpoint import DEMO_CHECKPOINT, CheckpointError
+from model.checkpoint import DEMO_CHECKPOINT
+from model.errors import CheckpointError
 from model.export import DEFAULT_OPSET, FIXED_BATCH, OPSETS, PARITY_TOLERANCE, ExportError, export_onnx
 
 PROG = "asa-export"

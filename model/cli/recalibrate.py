@@ -9,9 +9,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
-from model.data import DatasetError
-from model.train import ConfigError, load_config, recalibrate_for_epoch, training_dataset
+from model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from model.errors import CheckpointError, ConfigError, DatasetError
+from model.train import load_config, recalibrate_for_epoch, training_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:

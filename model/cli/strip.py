@@ -12,7 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
+from model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
+from model.errors import CheckpointError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,10 +7,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from model.checkpoint import CheckpointError
-from model.data import DatasetError
+from model.errors import CheckpointError, ConfigError, DatasetError
 from model.runtime import stop_processes
-from model.train import ConfigError, load_config, train
+from model.train import load_config, train
 
 
 def build_parser() -> argparse.ArgumentParser:

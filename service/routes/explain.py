@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from PIL import Image
 
-from index.embed import Embedder
+from index.torch_describer import TorchDescriber
 from model.explain import as_json, explain, panels
 from service.auth import API_KEY_REQUIRED
 from service.dependencies import LoadedDep, SettingsDep
@@ -39,21 +39,21 @@ router = APIRouter(tags=["explain"], dependencies=[API_KEY_REQUIRED])
 async def explain_image(
     request: Request, loaded: LoadedDep, settings: SettingsDep, part: Part = "all", format: Format = "png"
 ) -> Response:
-    if not isinstance(loaded.embedder, Embedder):
+    if not isinstance(loaded.describer, TorchDescriber):
         raise Problem(501, "Not available", "heat-maps need the network itself: serve with --runtime torch")
-    parts = loaded.embedder.config.num_parts
+    parts = loaded.describer.config.num_parts
     chosen = None if part == "all" else int(part)
     if chosen is not None and chosen >= parts:
         raise Problem(422, "Invalid request", f"part must be all or in 0..{parts - 1}, got {chosen}")
     data = await image_bytes(request, settings.max_body_bytes)
     tensor, pixels, _, _ = await prepare(loaded, loaded.satellite, data, None, PANEL_SIDE)
-    model, device = loaded.embedder.model, loaded.embedder.device
+    model, device = loaded.describer.model, loaded.describer.device
     loop = asyncio.get_running_loop()
     explained = await loop.run_in_executor(
         loaded.batcher.executor, explain, model, tensor.unsqueeze(0).to(device)
     )
     if format == "json":
-        body = as_json(explained) | {"parts": parts, "strategy": loaded.embedder.config.strategy}
+        body = as_json(explained) | {"parts": parts, "strategy": loaded.describer.config.strategy}
         if chosen is not None:
             body["weights"] = [body["weights"][chosen]]
         return JSONResponse(body)

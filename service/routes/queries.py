@@ -17,11 +17,11 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 
 from index.errors import IndexConfigError
-from index.features import feature_collection
 from index.gallery import GalleryIndex, Near
+from index.geojson import feature_collection
 from index.geotiff import footprint_of
-from index.refine import refine_candidates
-from index.verify import require_opencv
+from locate.refine import refine_candidates
+from locate.verify import require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
@@ -202,7 +202,7 @@ async def prepare(
     (for verification), the ids the prior allows (None: all) and the seconds spent decoding and
     preprocessing. While this runs the batcher may wait for it (`announce`)."""
     loop = asyncio.get_running_loop()
-    size = loaded.embedder.config.img_size
+    size = loaded.describer.img_size
     pixels = None
     with loaded.batcher.announce():
         t0 = time.perf_counter()
@@ -213,7 +213,7 @@ async def prepare(
                 loaded.decoder, decode_upload_pair, data, loaded.limits, size, keep_side
             )
         t1 = time.perf_counter()
-        tensor = await loop.run_in_executor(loaded.decoder, loaded.embedder.preprocess, image)
+        tensor = await loop.run_in_executor(loaded.decoder, loaded.describer.preprocess, image)
         t2 = time.perf_counter()
         # the prior's R*Tree lookup and distance test run here, off the single inference thread
         allowed = None

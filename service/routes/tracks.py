@@ -1,4 +1,4 @@
-"""Live tracks: a flight localized frame by frame (`index.live`), as a GPS substitute.
+"""Live tracks: a flight localized frame by frame (`locate.live`), as a GPS substitute.
 
 `POST /tracks` opens one; `POST /tracks/{id}/frames` folds in a frame (image body; optional time,
 altitude, heading, pitch) and answers the filtered position as a GeoJSON Point Feature with its radius and
@@ -17,8 +17,8 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 from fastapi import Path as PathParam
 
-from index.errors import IndexConfigError
-from index.live import LiveFix, LiveTrack
+from index.errors import FlightRecordError
+from locate.live import LiveFix, LiveTrack
 from service.auth import API_KEY_REQUIRED, CallerDep
 from service.dependencies import LoadedDep, SettingsDep
 from service.lifecycle import Loaded
@@ -149,7 +149,7 @@ async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float,
     loop = asyncio.get_running_loop()
     try:
         return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at, move)
-    except IndexConfigError as exc:  # a frame time before the previous one's
+    except FlightRecordError as exc:  # a frame time before the previous one's
         raise Problem(422, "Invalid request", str(exc)) from None
 
 

@@ -13,10 +13,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pyproj import Geod, Transformer
+
+from locate.plane import local_plane
 
 R95 = math.sqrt(-2 * math.log(0.05) / 2)  # radius of 95% mass of a 2-D Gaussian, per sqrt(E[d^2])
-GEOD = Geod(ellps="WGS84")
 TEMPERATURES = np.geomspace(1e-3, 1.0, 61)  # the calibration grid of softmax temperatures (cosine units)
 # The demo model's, in cosine units: fitted by bench/tracking.py on flights over its first training world
 # (0.0447); fit one for another model or gallery on a flight with ground truth (asa-track --fit-temperature).
@@ -38,15 +38,6 @@ def posterior(scores: np.ndarray, temperature: float) -> np.ndarray:
     z = np.asarray(scores, dtype=np.float64) / temperature
     z = np.exp(z - z.max(axis=-1, keepdims=True))
     return z / z.sum(axis=-1, keepdims=True)
-
-
-def local_plane(lat: float, lon: float) -> tuple[Transformer, Transformer]:
-    """Forward (lon, lat -> x, y metres) and inverse transformers of the plane centred on (lat, lon)."""
-    aeqd = f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +datum=WGS84 +units=m +no_defs"
-    return (
-        Transformer.from_crs("EPSG:4326", aeqd, always_xy=True),
-        Transformer.from_crs(aeqd, "EPSG:4326", always_xy=True),
-    )
 
 
 def weighted_position(
@@ -82,44 +73,3 @@ def calibrate_temperature(scores: np.ndarray, truth: np.ndarray) -> float:
     rows = np.arange(len(truth))
     likelihood = [np.log(posterior(scores, t)[rows, truth] + 1e-300).mean() for t in TEMPERATURES]
     return float(TEMPERATURES[int(np.argmax(likelihood))])
-
-
-def camera_position(
-    lat: float, lon: float, altitude_m: float, heading_deg: float, pitch_deg: float
-) -> tuple[float, float]:
-    """Where a camera stands (lat, lon) that sees the ground point (lat, lon) at its image centre from
-    `altitude_m` above the ground, looking along `heading_deg` (clockwise from north), `pitch_deg` below
-    the horizon (90: straight down): `altitude / tan(pitch)` metres back along the heading."""
-    if not (altitude_m >= 0 and 0 < pitch_deg <= 90):
-        raise ValueError("need altitude_m >= 0 and 0 < pitch_deg <= 90")
-    back_m = altitude_m / math.tan(math.radians(pitch_deg)) if pitch_deg < 90 else 0.0
-    lon2, lat2, _ = GEOD.fwd(lon, lat, (heading_deg + 180.0) % 360.0, back_m)
-    return float(lat2), float(lon2)
-
-
-class Plane:
-    """A local azimuthal-equidistant plane (metres) around a set of positions [N, 2] (lat, lon), and
-    those positions in it (`states`, [N, 2] east, north)."""
-
-    def __init__(self, latlon: np.ndarray) -> None:
-        self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
-        self.states = self.from_latlon(latlon)
-
-    @property
-    def spacing_m(self) -> float:
-        """The median distance from a position to its nearest other one (the gallery's stride); 0 for one."""
-        if len(self.states) < 2:
-            return 0.0
-        sample = self.states[:: max(1, len(self.states) // 500)]  # 500 positions are enough for a median
-        d = np.linalg.norm(sample[:, None, :] - self.states[None, :, :], axis=2)
-        d[d == 0] = np.inf
-        return float(np.median(d.min(axis=1)))
-
-    def from_latlon(self, latlon: np.ndarray) -> np.ndarray:
-        """[n, 2] (lat, lon) -> [n, 2] (east, north) metres."""
-        return np.stack(self._forward.transform(latlon[:, 1], latlon[:, 0]), axis=1)
-
-    def to_latlon(self, points: np.ndarray) -> np.ndarray:
-        """[n, 2] (east, north) metres -> [n, 2] (lat, lon)."""
-        lon, lat = self._inverse.transform(points[:, 0], points[:, 1])
-        return np.stack([np.asarray(lat), np.asarray(lon)], axis=1)

@@ -1,22 +1,28 @@
-"""An exported descriptor model (`asa-export onnx`) run by onnxruntime: images in, descriptors out, with
-the preprocessing its metadata records. Torch-free: `asa-edge` runs on it, and `asa-serve --runtime
-onnxruntime` wraps it (`index.embed.OnnxEmbedder`)."""
+"""`OnnxDescriber`: an exported descriptor model (`asa-export onnx`) run by onnxruntime, the
+`index.describer.Describer` of `asa-edge` and `asa-serve --runtime onnxruntime`: images in, descriptors
+out, with the preprocessing its metadata records. Torch-free. `checkpoint_sha256` is the exported
+checkpoint's (from the ONNX metadata), so indexes built with that checkpoint match."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 from PIL import Image
 
+from index.describer import Runtime
+from model.errors import OnnxModelError
 from model.images import model_input
-from model.onnx_format import INPUT_NAME, OUTPUT_NAME, ExportedModel, OnnxModelError
+from model.onnx_format import INPUT_NAME, OUTPUT_NAME, ExportedModel
 
 
 class OnnxDescriber:
     """One onnxruntime session over an exported model; safe to call from one thread at a time per batch."""
+
+    runtime: Runtime = "onnxruntime"
 
     def __init__(
         self,
@@ -46,6 +52,18 @@ class OnnxDescriber:
             )
 
     @property
+    def checkpoint_sha256(self) -> str:
+        return self.info.checkpoint_sha256
+
+    @property
+    def flip(self) -> bool:
+        return self.info.flip
+
+    @property
+    def model_config(self) -> dict[str, Any]:
+        return dict(self.info.model_config)
+
+    @property
     def dim(self) -> int:
         return self.info.descriptor_dim
 
@@ -57,10 +75,12 @@ class OnnxDescriber:
         """One image as the model's input [3, S, S] (the preprocessing of `EvalTransform`, bit for bit)."""
         return model_input(image, self.info.img_size, self.info.mean, self.info.std)
 
-    def describe_arrays(self, batch: np.ndarray) -> np.ndarray:
-        """[B, 3, S, S] inputs -> [B, dim] float32 descriptors; a model exported without --dynamic-batch
-        (batch 1) runs image by image."""
-        batch = np.ascontiguousarray(batch, dtype=np.float32)
+    def describe_batch(self, inputs: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
+        """[B, 3, S, S] inputs (or a sequence of [3, S, S]) -> [B, dim] float32 descriptors; a model
+        exported without --dynamic-batch (batch 1) runs image by image."""
+        if isinstance(inputs, list | tuple):
+            inputs = np.stack(inputs) if inputs else np.zeros((0, 3, self.img_size, self.img_size))
+        batch = np.ascontiguousarray(inputs, dtype=np.float32)
         if self.info.batch_size is None:
             return self._run(batch)
         if not len(batch):
@@ -70,7 +90,7 @@ class OnnxDescriber:
     def describe_images(self, images: Sequence[Image.Image]) -> np.ndarray:
         if not images:
             return np.zeros((0, self.dim), np.float32)
-        return self.describe_arrays(np.stack([self.preprocess(image) for image in images]))
+        return self.describe_batch([self.preprocess(image) for image in images])
 
     def _run(self, batch: np.ndarray) -> np.ndarray:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: batch})[0]

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from index.locate import DEFAULT_TEMPERATURE
+from locate.posterior import DEFAULT_TEMPERATURE
 from model.checkpoint import DEMO_CHECKPOINT
+from model.errors import exit_code_of
+from model.metres import metre_errors
 
 PROG = "asa-track"
 
@@ -48,20 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+ESTIMATES = ("per_frame", "refined", "fused")
+
+
 def run(args: argparse.Namespace) -> int:
-    from index.embed import Embedder
     from index.errors import IndexConfigError
-    from index.gallery import GalleryIndex
-    from index.track import MotionModel
-    from index.tracking import (
-        FrameVerifier,
-        error_metrics,
-        fit_temperature,
-        frame_scores,
-        read_flight,
-        track_flight,
-    )
-    from index.verify import require_opencv
+    from locate.verify import require_opencv
 
     if args.fit_temperature and args.truth is None:
         raise IndexConfigError("--fit-temperature needs --truth")
@@ -69,46 +63,49 @@ def run(args: argparse.Namespace) -> int:
         raise IndexConfigError("need --temperature > 0, --top-k >= 1 and --frame-interval-s > 0")
     if args.refine:
         require_opencv()
-    flight = read_flight(args.flight, args.truth, args.frame_interval_s)
-    embedder = Embedder.from_checkpoint(args.checkpoint, args.device)
-    index = GalleryIndex.open(args.index, embedder.checkpoint_sha256)
-    try:
-        states = frame_scores(embedder, index, flight)
-        temperature = args.temperature
-        if args.fit_temperature:
-            temperature = fit_temperature(states.scores, states.latlon, flight.truth, args.top_k)
-        motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
-        verifier = FrameVerifier(index, flight, states) if args.refine else None
-        estimates = track_flight(
-            states.latlon,
-            states.scores,
-            flight.times_s,
-            temperature,
-            motion,
-            args.top_k,
-            verifier,
-            flight.displacements,
-        )
-    finally:
-        index.close()
+    flight, temperature, estimates, verifier, latlon = _track(args)
     report = {"temperature": temperature, "refine": args.refine, "frames": _frames(flight, estimates)}
     if verifier is not None:
-        report["verification"] = _verification(estimates, verifier, states.latlon, flight.truth)
+        report["verification"] = _verification(estimates, verifier, latlon, flight.truth)
         print(_verification_line(report["verification"]))
     if flight.truth is not None:
-        report["metrics"] = {
-            name: error_metrics(estimates[name], flight.truth) for name in ("per_frame", "refined", "fused")
-        }
+        report["metrics"] = {name: metre_errors(estimates[name], flight.truth) for name in ESTIMATES}
         for name, row in report["metrics"].items():
             print(
                 f"{name:<10} median {row['median_m']:7.1f} m  mean {row['mean_m']:7.1f} m  "
-                f"p95 {row['p95_m']:7.1f} m  within 25 m {row['within_25m']:5.1f}%  "
-                f"50 m {row['within_50m']:5.1f}%"
+                f"p95 {row['p95_m']:7.1f} m  within 25 m {row['MA@25m']:5.1f}%  "
+                f"50 m {row['MA@50m']:5.1f}%"
             )
     print(f"{len(flight.paths)} frames, temperature {temperature:g}", file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     return 0
+
+
+def _track(args: argparse.Namespace):
+    """The flight read, described and tracked: (flight, temperature, estimates, verifier, states' lat/lon)."""
+    from index.gallery import GalleryIndex
+    from index.torch_describer import TorchDescriber
+    from locate.flight import FrameVerifier, fit_temperature, frame_scores, read_frames, track_flight
+    from locate.grid import MotionModel
+
+    flight = read_frames(args.flight, args.truth, args.frame_interval_s)
+    describer = TorchDescriber.from_checkpoint(args.checkpoint, args.device)
+    index = GalleryIndex.open(args.index, describer.checkpoint_sha256)
+    try:
+        scored = frame_scores(describer, index, flight)
+    finally:
+        index.close()
+    temperature = args.temperature
+    if args.fit_temperature:
+        temperature = fit_temperature(scored.scores, scored.latlon, flight.truth, args.top_k)
+    motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
+    verifier = FrameVerifier(flight, scored.states) if args.refine else None
+    estimates = track_flight(
+        scored.latlon, scored.scores, flight.times_s, temperature, motion, args.top_k, verifier,
+        flight.displacements,
+    )  # fmt: skip
+    return flight, temperature, estimates, verifier, scored.latlon
 
 
 def _frames(flight, estimates: dict[str, np.ndarray]) -> list[dict]:
@@ -139,7 +136,7 @@ def _verification(estimates: dict[str, np.ndarray], verifier, latlon: np.ndarray
         "successes": verifier.successes,
     }
     if truth is not None:
-        from index.tracking import recall_at_1
+        from locate.flight import recall_at_1
 
         out["recall_at_1"] = recall_at_1(estimates["top1"], latlon, truth)
         out["recall_at_1_reranked"] = recall_at_1(estimates["reranked_top1"], latlon, truth)
@@ -157,14 +154,8 @@ def _verification_line(v: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from index.errors import USER_ERRORS
-
     args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except USER_ERRORS as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of(PROG, lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -94,7 +94,7 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Features:
+class LocalFeatures:
     """An image's SIFT keypoints ([n, 2] pixel positions) and descriptors ([n, 128]), and its size:
     computed once for a query verified against several references."""
 
@@ -104,21 +104,21 @@ class Features:
     height: int
 
 
-def features(image: np.ndarray | Features) -> Features:
-    """SIFT features of an RGB (or grey) uint8 image (a `Features` passes through)."""
-    if isinstance(image, Features):
+def local_features(image: np.ndarray | LocalFeatures) -> LocalFeatures:
+    """SIFT features of an RGB (or grey) uint8 image (a `LocalFeatures` passes through)."""
+    if isinstance(image, LocalFeatures):
         return image
     cv2 = _cv2()
     image = np.asarray(image)
     keypoints, descriptors = cv2.SIFT_create(nfeatures=MAX_FEATURES).detectAndCompute(_grey(image), None)
     points = np.float32([k.pt for k in keypoints]).reshape(-1, 2)
-    return Features(points, descriptors, image.shape[1], image.shape[0])
+    return LocalFeatures(points, descriptors, image.shape[1], image.shape[0])
 
 
-def verify(query: np.ndarray | Features, reference: np.ndarray | Features) -> Verification:
+def verify(query: np.ndarray | LocalFeatures, reference: np.ndarray | LocalFeatures) -> Verification:
     """Match a query (an RGB or grey uint8 image, or its `features`) against a reference orthophoto."""
     cv2 = _cv2()
-    q, r = features(query), features(reference)
+    q, r = local_features(query), local_features(reference)
     if q.descriptors is None or r.descriptors is None or len(q.points) < 4 or len(r.points) < 4:
         return Verification(0, 0, None, q.width, q.height)
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(q.descriptors, r.descriptors, k=2)

@@ -1,4 +1,4 @@
-"""index.locate: the posterior over candidates, its weighted centre in metres, and its temperature fit."""
+"""locate.posterior: the posterior over candidates, its weighted centre in metres, and its temperature fit."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from index.locate import R95, TEMPERATURES, calibrate_temperature, posterior, weighted_position
+from locate.posterior import R95, TEMPERATURES, calibrate_temperature, posterior, weighted_position
 
 GEOD = Geod(ellps="WGS84")
 LAT0, LON0 = 46.52, 6.63  # Lausanne
@@ -87,7 +87,7 @@ def test_calibration_recovers_the_temperature_that_generated_the_answers():
 def test_the_camera_stands_back_along_its_heading_as_the_synthetic_flights_record(tmp_path):
     import csv
 
-    from index.locate import camera_position
+    from locate.plane import camera_position
     from synth.cli import main as synth_main
 
     args = ["--out", str(tmp_path), "--seed", "3", "--train-locations", "0", "--test-locations", "1"]

@@ -1,4 +1,4 @@
-"""A position inside the retrieved tiles: geometric verification (`index.verify`) of the query against the
+"""A position inside the retrieved tiles: geometric verification (`locate.verify`) of the query against the
 gallery's own pixels, and the answer it gives in metres.
 
 References (`GroundPatch`: pixels and where each lies):
@@ -21,13 +21,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image
 from rasterio.transform import Affine
 
 from index.geotiff import GroundPatch, read_ground
-from index.locate import R95, local_plane, posterior, weighted_position
 from index.records import GalleryRecord
-from index.verify import Features, features, verify
+from locate.plane import local_plane
+from locate.posterior import R95, posterior, weighted_position
+from locate.verify import LocalFeatures, local_features, verify
+from model.images import open_rgb
 
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
@@ -68,10 +69,10 @@ def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: floa
     return reference_of(record)
 
 
-def verified_fix(query: np.ndarray | Features, reference: GroundPatch) -> VerifiedFix | None:
+def verified_fix(query: np.ndarray | LocalFeatures, reference: GroundPatch) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
-    falls on the reference. `query`: an image or its `index.verify.features`."""
-    query = features(query)
+    falls on the reference. `query`: an image or its `locate.verify.local_features`."""
+    query = local_features(query)
     result = verify(query, reference.image)
     if not result.succeeded:
         return None
@@ -84,7 +85,7 @@ def verified_fix(query: np.ndarray | Features, reference: GroundPatch) -> Verifi
 
 
 def refine_candidates(
-    query: np.ndarray | Features,
+    query: np.ndarray | LocalFeatures,
     records: Sequence[GalleryRecord],
     scores: Sequence[float],
     temperature: float,
@@ -100,7 +101,7 @@ def refine_candidates(
         reference = reference_of(record)
         if reference is None:
             continue
-        query_features = query_features or features(query)
+        query_features = query_features or local_features(query)
         if (found := verified_fix(query_features, reference)) is not None:
             fixes[i] = found
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
@@ -130,7 +131,7 @@ class GalleryVerifier:
         self.seconds = 0.0  # spent verifying (candidates and around positions)
 
     def candidates(
-        self, image: np.ndarray | Features, order: Sequence[int], scores: np.ndarray, temperature: float
+        self, image: np.ndarray | LocalFeatures, order: Sequence[int], scores: np.ndarray, temperature: float
     ) -> Refinement:
         """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
         started = time.perf_counter()
@@ -139,7 +140,7 @@ class GalleryVerifier:
         self.seconds += time.perf_counter() - started
         return result
 
-    def around(self, image: np.ndarray | Features, lat: float, lon: float) -> VerifiedFix | None:
+    def around(self, image: np.ndarray | LocalFeatures, lat: float, lon: float) -> VerifiedFix | None:
         """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon)."""
         started = time.perf_counter()
         nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # degrees: only nearby
@@ -158,7 +159,7 @@ def _geotiff_window(record: GalleryRecord) -> GroundPatch:
 
 
 def _north_up_tile(record: GalleryRecord) -> GroundPatch:
-    image = np.asarray(Image.open(record.path).convert("RGB"))
+    image = np.asarray(open_rgb(record.path))
     forward, inverse = local_plane(float(record.lat), float(record.lon))
     ring = np.asarray(record.footprint["coordinates"][0], dtype=np.float64)
     x, y = forward.transform(ring[:, 0], ring[:, 1])

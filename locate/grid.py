@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from index.locate import R95, posterior
+from locate.posterior import R95, posterior
 
 CUTOFF_SIGMAS = 6.0  # a step reaches states within its reach plus this many sigma_m
 RADIUS_STEP_M = 25.0  # cached neighbourhoods are kept for radii rounded up to this

@@ -2,8 +2,8 @@
 plane (metres), online (`KalmanFilter`, a live track) or with Rauch-Tung-Striebel smoothing for a recorded
 flight (`kalman_track`).
 
-The grid filter (`index.track`) is robust but coarse: its states are the gallery's tile centres. Verified
-fixes (`index.verify`) are metre-accurate but come for only some frames. This filter takes both, each with
+The grid filter (`locate.grid`) is robust but coarse: its states are the gallery's tile centres. Verified
+fixes (`locate.verify`) are metre-accurate but come for only some frames. This filter takes both, each with
 its own standard deviation, and interpolates between them along the motion; its covariance gives each
 frame's radius. A fix farther than `GATE_SIGMA` standard deviations from the prediction is left out, so one
 bad fix cannot drag the track; when `REINIT_AFTER` of the last `REINIT_WINDOW` fixes were left out, the
@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from index.locate import R95
+from locate.posterior import R95
 
 GATE_SIGMA = 4.0  # a fix farther than this many predicted standard deviations is an outlier
 REINIT_AFTER = 3  # gated fixes among the last REINIT_WINDOW after which the filter restarts from the latest

@@ -1,4 +1,4 @@
-"""index.track: the grid filter on scripted score sequences (outliers, a gap, smoothing, boundedness)."""
+"""locate.grid: the grid filter on scripted score sequences (outliers, a gap, smoothing, boundedness)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from index.track import MotionModel, TrackFilter, Transition, point_evidence, smooth
+from locate.grid import MotionModel, TrackFilter, Transition, point_evidence, smooth
 
 STRIDE, SPEED, DT = 35.0, 10.0, 3.0
 GRID = np.arange(-490, 491, STRIDE)

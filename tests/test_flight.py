@@ -1,4 +1,4 @@
-"""index.tracking and `asa-track`: a recorded flight localized per frame, refined and fused, in metres."""
+"""locate.flight and `asa-track`: a recorded flight localized per frame, refined and fused, in metres."""
 
 from __future__ import annotations
 
@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 from pyproj import Geod
 
-from index.errors import IndexConfigError
-from index.locate import DEFAULT_TEMPERATURE
-from index.track import MotionModel
-from index.track_cli import main as track_main
-from index.tracking import error_metrics, read_flight, track_flight
+from index.errors import FlightRecordError
+from locate.cli.track import main as track_main
+from locate.flight import read_frames, track_flight
+from locate.grid import MotionModel
+from locate.posterior import DEFAULT_TEMPERATURE
+from model.errors import PosesError
+from model.metres import metre_errors
 from tests.support.flights import flight_world
 
 GEOD = Geod(ellps="WGS84")
@@ -27,14 +29,13 @@ def moved(lat: float, lon: float, east: float, north: float) -> tuple[float, flo
     return lat2, lon2
 
 
-def test_error_metrics_in_metres():
+def test_metre_errors_of_estimates():
     truth = np.array([[LAT0, LON0]] * 4)
     estimates = np.array([moved(LAT0, LON0, 0, d) for d in (10, 20, 40, 100)])
-    metrics = error_metrics(estimates, truth)
-    assert metrics["frames"] == 4
+    metrics = metre_errors(estimates, truth)
     assert metrics["median_m"] == pytest.approx(30, abs=0.01)
     assert metrics["mean_m"] == pytest.approx(42.5, abs=0.01)
-    assert (metrics["within_25m"], metrics["within_50m"]) == (50.0, 75.0)
+    assert (metrics["MA@25m"], metrics["MA@50m"]) == (50.0, 75.0)
     assert 40 < metrics["p95_m"] <= 100
 
 
@@ -52,20 +53,20 @@ def write_flight(folder: Path, names: list[str], times: list[float] | None) -> N
 
 def test_a_flight_folder_gives_its_frames_in_order_with_times_and_truth(tmp_path):
     write_flight(tmp_path / "f", ["frame-0002.jpeg", "frame-0001.jpeg", "notes.txt"], None)
-    flight = read_flight(tmp_path / "f", frame_interval_s=2.0)
+    flight = read_frames(tmp_path / "f", frame_interval_s=2.0)
     assert [p.name for p in flight.paths] == ["frame-0001.jpeg", "frame-0002.jpeg"]
     assert flight.times_s.tolist() == [0.0, 2.0] and flight.truth is None
     write_flight(tmp_path / "g", ["a.jpg", "b.jpg"], [0.0, 3.5])
-    flight = read_flight(tmp_path / "g", tmp_path / "g" / "poses.csv")
+    flight = read_frames(tmp_path / "g", tmp_path / "g" / "poses.csv")
     assert flight.times_s.tolist() == [0.0, 3.5] and flight.truth.shape == (2, 2)
     (tmp_path / "g" / "c.jpg").write_bytes(b"")
-    with pytest.raises(IndexConfigError, match=r"no pose for c\.jpg"):
-        read_flight(tmp_path / "g")
-    with pytest.raises(IndexConfigError, match="not a folder"):
-        read_flight(tmp_path / "f" / "missing")
+    with pytest.raises(PosesError, match=r"no pose for c\.jpg"):
+        read_frames(tmp_path / "g")
+    with pytest.raises(FlightRecordError, match="not a folder"):
+        read_frames(tmp_path / "f" / "missing")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(IndexConfigError, match=r"no \.jpg"):
-        read_flight(tmp_path / "empty")
+    with pytest.raises(FlightRecordError, match=r"no \.jpg"):
+        read_frames(tmp_path / "empty")
 
 
 def test_fusing_scripted_scores_beats_the_top1_tile():
@@ -81,7 +82,7 @@ def test_fusing_scripted_scores_beats_the_top1_tile():
         scores.append(0.6 + 0.25 * np.exp(-((d / 60) ** 2)) + rng.normal(0, 0.03, len(d)))
     truth = np.array([moved(LAT0, LON0, pe, pn) for pe, pn in path])
     estimates = track_flight(latlon, np.array(scores), np.arange(30) * 3.0, 0.02, MotionModel(15.0))
-    per_frame, fused = (error_metrics(estimates[k], truth) for k in ("per_frame", "fused"))
+    per_frame, fused = (metre_errors(estimates[k], truth) for k in ("per_frame", "fused"))
     assert fused["median_m"] < per_frame["median_m"] and fused["p95_m"] < per_frame["p95_m"] / 2
     assert estimates["fused_radius_m"].shape == estimates["refined_radius_m"].shape == (30,)
 
@@ -117,7 +118,7 @@ def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
     assert report["refine"] and report["verification"]["fused_verified_percent"] >= 40  # 2 of 5 frames
     assert report["verification"]["recall_at_1_reranked"] >= report["verification"]["recall_at_1"]
     metrics = report["metrics"]
-    assert metrics["fused"]["median_m"] < 10 and metrics["fused"]["within_50m"] == 100
+    assert metrics["fused"]["median_m"] < 10 and metrics["fused"]["MA@50m"] == 100
     assert metrics["refined"]["mean_m"] <= metrics["per_frame"]["mean_m"]
     assert all("verified" in frame["fused"] for frame in report["frames"])
 
@@ -132,11 +133,11 @@ def test_frame_times_come_from_exif_when_no_pose_table_gives_them(tmp_path):
         exif = Image.Exif()
         exif.get_ifd(0x8769).update({0x9003: stamp, 0x9291: sub})
         Image.new("RGB", (32, 24), (90, 120, 30)).save(folder / f"f{k}.jpg", exif=exif)
-    assert read_flight(folder).times_s == pytest.approx([0.0, 3.5, 5.75])
+    assert read_frames(folder).times_s == pytest.approx([0.0, 3.5, 5.75])
     exif = Image.Exif()
     exif.get_ifd(0x8769).update({0x9003: "2026:12:15 06:29:00"})  # a frame before the first
     Image.new("RGB", (32, 24)).save(folder / "f3.jpg", exif=exif)
-    assert read_flight(folder, frame_interval_s=2.0).times_s.tolist() == [0.0, 2.0, 4.0, 6.0]  # file order
+    assert read_frames(folder, frame_interval_s=2.0).times_s.tolist() == [0.0, 2.0, 4.0, 6.0]  # file order
 
 
 def test_autopilot_displacements_carry_the_track_through_frames_that_match_nothing():
@@ -151,6 +152,6 @@ def test_autopilot_displacements_carry_the_track_through_frames_that_match_nothi
     moves = [None] + [tuple(step) for step in np.diff(path, axis=0)]
     truth = np.array([moved(LAT0, LON0, e, n) for e, n in path])
     args = (latlon, np.array(scores), np.arange(12) * 3.0, 0.02, MotionModel(15.0))
-    blind = error_metrics(track_flight(*args)["fused"], truth)
-    guided = error_metrics(track_flight(*args, displacements=moves)["fused"], truth)
+    blind = metre_errors(track_flight(*args)["fused"], truth)
+    guided = metre_errors(track_flight(*args, displacements=moves)["fused"], truth)
     assert guided["p95_m"] < 40 and guided["mean_m"] < blind["mean_m"] / 2, (guided, blind)

@@ -1,9 +1,10 @@
-"""A live flight, one frame at a time (the service's `/tracks`): the online grid filter (`index.track`),
-each frame verified where the filter expects it (`index.refine`), and a forward Kalman filter
-(`index.kalman`) through the recent fixes for a position in metres.
+"""A live flight, one frame at a time (the service's `/tracks`): the online grid filter (`locate.grid`),
+each frame verified where the filter expects it (`locate.refine`), and a forward Kalman filter
+(`locate.kalman`) through the recent fixes for a position in metres.
 
 Per frame:
-1. scores of the frame's descriptor against every positioned gallery item (`LiveGallery`, loaded once);
+1. scores of the frame's descriptor against every positioned gallery item (`locate.states.GalleryStates`,
+   loaded once per gallery and shared by its tracks);
 2. verification: around the filter's prediction when it is sure enough (`PREDICTION_RADIUS_M`), else
    against the frame's own top candidates; a verified fix becomes sharp evidence for the grid filter;
 3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
@@ -18,35 +19,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from index.errors import IndexConfigError
-from index.gallery import GalleryIndex
-from index.kalman import KalmanFilter, grid_fix_sigma
-from index.locate import Plane
-from index.records import GalleryRecord
-from index.refine import VERIFIED_SIGMA_M, GalleryVerifier
-from index.track import MotionModel, TrackFilter, Transition, point_evidence
-from index.tracking import STATE_SIGMA_M, gallery_states
-from index.verify import features
+from index.errors import FlightRecordError
+from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
+from locate.kalman import KalmanFilter, grid_fix_sigma
+from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier
+from locate.states import STATE_SIGMA_M, GalleryStates
+from locate.verify import local_features
 
 PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
-
-
-class LiveGallery:
-    """What every live track shares: the positioned gallery items, their vectors and a verifier."""
-
-    def __init__(self, index: GalleryIndex) -> None:
-        ids, latlon, vectors = gallery_states(index)
-        self.ids, self.latlon, self.vectors = ids, latlon, np.ascontiguousarray(vectors, dtype=np.float32)
-        self.plane = Plane(latlon)
-        self.spacing_m = self.plane.spacing_m
-        self.records: dict[int, GalleryRecord] = index.table.records([int(i) for i in ids])
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def verifier(self) -> GalleryVerifier:
-        return GalleryVerifier(self.records, self.ids, self.latlon)
 
 
 @dataclass(frozen=True)
@@ -67,7 +48,7 @@ class LiveTrack:
 
     def __init__(
         self,
-        gallery: LiveGallery,
+        gallery: GalleryStates,
         motion: MotionModel,
         temperature: float,
         max_frames: int,
@@ -77,7 +58,7 @@ class LiveTrack:
         """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs)."""
         self.gallery, self.motion, self.top_k = gallery, motion, top_k
         self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
-        self.verifier = gallery.verifier()
+        self.verifier = GalleryVerifier(gallery.records, gallery.ids, gallery.latlon)
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self.kalman = KalmanFilter()
         self.frames = 0
@@ -97,9 +78,9 @@ class LiveTrack:
         when the autopilot reports it, its (east, north) displacement in metres since the previous frame."""
         last = self.last_time_s
         if last is not None and time_s < last:
-            raise IndexConfigError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
+            raise FlightRecordError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
         dt = None if last is None else time_s - last
-        scores = self.gallery.vectors @ np.asarray(descriptor, dtype=np.float32)
+        scores = self.gallery.scores(descriptor)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
         move = displacement if self.frames else None
         point = self._verify(image, scores, order, dt, move) if image is not None else None
@@ -133,7 +114,7 @@ class LiveTrack:
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
-        image = features(image)  # once, for both attempts
+        image = local_features(image)  # once, for both attempts
         if self.kalman.x is not None and dt is not None:
             ahead, radius = self.kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:
@@ -143,8 +124,8 @@ class LiveTrack:
                 lat, lon = plane.to_latlon(ahead[None])[0]
                 found = self.verifier.around(image, float(lat), float(lon))
                 if found is not None:
-                    return plane.from_latlon(np.array([[found.lat, found.lon]]))[0]
+                    return plane.point(found.lat, found.lon)
         refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.filter.temperature)
         if not refined.verified:
             return None
-        return plane.from_latlon(np.array([[refined.lat, refined.lon]]))[0]
+        return plane.point(refined.lat, refined.lon)
