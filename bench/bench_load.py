@@ -78,7 +78,7 @@ class Server:
             [
                 sys.executable,
                 "-m",
-                "service.cli",
+                "service.cli.serve",
                 "--checkpoint",
                 str(checkpoint),
                 "--satellite-index",

@@ -222,7 +222,7 @@ def accuracy(checkpoint: Path, folder: Path, root: Path, threads: int) -> dict[s
 # inline: `common.proc_memory_mb` comes with torch, which the edge must not load.
 EDGE_PEAK = (
     "import sys\n"
-    "from edge.cli import main\n"
+    "from edge.cli.edge import main\n"
     "status = main(sys.argv[1:])\n"
     "hwm = [line for line in open('/proc/self/status') if line.startswith('VmHWM:')][0]\n"
     "print(int(hwm.split()[1]) / 1024, file=sys.stderr)\n"

@@ -93,7 +93,7 @@ def synth_set(work: Path, name: str, size: int, train: int, test: int, distracto
             "--distractors",
             str(distractors),
         ]
-        command = [PYTHON, "-m", "synth.cli", "--out", str(out), "--seed", "3", *counts, "--views", "2",
+        command = [PYTHON, "-m", "synth.cli.synth", "--out", str(out), "--seed", "3", *counts, "--views", "2",
                    "--size", str(size), "--quiet", "--overwrite"]  # fmt: skip
         done = run(command, 240)
         if done.returncode != 0:
@@ -148,8 +148,8 @@ def serve_batching(work: Path, seconds: float = 20.0, concurrency: int = 16, dev
     region = synth_set(work, "region", 160, train=0, test=30, distractors=20)
     index = work / "index-satellite"
     if not (index / "manifest.json").is_file():
-        command = [PYTHON, "-m", "index.cli", "build", "--view", "satellite", "--out", str(index), "--device",
-                   device, "--images", str(region / "test" / "gallery_satellite"), "--geotags",
+        command = [PYTHON, "-m", "index.cli.index", "build", "--view", "satellite", "--out", str(index),
+                   "--device", device, "--images", str(region / "test" / "gallery_satellite"), "--geotags",
                    str(region / "geotags.csv")]  # fmt: skip
         done = run(command, 240)
         if done.returncode != 0:

@@ -34,7 +34,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from index.cli import main as index_main  # noqa: E402
+from index.cli.index import main as index_main  # noqa: E402
 from index.gallery import GalleryIndex  # noqa: E402
 from index.store import haversine_m  # noqa: E402
 from index.torch_describer import TorchDescriber  # noqa: E402
@@ -52,7 +52,7 @@ from locate.states import GalleryStates  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
 from model.metres import metre_errors  # noqa: E402
 from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
-from synth.cli import main as synth_main  # noqa: E402
+from synth.cli.synth import main as synth_main  # noqa: E402
 
 ESTIMATES = ("per_frame", "refined", "fused")
 STRANGER_M = 300.0

@@ -135,7 +135,8 @@ def test_a_cycle_through_an_import_inside_a_function_is_found(tmp_path):
     (tmp_path / "pkg" / "__init__.py").write_text("")
     (tmp_path / "pkg" / "a.py").write_text("from pkg.b import helper\n")
     (tmp_path / "pkg" / "b.py").write_text("def helper():\n    from pkg import a\n    return a\n")
-    (tmp_path / "pkg" / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import pkg.a\n")
+    guarded = "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import pkg.a\n"
+    (tmp_path / "pkg" / "c.py").write_text(guarded)
     (tmp_path / "pkg" / "d.py").write_text("import pkg.c\n")
     graph = module_graph(tmp_path, "pkg")
     assert graph["pkg.a"] == {"pkg.b"} and graph["pkg.b"] == {"pkg.a"} and graph["pkg.c"] == set()
@@ -149,7 +150,7 @@ def test_a_cycle_through_an_import_inside_a_function_is_found(tmp_path):
     [
         "import locate.verify",
         "import index.errors, model.errors, model.poses, model.metres, index.describer",
-        "from edge.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
+        "from edge.cli.edge import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
     ],
 )
 def test_torch_free_modules_load_no_torch(code):

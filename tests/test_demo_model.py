@@ -6,7 +6,7 @@ import torch
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint
 from model.cli.evaluate import main as eval_main
-from synth.cli import main as synth_main
+from synth.cli.synth import main as synth_main
 
 
 def test_demo_checkpoint_loads_with_the_documented_config():

@@ -26,7 +26,7 @@ def run(*args: str) -> None:
 def test_demo_localizes_held_out_views(tmp_path):
     region = tmp_path / "region"
     run(
-        "synth.cli",
+        "synth.cli.synth",
         "--out",
         str(region),
         "--seed",
@@ -44,7 +44,7 @@ def test_demo_localizes_held_out_views(tmp_path):
         "--quiet",
     )
     run(
-        "index.cli",
+        "index.cli.index",
         "build",
         "--view",
         "satellite",

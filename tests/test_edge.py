@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from index.cli import main as index_main
+from index.cli.index import main as index_main
 from index.store import haversine_m
 from model.export import export_onnx
 from tests.support import REPO
@@ -24,7 +24,7 @@ BLOCKED = ("torch", "fastapi", "uvicorn", "safetensors", "pydantic_settings", "y
 NO_TORCH = (
     "import sys\n"
     f"sys.modules.update(dict.fromkeys({BLOCKED!r}))\n"
-    "from edge.cli import main\n"
+    "from edge.cli.edge import main\n"
     "raise SystemExit(main(sys.argv[1:]))\n"
 )
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from index.cli import main as index_main
+from index.cli.index import main as index_main
 from index.gallery import GalleryIndex, Near
 from index.records import GalleryRecord
 from index.sources import load_item_image

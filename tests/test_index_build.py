@@ -21,10 +21,10 @@ from PIL import Image
 from index.build.options import BuildOptions
 from index.build.plan import plan_hash, work_directory
 from index.build.runner import build_index
-from index.cli import main as index_main
-from index.torch_describer import TorchDescriber
+from index.cli.index import main as index_main
 from index.gallery import GalleryIndex
 from index.sources import Sources
+from index.torch_describer import TorchDescriber
 from model.checkpoint import DEMO_CHECKPOINT
 from tests.support import REPO
 from tests.support.index import build, gallery_sources, names_of, vectors_of
@@ -71,7 +71,7 @@ def cli_build(out: Path, gallery: Path, geotags: Path, *extra: str) -> list[str]
     return [
         sys.executable,
         "-m",
-        "index.cli",
+        "index.cli.index",
         "build",
         "--out",
         str(out),

@@ -12,8 +12,8 @@ from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.runner import build_index
-from index.torch_describer import TorchDescriber
 from index.sources import Sources
+from index.torch_describer import TorchDescriber
 from model.checkpoint import save_checkpoint
 from model.config import ModelConfig
 from model.images import open_rgb

@@ -10,7 +10,7 @@ from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.runner import build_index
-from index.cli import main as index_main
+from index.cli.index import main as index_main
 from index.gallery import GalleryIndex, Near
 from index.geotiff import plan_tiles, read_tile
 from index.sources import GeoTiffOptions, Sources, image_folder_records

@@ -4,7 +4,7 @@ import json
 
 from model.cli.evaluate import main as eval_main
 from model.cli.train import main as train_main
-from synth.cli import main as synth_main
+from synth.cli.synth import main as synth_main
 from tests.support import REPO
 
 

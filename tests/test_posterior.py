@@ -88,7 +88,7 @@ def test_the_camera_stands_back_along_its_heading_as_the_synthetic_flights_recor
     import csv
 
     from locate.plane import camera_position
-    from synth.cli import main as synth_main
+    from synth.cli.synth import main as synth_main
 
     args = ["--out", str(tmp_path), "--seed", "3", "--train-locations", "0", "--test-locations", "1"]
     args += ["--distractors", "0", "--views", "1", "--size", "48", "--quiet", "--workers", "1"]

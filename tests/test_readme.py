@@ -9,13 +9,13 @@ import shlex
 
 import pytest
 
-from edge.cli import build_parser as edge_parser
-from index.cli import build_parser as index_parser
+from edge.cli.edge import build_parser as edge_parser
+from index.cli.index import build_parser as index_parser
 from model.cli.evaluate import build_parser as eval_parser
 from model.cli.export import build_parser as export_parser
 from model.cli.train import build_parser as train_parser
-from service.cli import build_parser as serve_parser
-from synth.cli import build_parser as synth_parser
+from service.cli.serve import build_parser as serve_parser
+from synth.cli.synth import build_parser as synth_parser
 from tests.support import REPO
 
 PARSERS = {
@@ -27,7 +27,7 @@ PARSERS = {
     "asa-export": export_parser,
     "asa-edge": edge_parser,
 }
-MODULES = {"index.cli": "asa-index", "model.cli.train": "asa-train", "service.cli": "asa-serve"}
+MODULES = {"index.cli.index": "asa-index", "model.cli.train": "asa-train", "service.cli.serve": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
 
 

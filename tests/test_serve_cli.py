@@ -11,7 +11,7 @@ import torch
 from model.checkpoint import DEMO_CHECKPOINT, save_checkpoint
 from model.config import ModelConfig
 from model.network import ASANet
-from service.cli import build_parser, main, settings_from
+from service.cli.serve import build_parser, main, settings_from
 from service.settings import env_reference
 from tests.support import REPO
 from tests.support.region import drone_photo

@@ -9,7 +9,7 @@ import re
 import pytest
 
 from service.app import app_from_environment
-from service.cli import export
+from service.cli.serve import export
 from service.settings import ServiceSettings, env_reference
 from tests.support import REPO
 from tests.support.service import settings

@@ -16,7 +16,7 @@ from pyproj import Geod, Transformer
 
 from model.data import TEST_SPLITS, University1652Test, University1652Train
 from synth import TILE_FOOTPRINT_M, SynthConfig, drone_views, load_world, render_view, satellite_view
-from synth.cli import main
+from synth.cli.synth import main
 from tests.support import REPO
 from tests.support.shared_data import SHARED_DATA
 
@@ -315,7 +315,7 @@ def test_geotiff_tiles_show_the_raster(tmp_path):
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "synth.cli", *args]
+    cmd = [sys.executable, "-m", "synth.cli.synth", *args]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=120)
 
 

@@ -14,7 +14,7 @@ import rasterio.warp
 from PIL import Image
 from rasterio.windows import Window
 
-from synth.cli import main as synth_main
+from synth.cli.synth import main as synth_main
 
 SIZE = 160  # 0.875 m per pixel, 140 m tiles
 

@@ -14,7 +14,7 @@ import pytest
 
 from model.poses import COLUMNS as POSE_COLUMNS
 from synth.camera import heading_camera
-from synth.cli import main as synth_main
+from synth.cli.synth import main as synth_main
 from synth.flight import FOV_DEG, TURN_RADIUS_M, FlightSpec
 from synth.geo import WGS84, LocalFrame
 

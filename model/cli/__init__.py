@@ -1,2 +1,3 @@
-"""The `asa-train` and `asa-eval` commands: argument parsing, printing and exit codes around the library
-modules model/train.py and model/evaluate.py."""
+"""The model's command lines, one module per command (the project's convention: `PACKAGE/cli/COMMAND.py`
+with `build_parser` and `main`): `asa-train`, `asa-eval`, `asa-explain`, `asa-export`, and
+`python -m model.cli.strip` / `python -m model.cli.recalibrate`."""

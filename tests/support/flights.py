@@ -8,8 +8,8 @@ from pathlib import Path
 
 def flight_world(root: Path, *flight_args: str, size: int = 128, stride_m: float = 140) -> Path:
     """ROOT/set (asa-synth with `flight_args`, its world as set/w.tif) and ROOT/index; returns ROOT."""
-    from index.cli import main as index_main
-    from synth.cli import main as synth_main
+    from index.cli.index import main as index_main
+    from synth.cli.synth import main as synth_main
 
     world = root / "set" / "w.tif"
     args = ["--out", str(root / "set"), "--seed", "13", "--train-locations", "0", "--test-locations", "1"]

@@ -39,7 +39,7 @@ def start_serve(*args: str, env: dict[str, str] | None = None) -> tuple[subproce
     port = free_port()
     environ = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
     job = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "--port", str(port), "--log-level", "warning", *args],
+        [sys.executable, "-m", "service.cli.serve", "--port", str(port), "--log-level", "warning", *args],
         env=environ,
         cwd=REPO,
         stdout=subprocess.DEVNULL,

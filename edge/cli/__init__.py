@@ -1,0 +1,1 @@
+"""The on-board command line (`PACKAGE/cli/COMMAND.py`): `asa-edge` (`edge.cli.edge`), torch-free."""

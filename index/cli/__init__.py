@@ -1,0 +1,1 @@
+"""The index's command line (`PACKAGE/cli/COMMAND.py`): `asa-index` (`index.cli.index`)."""
