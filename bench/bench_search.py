@@ -272,14 +272,7 @@ def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]],
     coarse, truth = None, {}
     for name in order:
         if name == "hnsw" and n > args.skip_hnsw_above:
-            estimate = hnsw_estimate(previous[:-1], n)
-            reason = f"N > --skip-hnsw-above {args.skip_hnsw_above}"
-            if estimate is not None:
-                reason += (
-                    f"; build estimated at {estimate / 60:.0f} min (N log N from the largest build here)"
-                )
-            size["skipped"].append({"config": name, "reason": reason})
-            print(f"skip {name}: {reason}", flush=True)
+            skip_hnsw(size, previous[:-1], n, args.skip_hnsw_above)
             continue
         factory, rows = sweeps(name, nlist, args.pq_m)
         refine = name == "ivfpq" and "ivfpqr" in args.configs
@@ -291,30 +284,33 @@ def bench_size(n: int, args: argparse.Namespace, previous: list[dict[str, Any]],
         groups = [(name, factory, base, rows)]
         if refine:  # the same trained IVF-PQ, its vectors also kept in full for re-ranking
             groups.append(("ivfpqr", f"{factory},RFlat", index, sweeps("ivfpqr", nlist, args.pq_m)[1]))
-        for config, label_factory, searched, config_rows in groups:
-            nbytes = serialized_bytes(searched)
-            print(
-                f"  {label_factory} built in {times['build_s']:.1f}s, {nbytes / n:.1f} bytes/vector",
-                flush=True,
-            )
-            for label, params in config_rows:
-                size["rows"].append(
-                    measure(
-                        size,
-                        truth,
-                        (config, label_factory, label),
-                        params,
-                        searched,
-                        times,
-                        nbytes,
-                        data,
-                        args,
-                    )
-                )
-                save()
+        for group in groups:
+            measure_group(size, truth, group, times, data, args, save)
         del index, base, groups
         gc.collect()
     return size
+
+
+def skip_hnsw(size: dict[str, Any], built: list[dict[str, Any]], n: int, limit: int) -> None:
+    """Record (and say) that HNSW is not built at this N, with the build time it would take."""
+    estimate = hnsw_estimate(built, n)
+    reason = f"N > --skip-hnsw-above {limit}"
+    if estimate is not None:
+        reason += f"; build estimated at {estimate / 60:.0f} min (N log N from the largest build here)"
+    size["skipped"].append({"config": "hnsw", "reason": reason})
+    print(f"skip hnsw: {reason}", flush=True)
+
+
+def measure_group(size, truth, group, times, data, args, save: Callable) -> None:
+    """Every parameter row of one built index (config, factory, index, rows), saved after each."""
+    config, label_factory, searched, config_rows = group
+    nbytes = serialized_bytes(searched)
+    per_vector = nbytes / size["n"]
+    print(f"  {label_factory} built in {times['build_s']:.1f}s, {per_vector:.1f} bytes/vector", flush=True)
+    for label, params in config_rows:
+        names = (config, label_factory, label)
+        size["rows"].append(measure(size, truth, names, params, searched, times, nbytes, data, args))
+        save()
 
 
 def measure(size, truth, names, params, index, times, nbytes, data, args) -> dict[str, Any]:
@@ -387,7 +383,7 @@ def recommendation(size: dict[str, Any], target: float) -> dict[str, Any] | None
     }
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="10000,100000,1000000")
     parser.add_argument("--dim", type=int, default=1536)
@@ -411,6 +407,11 @@ def main() -> None:
     parser.add_argument("--budget", type=float, default=2.0, help="seconds per timing before repeats stop")
     parser.add_argument("--target", type=float, default=0.95, help="recall@10 the recommendation must reach")
     parser.add_argument("--out", type=Path, default=Path("bench/results/search.json"))
+    return parser
+
+
+def main() -> None:
+    parser = build_parser()
     args = parser.parse_args()
     args.configs = [c.strip() for c in args.configs.split(",") if c.strip()]
     unknown = set(args.configs) - set(CONFIGS)

@@ -55,6 +55,7 @@ from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
 from synth.cli.synth import main as synth_main  # noqa: E402
 
 ESTIMATES = ("per_frame", "refined", "fused")
+CONDITIONS = ("oblique", "nadir", "outliers")
 STRANGER_M = 300.0
 
 
@@ -205,7 +206,7 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, required=True, help="folder for the generated sets and indexes")
     parser.add_argument("--flights", type=int, default=4)
@@ -216,37 +217,45 @@ def main() -> int:
     )
     parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT)
     parser.add_argument("--json", type=Path)
-    parser.add_argument("--only", action="append", choices=("oblique", "nadir", "outliers"))
+    parser.add_argument("--only", action="append", choices=CONDITIONS)
     parser.add_argument("--limit", type=int, default=0, help="the first N flights per condition (0: all)")
+    return parser
+
+
+def run_conditions(args: argparse.Namespace, describer: TorchDescriber, temperature: float) -> dict:
+    """{condition: {flight: row}} for the conditions asked for (`--only`), building the sets as needed."""
+    wanted = set(args.only or CONDITIONS)
+    roots = {"oblique": args.work / "oblique", "nadir": args.work / "nadir"}
+    indexes = {
+        name: make_set(roots[name], args.seed, args.flights, args.frame_size, pitch, args.checkpoint)
+        for name, pitch in (("oblique", 45.0), ("nadir", 90.0))
+    }
+    conditions: dict[str, dict] = {c: {} for c in CONDITIONS if c in wanted}
+    for condition in ("oblique", "nadir"):
+        if condition not in wanted:
+            continue
+        for folder in sorted((roots[condition] / "flights").iterdir())[: args.limit or None]:
+            row = run_flight(describer, indexes[condition], folder, temperature)
+            conditions[condition][folder.name] = row
+            fused, live = json.dumps(row["metrics"]["fused"]), json.dumps(row["live"])
+            print(condition, folder.name, fused, "live", live)
+    if "outliers" in wanted:
+        outliers = strangers_flight(roots["oblique"])
+        conditions["outliers"]["flight-01"] = run_flight(describer, indexes["oblique"], outliers, temperature)
+    return conditions
+
+
+def main() -> int:
+    parser = build_parser()
     args = parser.parse_args()
-    wanted = set(args.only or ("oblique", "nadir", "outliers"))
     if args.flights < 2:
         parser.error("--flights must be >= 2 (the outlier flight borrows frames of another flight)")
-    oblique = args.work / "oblique"
-    nadir = args.work / "nadir"
-    indexes = {
-        "oblique": make_set(oblique, args.seed, args.flights, args.frame_size, 45.0, args.checkpoint),
-        "nadir": make_set(nadir, args.seed, args.flights, args.frame_size, 90.0, args.checkpoint),
-    }
     describer = TorchDescriber.from_checkpoint(args.checkpoint, "cpu")
     temperature = calibrate(
         describer, args.checkpoint, args.work / "calibration", args.calibrate_seed, args.frame_size
     )
     print(f"temperature {temperature:g} (fitted on world seed {args.calibrate_seed})")
-    conditions: dict[str, dict] = {c: {} for c in ("oblique", "nadir", "outliers") if c in wanted}
-    for condition, root in (("oblique", oblique), ("nadir", nadir)):
-        if condition not in wanted:
-            continue
-        folders = sorted((root / "flights").iterdir())
-        for folder in folders[: args.limit or None]:
-            row = run_flight(describer, indexes[condition], folder, temperature)
-            conditions[condition][folder.name] = row
-            print(
-                condition, folder.name, json.dumps(row["metrics"]["fused"]), "live", json.dumps(row["live"])
-            )
-    if "outliers" in wanted:
-        outliers = strangers_flight(oblique)
-        conditions["outliers"]["flight-01"] = run_flight(describer, indexes["oblique"], outliers, temperature)
+    conditions = run_conditions(args, describer, temperature)
     results = {
         "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
         "temperature": temperature,

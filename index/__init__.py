@@ -1,5 +1,6 @@
 """The gallery index: ingestion (image folders, GeoTIFF tiles, flight records), the build job, and the
-FAISS + SQLite store that the service searches. Depends on `model`, never on `service`."""
+FAISS + SQLite store that the service searches. Depends on `model`, never on `locate` or `service`
+(positioning from its answers is `locate`)."""
 
 from index.errors import IndexFormatError
 from index.gallery import GalleryIndex, Near, SearchHit

@@ -21,6 +21,7 @@ from PIL import Image
 from index.sources import open_queries
 
 Runtime = Literal["torch", "onnxruntime"]
+ModelInput = Any  # one preprocessed image [3, S, S]: a torch.Tensor (torch) or an np.ndarray (onnxruntime)
 
 
 class Describer(Protocol):
@@ -39,7 +40,7 @@ class Describer(Protocol):
         """The model's `ModelConfig` fields, as the checkpoint or the export recorded them."""
         ...
 
-    def preprocess(self, image: Image.Image) -> Any:
+    def preprocess(self, image: Image.Image) -> ModelInput:
         """One RGB image as a [3, S, S] model input of this runtime's array type."""
         ...
 

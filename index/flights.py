@@ -42,6 +42,7 @@ from PIL import Image
 from index.errors import FlightRecordError
 from index.records import GalleryRecord
 from model.images import PIL_FORMATS, is_image_name
+from model.tables import optional_number
 
 POSE_TABLE_SUFFIXES = frozenset({".txt", ".csv"})
 
@@ -276,22 +277,9 @@ def _read_pose_table(path: Path) -> list[tuple[str, dict[str, Any]]]:
             raise FlightRecordError(f"{path}:{n}: no fileName")
         row: dict[str, Any] = {"table": path.name}
         for column in _TABLE_NUMBERS:
-            row[column] = _table_number(path, n, column, cells.get(column, ""))
+            row[column] = optional_number(cells.get(column), f"{path}:{n}", column, FlightRecordError)
         for column, limit in (("latitude", 90), ("longitude", 180)):
             if row[column] is not None and abs(row[column]) > limit:
                 raise FlightRecordError(f"{path}:{n}: {column} {row[column]} out of range")
         rows.append((name.lower(), row))
     return rows
-
-
-def _table_number(path: Path, line: int, column: str, text: str) -> float | None:
-    text = text.strip()
-    if not text:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise FlightRecordError(f"{path}:{line}: {column} is not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise FlightRecordError(f"{path}:{line}: {column} is not finite: {text!r}")
-    return value

@@ -38,9 +38,7 @@ def image_files(directory: Path) -> list[Path]:
     return sorted(found, key=lambda p: p.relative_to(directory).as_posix())
 
 
-def image_folder_records(
-    directory: str | Path, geotags: str | Path, source_name: str = "images"
-) -> list[GalleryRecord]:
+def image_folder_records(directory: str | Path, geotags: str | Path) -> list[GalleryRecord]:
     """One record per image under `directory`, positioned by the geotag table (`read_geotag_table`: keys
     are matched against an image's relative path, file name, stem and parent folder name; University-1652
     layout: the folder is the location id); unmatched images are kept with no position

@@ -109,14 +109,6 @@ def anchor_indices(q: Tensor, centres: Tensor) -> Tensor:
     return first_argmin((q.unsqueeze(1) - centres.unsqueeze(2)).abs(), tie_scale(q), dim=2)
 
 
-def masked_mean(tokens: Tensor, membership: Tensor, num_parts: int) -> tuple[Tensor, Tensor]:
-    """Mean of the tokens in each part: returns (means [B, K, D], counts [B, K])."""
-    onehot = nn.functional.one_hot(membership, num_parts).to(tokens.dtype)  # [B, N, K]
-    counts = onehot.sum(dim=1)
-    sums = torch.einsum("bnk,bnd->bkd", onehot, tokens)
-    return sums / counts.clamp(min=1).unsqueeze(-1), counts
-
-
 def soft_attention(tokens: Tensor, anchors: Tensor, alpha: float, beta: float) -> Tensor:
     """Eq. 6-7: A[b, k, i] = alpha * cos(normalised ||P_i - P_anchor_k|| * pi/2) + beta, shape [B, K, N].
 

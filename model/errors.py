@@ -37,11 +37,12 @@ class PosesError(UserError):
     """A flight's `poses.csv` that cannot be read; the message names the file, row and problem."""
 
 
-def exit_code_of(prog: str, run: Callable[[], int]) -> int:
-    """`run()`'s exit code, with a `UserError` reported as one `PROG: error: ...` line on stderr and exit
-    code 2: how every command line ends on bad input."""
+def exit_code_of(prog: str, run: Callable[[], int], also: tuple[type[Exception], ...] = ()) -> int:
+    """`run()`'s exit code, with a `UserError` (or one of `also`, e.g. an unwritable output's OSError)
+    reported as one `PROG: error: ...` line on stderr and exit code 2: how every command line ends on bad
+    input."""
     try:
         return run()
-    except UserError as exc:
+    except (UserError, *also) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -12,12 +12,12 @@ autopilot's displacement since the previous frame. Every column but `file` may b
 from __future__ import annotations
 
 import csv
-import math
 from collections.abc import Iterable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 from model.errors import PosesError
+from model.tables import optional_number
 
 POSES_FILE = "poses.csv"
 COLUMNS = (
@@ -84,21 +84,9 @@ def _pose(path: Path, line: int, row: dict[str, str | None]) -> Pose:
     file = (row.get("file") or "").strip()
     if not file:
         raise PosesError(f"{path}:{line}: no file name")
-    numbers = {f.name: _number(path, line, f.name, row.get(f.name)) for f in fields(Pose)[1:]}
+    where = f"{path}:{line}"
+    numbers = {f.name: optional_number(row.get(f.name), where, f.name, PosesError) for f in fields(Pose)[1:]}
     return Pose(file, **numbers)
-
-
-def _number(path: Path, line: int, column: str, text: str | None) -> float | None:
-    text = (text or "").strip()
-    if not text:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise PosesError(f"{path}:{line}: {column} is not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise PosesError(f"{path}:{line}: {column} is not finite: {text!r}")
-    return value
 
 
 def _cell(value: str | float | None, column: str) -> str:

@@ -20,9 +20,8 @@ from dataclasses import dataclass, field
 
 import faiss
 import numpy as np
-import torch
 
-from index.describer import Describer
+from index.describer import Describer, ModelInput
 from index.gallery import GalleryIndex, SearchHit
 from service.metrics import ServiceMetrics
 from service.problems import Problem
@@ -30,7 +29,7 @@ from service.problems import Problem
 
 @dataclass
 class Query:
-    image: torch.Tensor  # [3, S, S], normalised
+    image: ModelInput  # [3, S, S], normalised
     index: GalleryIndex
     k: int
     allowed: list[int] | None  # a search prior, resolved to gallery ids before queueing (None: everything)
@@ -100,7 +99,7 @@ class MicroBatcher:
             fn()
 
     async def submit(
-        self, image: torch.Tensor, index: GalleryIndex, k: int, allowed: list[int] | None = None
+        self, image: ModelInput, index: GalleryIndex, k: int, allowed: list[int] | None = None
     ) -> Answer:
         query = Query(image, index, k, allowed, asyncio.get_running_loop().create_future())
         try:

@@ -73,7 +73,7 @@ class Loaded:
         self.model_info = {
             "checkpoint_sha256": self.describer.checkpoint_sha256,
             "runtime": self.describer.runtime,
-            **self.describer.model_config,
+            **ModelConfig.model_validate(self.describer.model_config).model_dump(),
         }
 
     @property

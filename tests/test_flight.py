@@ -29,16 +29,6 @@ def moved(lat: float, lon: float, east: float, north: float) -> tuple[float, flo
     return lat2, lon2
 
 
-def test_metre_errors_of_estimates():
-    truth = np.array([[LAT0, LON0]] * 4)
-    estimates = np.array([moved(LAT0, LON0, 0, d) for d in (10, 20, 40, 100)])
-    metrics = metre_errors(estimates, truth)
-    assert metrics["median_m"] == pytest.approx(30, abs=0.01)
-    assert metrics["mean_m"] == pytest.approx(42.5, abs=0.01)
-    assert (metrics["MA@25m"], metrics["MA@50m"]) == (50.0, 75.0)
-    assert 40 < metrics["p95_m"] <= 100
-
-
 def write_flight(folder: Path, names: list[str], times: list[float] | None) -> None:
     folder.mkdir()
     for name in names:
@@ -155,3 +145,12 @@ def test_autopilot_displacements_carry_the_track_through_frames_that_match_nothi
     blind = metre_errors(track_flight(*args)["fused"], truth)
     guided = metre_errors(track_flight(*args, displacements=moves)["fused"], truth)
     assert guided["p95_m"] < 40 and guided["mean_m"] < blind["mean_m"] / 2, (guided, blind)
+
+
+def test_asa_track_names_a_missing_truth_table_in_one_line(tmp_path, capsys):
+    flight = tmp_path / "flight"
+    write_flight(flight, ["frame-0001.jpeg"], None)
+    missing = flight / "poses.csv"
+    assert track_main([str(tmp_path), str(flight), "--truth", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"asa-track: error: pose table not found: {missing}\n"

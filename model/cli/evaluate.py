@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+from model.errors import exit_code_of
 from model.evaluate import (
     GALLERY_DESCRIPTIONS,
     GALLERY_PROTOCOLS,
@@ -70,30 +70,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-
-    from model.errors import CheckpointError, DatasetError, GeotagError
-
-    try:
-        results = evaluate_checkpoint(
-            args.checkpoint,
-            args.data,
-            args.batch_size,
-            args.workers,
-            args.device,
-            flip=not args.no_flip,
-            geotags=args.geotags,
-            gallery=args.gallery,
-        )
-    except (CheckpointError, DatasetError, GeotagError) as exc:
-        print(f"asa-eval: error: {exc}", file=sys.stderr)
-        return 2
+def run(args: argparse.Namespace) -> int:
+    results = evaluate_checkpoint(
+        args.checkpoint,
+        args.data,
+        args.batch_size,
+        args.workers,
+        args.device,
+        flip=not args.no_flip,
+        geotags=args.geotags,
+        gallery=args.gallery,
+    )
     print(format_table(results))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return exit_code_of("asa-eval", lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 
 from model.checkpoint import DEMO_CHECKPOINT, load_checkpoint
-from model.errors import CheckpointError
+from model.errors import exit_code_of
 from model.explain import as_json, explain, panels
 from model.images import open_rgb
 from model.transforms import EvalTransform
@@ -69,11 +69,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, CheckpointError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of(PROG, lambda: run(args), also=(ValueError,))  # ValueError: an unreadable image
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from model.checkpoint import DEMO_CHECKPOINT
-from model.errors import CheckpointError
+from model.errors import exit_code_of
 from model.export import DEFAULT_OPSET, FIXED_BATCH, OPSETS, PARITY_TOLERANCE, ExportError, export_onnx
 
 PROG = "asa-export"
@@ -37,25 +37,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if args.kmeans_rounds is not None and args.kmeans_rounds < 1:
-            raise ExportError("--kmeans-rounds must be >= 1")
-        if args.opset not in OPSETS:
-            raise ExportError(f"--opset {args.opset}: choose one in {OPSETS.start}..{OPSETS.stop - 1}")
-        result = export_onnx(
-            args.checkpoint,
-            args.out,
-            args.opset,
-            args.dynamic_batch,
-            args.int8,
-            args.kmeans_rounds,
-            standard_ops=args.standard_ops,
-        )
-    except (CheckpointError, ExportError, OSError) as exc:  # OSError: e.g. an unwritable --out
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+def run(args: argparse.Namespace) -> int:
+    if args.kmeans_rounds is not None and args.kmeans_rounds < 1:
+        raise ExportError("--kmeans-rounds must be >= 1")
+    if args.opset not in OPSETS:
+        raise ExportError(f"--opset {args.opset}: choose one in {OPSETS.start}..{OPSETS.stop - 1}")
+    result = export_onnx(
+        args.checkpoint,
+        args.out,
+        args.opset,
+        args.dynamic_batch,
+        args.int8,
+        args.kmeans_rounds,
+        standard_ops=args.standard_ops,
+    )
     info = result.info
     batch = "any batch" if info.batch_size is None else f"batch {info.batch_size}"
     parity = f"max |onnxruntime - torch| {result.max_abs_diff:.1e}"
@@ -67,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return exit_code_of(PROG, lambda: run(args), also=(ExportError, OSError))  # OSError: e.g. --out
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
-from model.errors import CheckpointError, ConfigError, DatasetError
+from model.errors import CheckpointError, ConfigError, exit_code_of
 from model.train import load_config, recalibrate_for_epoch, training_dataset
 
 
@@ -28,33 +28,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     overrides = [*args.set, *([f"data.root={args.data}"] if args.data else [])]
-    try:
-        if args.out.resolve() == args.checkpoint.resolve():
-            raise CheckpointError("OUT must differ from the checkpoint")
-        config = load_config(args.config, overrides)
-        batches = config.optim.bn_recalibration_batches
-        if not batches:
-            raise ConfigError(
-                "optim.bn_recalibration_batches is 0: set it, e.g. --set optim.bn_recalibration_batches=100"
-            )
-        model = load_checkpoint(args.checkpoint)
-        _, extra = read_metadata(args.checkpoint)
-        if not isinstance(extra.get("epoch"), int):
-            raise CheckpointError(f"{args.checkpoint} records no epoch: the batches are drawn per epoch")
-        if model.config.img_size != config.model.img_size:
-            raise ConfigError(
-                f"the checkpoint is {model.config.img_size} px, the config's model {config.model.img_size} px"
-            )
-        recalibrate_for_epoch(model, training_dataset(config), config, extra["epoch"])
-        save_checkpoint(args.out, model, extra | {"bn_recalibration_batches": batches})
-    except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
-        print(f"recalibrate: error: {exc}", file=sys.stderr)
-        return 2
+    if args.out.resolve() == args.checkpoint.resolve():
+        raise CheckpointError("OUT must differ from the checkpoint")
+    config = load_config(args.config, overrides)
+    batches = config.optim.bn_recalibration_batches
+    if not batches:
+        raise ConfigError(
+            "optim.bn_recalibration_batches is 0: set it, e.g. --set optim.bn_recalibration_batches=100"
+        )
+    model = load_checkpoint(args.checkpoint)
+    _, extra = read_metadata(args.checkpoint)
+    if not isinstance(extra.get("epoch"), int):
+        raise CheckpointError(f"{args.checkpoint} records no epoch: the batches are drawn per epoch")
+    if model.config.img_size != config.model.img_size:
+        raise ConfigError(
+            f"the checkpoint is {model.config.img_size} px, the config's model {config.model.img_size} px"
+        )
+    recalibrate_for_epoch(model, training_dataset(config), config, extra["epoch"])
+    save_checkpoint(args.out, model, extra | {"bn_recalibration_batches": batches})
     print(f"{args.out}: BatchNorm statistics from {batches} batches of each view", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return exit_code_of("recalibrate", lambda: run(args), also=(FileNotFoundError,))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from model.checkpoint import load_checkpoint, read_metadata, save_checkpoint
-from model.errors import CheckpointError
+from model.errors import CheckpointError, exit_code_of
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,23 +46,23 @@ def live_weights(checkpoint: Path, epoch: int | None) -> dict:
     return state["live_model"]
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        if args.out.resolve() == args.checkpoint.resolve():
-            raise CheckpointError("OUT must differ from the checkpoint (a run's checkpoint stays resumable)")
-        model = load_checkpoint(args.checkpoint)
-        _, extra = read_metadata(args.checkpoint)
-        if args.live:
-            model.load_state_dict(live_weights(args.checkpoint, extra.get("epoch")))
-            extra = {"epoch": extra.get("epoch"), "weights": "live"}
-        save_checkpoint(args.out, model, extra, heads=False)
-    except CheckpointError as exc:
-        print(f"strip: error: {exc}", file=sys.stderr)
-        return 2
+def run(args: argparse.Namespace) -> int:
+    if args.out.resolve() == args.checkpoint.resolve():
+        raise CheckpointError("OUT must differ from the checkpoint (a run's checkpoint stays resumable)")
+    model = load_checkpoint(args.checkpoint)
+    _, extra = read_metadata(args.checkpoint)
+    if args.live:
+        model.load_state_dict(live_weights(args.checkpoint, extra.get("epoch")))
+        extra = {"epoch": extra.get("epoch"), "weights": "live"}
+    save_checkpoint(args.out, model, extra, heads=False)
     before, after = args.checkpoint.stat().st_size, args.out.stat().st_size
     print(f"{args.out}: {after / 1e6:.1f} MB (from {before / 1e6:.1f} MB), inference only", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return exit_code_of("strip", lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -4,10 +4,9 @@ also how torchrun starts it on several processes."""
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from model.errors import CheckpointError, ConfigError, DatasetError
+from model.errors import ConfigError, exit_code_of
 from model.runtime import stop_processes
 from model.train import load_config, train
 
@@ -28,25 +27,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     overrides = list(args.set)
     if args.data:
         overrides.append(f"data.root={args.data}")
     if args.pretrained:
         overrides.append(f"run.pretrained={args.pretrained}")
     out = args.out or Path("runs") / (args.config.stem if args.config else "default")
+    if args.config is None and not (args.resume and (out / "config.yaml").is_file()):
+        raise ConfigError("--config is required (unless --resume finds the run's saved config.yaml)")
+    config = load_config(args.config or out / "config.yaml", overrides)
+    train(config, out, resume=args.resume)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
-        if args.config is None and not (args.resume and (out / "config.yaml").is_file()):
-            raise ConfigError("--config is required (unless --resume finds the run's saved config.yaml)")
-        config = load_config(args.config or out / "config.yaml", overrides)
-        train(config, out, resume=args.resume)
-    except (ConfigError, DatasetError, CheckpointError, FileNotFoundError) as exc:
-        print(f"asa-train: error: {exc}", file=sys.stderr)
-        return 2
+        return exit_code_of("asa-train", lambda: run(args), also=(FileNotFoundError,))
     finally:
         stop_processes()
-    return 0
 
 
 if __name__ == "__main__":

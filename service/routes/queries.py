@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from typing import Annotated
 
 import numpy as np
-import torch
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 
+from index.describer import ModelInput
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex, Near
 from index.geojson import feature_collection
@@ -197,7 +197,7 @@ def refined_position(pixels: np.ndarray, answer: Answer, temperature: float, pos
 
 async def prepare(
     loaded: Loaded, index: GalleryIndex, data: bytes, near: Near | None, keep_side: int | None = None
-) -> tuple[torch.Tensor, np.ndarray | None, list[int] | None, dict[str, float]]:
+) -> tuple[ModelInput, np.ndarray | None, list[int] | None, dict[str, float]]:
     """Off the event loop: the model's input tensor, the upload's pixels when `keep_side` asks for them
     (for verification), the ids the prior allows (None: all) and the seconds spent decoding and
     preprocessing. While this runs the batcher may wait for it (`announce`)."""
