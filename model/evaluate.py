@@ -273,7 +273,7 @@ def localization_errors(
     gallery_features: Tensor,
     gallery_labels: Tensor,
     geotags: dict[int, Geotag],
-) -> dict[str, float]:
+) -> dict[str, float | int]:
     """`model.metres.metre_errors` between each query's true location and its top-1 gallery location."""
     top1 = gallery_labels[top1_indices(query_features.float(), gallery_features.float())]
     truth, found = positions(geotags, query_labels.numpy()), positions(geotags, top1.numpy())

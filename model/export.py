@@ -232,8 +232,10 @@ def quantized_products(graph_path: Path) -> list[str]:
 
 
 def _quantize(graph_path: Path, out: Path) -> Path:
-    """Dynamic int8 quantization of `quantized_products` (weights stored int8, activations quantized per
-    call); the float graph is removed."""
+    """Dynamic 8-bit quantization of `quantized_products` (weights stored as uint8, activations quantized
+    per call); the float graph is removed. Unsigned weights: onnxruntime's u8 x s8 kernels on AVX2 CPUs
+    without VNNI sum pairs of products in 16 bits and saturate (the demo model's descriptors fell to cosine
+    0.85-0.91 of fp32 on such a CPU), while u8 x u8 runs exact everywhere (0.985-0.994 there)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quiet = logging.getLogger()  # the quantizer logs advice at WARNING on the root logger
@@ -243,7 +245,7 @@ def _quantize(graph_path: Path, out: Path) -> Path:
         quantize_dynamic(
             graph_path,
             out,
-            weight_type=QuantType.QInt8,
+            weight_type=QuantType.QUInt8,
             op_types_to_quantize=list(INT8_OPERATORS),
             nodes_to_quantize=quantized_products(graph_path),
         )

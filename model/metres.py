@@ -18,13 +18,14 @@ def geodesic_m(estimates: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.asarray(metres)
 
 
-def metre_errors(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """`mean_m`, `median_m`, `p95_m` of the distances and `MA@Km` (percent within K m, `METRE_THRESHOLDS`)
-    between estimated and true positions, both [n, 2] (lat, lon), n >= 1."""
+def metre_errors(estimates: np.ndarray, truth: np.ndarray) -> dict[str, float | int]:
+    """`count`, and `mean_m`, `median_m`, `p95_m` of the distances and `MA@Km` (percent within K m,
+    `METRE_THRESHOLDS`) between estimated and true positions, both [n, 2] (lat, lon), n >= 1."""
     metres = geodesic_m(estimates, truth)
     if not len(metres):
         raise ValueError("no positions to compare")
-    errors = {
+    errors: dict[str, float | int] = {
+        "count": len(metres),
         "mean_m": float(metres.mean()),
         "median_m": float(np.median(metres)),
         "p95_m": float(np.percentile(metres, 95)),

@@ -86,7 +86,7 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
     report = json.loads(out.read_text())
     assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(DEFAULT_TEMPERATURE)
     assert set(report["metrics"]) == {"per_frame", "refined", "fused"}
-    assert all(row["frames"] == 4 for row in report["metrics"].values())
+    assert all(row["count"] == 4 for row in report["metrics"].values())
     assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
 
 

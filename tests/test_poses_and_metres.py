@@ -30,7 +30,8 @@ def test_metre_errors_of_estimates():
     assert (metrics["MA@5m"], metrics["MA@25m"], metrics["MA@50m"]) == (0.0, 50.0, 75.0)
     assert metrics["MA@100m"] == 100.0
     assert 40 < metrics["p95_m"] <= 90
-    assert set(metrics) == {"mean_m", "median_m", "p95_m"} | {f"MA@{k}m" for k in METRE_THRESHOLDS}
+    assert metrics["count"] == 4
+    assert set(metrics) == {"count", "mean_m", "median_m", "p95_m"} | {f"MA@{k}m" for k in METRE_THRESHOLDS}
     with pytest.raises(ValueError, match="no positions"):
         metre_errors(np.zeros((0, 2)), np.zeros((0, 2)))
 
