@@ -26,7 +26,6 @@ IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
 
 
-
 def parse_memory(text: str) -> int:
     """'4G', '512M', '1.5g', '1000000' -> bytes."""
     match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)[bB]?\s*", text)

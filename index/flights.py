@@ -62,7 +62,6 @@ _TABLE_NUMBERS = (
 )
 
 
-
 class FlightRecordWarning(UserWarning):
     """Images of a flight folder that were skipped."""
 
@@ -96,6 +95,14 @@ def read_flight(directory: str | os.PathLike[str]) -> list[GalleryRecord]:
         warnings.warn(
             FlightRecordWarning(
                 f"{folder}: skipped {len(skipped)} unreadable image(s): {'; '.join(skipped)}"
+            ),
+            stacklevel=2,
+        )
+    if unplaced := sum(not r.has_position for r in records):
+        warnings.warn(
+            FlightRecordWarning(
+                f"{folder}: {unplaced} of {len(records)} photo(s) have no position (no EXIF GPS, no pose "
+                "table with fileName, latitude, longitude): indexed, but not placed on a map or tracked over"
             ),
             stacklevel=2,
         )

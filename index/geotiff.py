@@ -52,7 +52,6 @@ _STRETCH_PERCENTILES = (2.0, 98.0)
 _CACHE_SIZE = 8  # open datasets per process and thread
 
 
-
 def plan_tiles(
     path: str | os.PathLike[str],
     tile_size_m: float,

@@ -33,7 +33,6 @@ TRAINED_FILE = "trained.faiss"  # the empty trained index (IVF/PQ only): what sh
 EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius (IUGG)
 
 
-
 class Recall(BaseModel):
     """Recall of an approximate index against exact search, measured at build time."""
 

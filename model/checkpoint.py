@@ -23,7 +23,6 @@ FORMAT_VERSION = "1"
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "demo-synth.safetensors"
 
 
-
 # Header flag of a checkpoint saved without the classifier layers (`save_checkpoint(..., heads=False)`).
 INFERENCE_ONLY = "inference_only"
 

@@ -32,7 +32,6 @@ EvalImageTransform = Callable[[Image.Image], torch.Tensor]
 _BUILDING_ID = re.compile(r"[0-9]+")
 
 
-
 @dataclass(frozen=True)
 class TrainSample:
     """Sampler key: building ``index`` plus the ``seed`` of this draw."""

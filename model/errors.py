@@ -6,6 +6,7 @@ what is wrong with it."""
 from __future__ import annotations
 
 import sys
+import warnings
 from collections.abc import Callable
 
 
@@ -35,6 +36,11 @@ class OnnxModelError(UserError):
 
 class PosesError(UserError):
     """A flight's `poses.csv` that cannot be read; the message names the file, row and problem."""
+
+
+def warnings_in_one_line(prog: str) -> None:
+    """Show this command's warnings as `PROG: warning: ...` lines on stderr, without source lines."""
+    warnings.formatwarning = lambda message, *_, **__: f"{prog}: warning: {message}\n"
 
 
 def exit_code_of(prog: str, run: Callable[[], int], also: tuple[type[Exception], ...] = ()) -> int:

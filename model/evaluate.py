@@ -254,8 +254,6 @@ DIRECTIONS = {
 }
 
 
-
-
 def top1_indices(query_features: Tensor, gallery_features: Tensor) -> Tensor:
     """Index of the best-scoring gallery item per query (chunked like `retrieval_metrics`)."""
     step = max(1, CHUNK_ELEMENTS // max(len(gallery_features), 1))

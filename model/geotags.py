@@ -21,7 +21,6 @@ from model.errors import GeotagError
 COLUMNS = ("id", "split", "lat", "lon", "footprint")
 
 
-
 @dataclass(frozen=True)
 class Geotag:
     id: str  # the row's key: a location id, or an image path in a `path`-keyed table

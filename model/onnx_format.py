@@ -24,7 +24,6 @@ FUSED_ATTENTION = "com.microsoft::MultiHeadAttention"  # onnxruntime's fused att
 Precision = Literal["fp32", "int8"]
 
 
-
 @dataclass(frozen=True)
 class ExportedModel:
     """What an exported descriptor model is: the model it came from and how to feed it."""

@@ -125,9 +125,7 @@ def open_view(view: str, path: Path, describer: Describer, mmap: bool) -> Galler
     return index
 
 
-def open_checked(
-    settings: ServiceSettings, describer: Describer
-) -> tuple[GalleryIndex, GalleryIndex | None]:
+def open_checked(settings: ServiceSettings, describer: Describer) -> tuple[GalleryIndex, GalleryIndex | None]:
     """Open the configured indexes, each checked against the model (`open_view`)."""
     opened = {
         view: open_view(view, path, describer, settings.index_mmap) for view, path in index_paths(settings)

@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from index.cli.index import main as index_main
 from index.gallery import GalleryIndex, Near
 from index.records import GalleryRecord
 from index.sources import load_item_image
 from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
+from tests.support import REPO
 from tests.support.index import build, gallery_sources
 
 
@@ -239,3 +242,17 @@ def test_near_crosses_the_antimeridian_and_covers_the_poles(tmp_path):
     for q_lat, q_lon, radius in queries:  # against brute force over every point
         expected = np.flatnonzero(haversine_m(q_lat, q_lon, lat, lon) <= radius).tolist()
         assert table.ids_near(q_lat, q_lon, radius) == expected, (q_lat, q_lon, radius)
+
+
+def test_a_build_over_unplaced_flight_photos_warns_in_one_line(tmp_path):
+    folder = tmp_path / "flight"
+    folder.mkdir()
+    for name in ("a.jpg", "b.jpg"):
+        Image.new("RGB", (64, 64), (90, 120, 60)).save(folder / name)
+    command = [sys.executable, "-m", "index.cli.index", "build", "--view", "drone", "--flights", str(folder)]
+    done = subprocess.run([*command, "--out", str(tmp_path / "index"), "--no-progress"], capture_output=True,
+                          text=True, cwd=REPO)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    warning = f"asa-index: warning: {folder}: 2 of 2 photo(s) have no position"
+    assert [line for line in done.stderr.splitlines() if line.startswith(warning)], done.stderr
+    assert "warnings.warn" not in done.stderr  # one line, no source line

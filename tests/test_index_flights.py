@@ -3,6 +3,7 @@ images that have no EXIF, a known written GPS block, or a corrupt file."""
 
 import csv
 import os
+import warnings
 from datetime import datetime, timedelta
 from fractions import Fraction
 from pathlib import Path
@@ -233,3 +234,19 @@ def test_a_bmp_in_a_flight_folder_is_a_record_without_position(tmp_path, no_pixe
     Image.new("RGB", (8, 8)).save(folder / "frame.BMP")
     records = read_flight(folder)
     assert [r.name for r in records] == ["frame.BMP"] and not records[0].has_position
+
+
+def test_photos_without_a_position_are_counted_in_one_warning(tmp_path):
+    folder = tmp_path / "unplaced"
+    folder.mkdir()
+    write_gps_jpeg(folder / "a.jpg", {1: "N", 2: dms(1, 0, Fraction(0)), 3: "E", 4: dms(2, 0, Fraction(0))})
+    Image.new("RGB", (8, 8)).save(folder / "b.jpg")
+    Image.new("RGB", (8, 8)).save(folder / "c.jpg")
+    with pytest.warns(FlightRecordWarning, match=r"2 of 3 photo\(s\) have no position") as caught:
+        read_flight(folder)
+    assert len(caught) == 1
+    write_gps_jpeg(folder / "b.jpg", {1: "N", 2: dms(1, 0, Fraction(0)), 3: "E", 4: dms(2, 0, Fraction(1))})
+    write_gps_jpeg(folder / "c.jpg", {1: "N", 2: dms(1, 0, Fraction(0)), 3: "E", 4: dms(2, 0, Fraction(2))})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FlightRecordWarning)  # all placed: no warning
+        assert all(r.has_position for r in read_flight(folder))

@@ -106,3 +106,26 @@ def test_real_server_answers(region, workers):
     finally:
         job.terminate()
         job.wait(timeout=30)
+
+
+def test_a_taken_port_is_one_line_before_anything_loads(region, capsys, monkeypatch):
+    import socket
+
+    import service.lifecycle
+
+    def must_not_load(settings):
+        raise AssertionError("the model and indexes were loaded before the port was checked")
+
+    monkeypatch.setattr(service.lifecycle, "check_startup", must_not_load)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        argv = ["--satellite-index", str(region / "satellite"), "--host", "127.0.0.1", "--port", str(port)]
+        code, err = run_main(argv, capsys)
+    assert (
+        code == 2
+        and err
+        == f"asa-serve: error: 127.0.0.1:{port} is already in use (another server?): "
+        "stop it or choose another --port\n"
+    )

@@ -24,7 +24,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, description="Localize images with an exported model, no torch."
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    localize = commands.add_parser("localize", help="rank an index's gallery for each image")
+    localize = commands.add_parser(
+        "localize",
+        help="rank an index's gallery for each image",
+        description="Rank an index's gallery for each image.",
+    )
     localize.add_argument("images", type=Path, nargs="+", help="drone images (JPEG, PNG, ...)")
     localize.add_argument("--model", type=Path, required=True, help="an ONNX model from asa-export onnx")
     localize.add_argument("--index", type=Path, required=True, help="an index directory (asa-index build)")

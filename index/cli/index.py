@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from index.arguments import NEAR_HELP, near_argument, positive_float, positive_int
 from index.build.options import BuildOptions
 from model.checkpoint import DEMO_CHECKPOINT
-from model.errors import exit_code_of
+from model.errors import exit_code_of, warnings_in_one_line
 
 if TYPE_CHECKING:
     from index.sources import Sources
@@ -24,7 +24,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, description="Build, inspect, query and merge gallery indexes."
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    build = commands.add_parser("build", help="embed a geo-tagged gallery into a new index directory")
+    build = commands.add_parser(
+        "build",
+        help="embed a geo-tagged gallery into a new index directory",
+        description="Embed a geo-tagged gallery into a new index directory.",
+    )
     build.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
     build.add_argument(
         "--out", type=Path, required=True, help="index directory to write (replaced atomically)"
@@ -34,11 +38,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_index_options(build)
     _add_embedding_options(build)
 
-    info = commands.add_parser("info", help="print an index's manifest and counts")
+    info = commands.add_parser(
+        "info",
+        help="print an index's manifest and counts",
+        description="Print an index's manifest and counts.",
+    )
     info.add_argument("index", type=Path)
     info.add_argument("--json", action="store_true")
 
-    query = commands.add_parser("query", help="localize image(s) against an index")
+    query = commands.add_parser(
+        "query", help="localize image(s) against an index", description="Localize image(s) against an index."
+    )
     query.add_argument("index", type=Path)
     query.add_argument("images", type=Path, nargs="+")
     query.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
@@ -47,7 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     query.add_argument("--device", default="cpu")
     query.add_argument("--json", action="store_true", help="print GeoJSON FeatureCollections")
 
-    merge = commands.add_parser("merge", help="combine indexes built separately into one")
+    merge = commands.add_parser(
+        "merge",
+        help="combine indexes built separately into one",
+        description="Combine indexes built separately into one.",
+    )
     merge.add_argument("out", type=Path)
     merge.add_argument("shards", type=Path, nargs="+")
     return parser
@@ -248,6 +262,7 @@ def run_merge(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"build": run_build, "info": run_info, "query": run_query, "merge": run_merge}[args.command]
+    warnings_in_one_line(PROG)
     return exit_code_of(PROG, lambda: handler(args))
 
 

@@ -27,7 +27,10 @@ BATCH = 16
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0].split(": ", 1)[1])
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Heat-maps of what each ASA part looks at (the paper's Figure 1(d)): one PNG per image.",
+    )
     parser.add_argument("images", nargs="+", type=Path, help="images (JPEG, PNG, ...)")
     parser.add_argument("--out", type=Path, required=True, help="folder for the PNGs (created)")
     parser.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="default: the demo model")
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
             panels(image, explained, i, args.part).save(args.out / f"{name}.explain.png")
             if args.json:
                 (args.out / f"{name}.explain.json").write_text(json.dumps(as_json(explained, i)) + "\n")
-    print(f"{len(images)} images -> {args.out}", file=sys.stderr)
+    print(f"{len(images)} image{'' if len(images) == 1 else 's'} -> {args.out}", file=sys.stderr)
     return 0
 
 

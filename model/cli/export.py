@@ -21,7 +21,11 @@ PROG = "asa-export"
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Export a trained model for other runtimes.")
     formats = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
-    onnx = formats.add_parser("onnx", help="one ONNX graph: images in, unit-norm descriptors out")
+    onnx = formats.add_parser(
+        "onnx",
+        help="one ONNX graph: images in, unit-norm descriptors out",
+        description="One ONNX graph: images in, unit-norm descriptors out.",
+    )
     onnx.add_argument("checkpoint", type=Path, nargs="?", default=DEMO_CHECKPOINT,
                       help="an asa-geoloc checkpoint (default: the demo model)")  # fmt: skip
     onnx.add_argument("--out", type=Path, required=True, help="the .onnx file to write")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
+import socket
 import sys
 
 from pydantic import ValidationError
@@ -22,15 +24,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name, field in ServiceSettings.model_fields.items():
         flag = "--" + name.replace("_", "-")
-        default = "required" if field.is_required() else field.default
-        parser.add_argument(
-            flag,
-            dest=name,
-            default=None,
-            help=f"{field.description} [{ENV_PREFIX}{name.upper()}; default: {default}]",
-        )
+        help_text = f"{field.description} [{_variable(name, field)}]"
+        parser.add_argument(flag, dest=name, default=None, help=help_text)
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return parser
+
+
+def _variable(name: str, field) -> str:
+    """The option's variable and its default, unless the description already says what the default does."""
+    variable = f"{ENV_PREFIX}{name.upper()}"
+    if field.is_required():
+        return f"{variable}; required"
+    if "default" in (field.description or "").lower():
+        return variable
+    unset = field.default is None or field.default == "" or field.default == ()
+    return f"{variable}; default: {'unset' if unset else field.default}"
 
 
 def settings_from(args: argparse.Namespace) -> ServiceSettings:
@@ -47,6 +55,25 @@ def one_line(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
+def port_problem(host: str, port: int) -> str | None:
+    """Why uvicorn could not listen on (host, port), found before the model loads: None when it can."""
+    if port == 0:
+        return None
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as exc:
+        return f"--host {host}: {exc.strerror}"
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return f"{host}:{port} is already in use (another server?): stop it or choose another --port"
+            return f"cannot listen on {host}:{port}: {exc.strerror}"
+    return None
+
+
 def export(settings: ServiceSettings) -> None:
     """Hand the resolved settings to uvicorn's worker processes through the environment."""
     for name, value in settings.model_dump().items():
@@ -60,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
         settings = settings_from(args)
     except ValidationError as exc:
         print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    if (problem := port_problem(settings.host, settings.port)) is not None:
+        print(f"{PROG}: error: {problem}", file=sys.stderr)
         return 2
     from service.app import create_app
     from service.lifecycle import StartupError, check_startup

@@ -21,12 +21,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults shown where there is one to show: not for required options, flags or unset values."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.required or action.default in (None, False) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = SynthConfig(out=Path("."), seed=0)
     p = _Parser(
         prog="asa-synth",
         description="Generate a synthetic University-1652-style cross-view benchmark (drone vs satellite).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_Help,
     )
     p.add_argument("--out", required=True, type=Path, metavar="ROOT", help="dataset root to create")
     p.add_argument("--seed", required=True, type=int, metavar="S", help="world and rendering seed")
@@ -52,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--speed-m-s", type=float, default=f.speed_m_s, metavar="V", help="ground speed (times)")
     p.add_argument(
-        "--flight-size", type=int, default=f.size_px, metavar="PX", help="flight frame side (default: --size)"
+        "--flight-size", type=int, default=f.size_px, metavar="PX", help="frame side; 0: the set's --size"
     )
     p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="render processes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing asa-synth set in ROOT")
