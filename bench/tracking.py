@@ -1,4 +1,4 @@
-"""Metres on synthetic flights (issue 14): per-frame vs refined vs fused errors, and the cost per frame.
+"""Metres on synthetic flights (issue 14): each estimate's errors and the cost of a frame.
 
 Three conditions over world seed `--seed` (one that training never saw), the committed demo model, and a
 gallery of the exported world cut into 140 m tiles every 35 m:
@@ -54,7 +54,7 @@ from model.metres import metre_errors  # noqa: E402
 from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
 from synth.cli.synth import main as synth_main  # noqa: E402
 
-ESTIMATES = ("per_frame", "refined", "fused")
+ESTIMATES = ("top_tile", "posterior", "verified", "fused")  # as locate.flight names them
 CONDITIONS = ("oblique", "nadir", "outliers")
 STRANGER_M = 300.0
 
@@ -134,7 +134,7 @@ def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, tempera
         filter_s = time.perf_counter() - started
         verifier = FrameVerifier(flight, scored.states)
         started = time.perf_counter()
-        refined = track_flight(
+        verified = track_flight(
             scored.latlon, scored.scores, flight.times_s, temperature, motion, 10, verifier
         )
         refine_total_s = time.perf_counter() - started
@@ -147,15 +147,15 @@ def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, tempera
     n = len(flight.paths)
     row = {
         "frames": n,
-        "retrieval_only": {k: metre_errors(plain[k], flight.truth) for k in ("refined", "fused")},
-        "metrics": {k: metre_errors(refined[k], flight.truth) for k in ESTIMATES},
+        "retrieval_only": {k: metre_errors(plain[k], flight.truth) for k in ("posterior", "fused")},
+        "metrics": {k: metre_errors(verified[k], flight.truth) for k in ESTIMATES},
         "live": metre_errors(live, flight.truth),
         "verified_percent": {
-            "candidates": float(100 * refined["refined_verified"].mean()),
-            "fused": float(100 * refined["fused_verified"].mean()),
+            "candidates": float(100 * verified["verified_placed"].mean()),
+            "fused": float(100 * verified["fused_verified"].mean()),
         },
-        "recall_at_1": recall_at_1(refined["top1"], scored.latlon, flight.truth),
-        "recall_at_1_reranked": recall_at_1(refined["reranked_top1"], scored.latlon, flight.truth),
+        "recall_at_1": recall_at_1(verified["top1"], scored.latlon, flight.truth),
+        "recall_at_1_reranked": recall_at_1(verified["reranked_top1"], scored.latlon, flight.truth),
         "ms_per_frame": {
             "describe": 1000 * describe_s / n,
             "grid_filter": 1000 * filter_s / n,

@@ -1,10 +1,10 @@
 """A recorded flight localized frame by frame, refined and fused (`asa-track`), and measured in metres.
 
-Three estimates per frame of the image-centre ground point:
-- `per_frame`: the centre of the top-1 gallery item (what retrieval alone gives);
-- `refined`: the posterior-weighted centre of the top-k items (`locate.posterior`); with verification
-  (`refine=True`, `locate.refine`), where the homography to the best verified of the top candidates puts the
-  frame's centre, else the top-1 item's centre;
+Estimates per frame of the image-centre ground point, each named for what it is:
+- `top_tile`: the centre of the top-1 gallery item (what retrieval alone gives);
+- `posterior`: the posterior-weighted centre of the top-k items (`locate.posterior`);
+- `verified` (with a verifier, `locate.refine`): where the homography to the best verified of the top
+  candidates puts the frame's centre, else the top-1 item's centre;
 - `fused`: the forward-backward smoothed grid filter over every positioned gallery item (`locate.grid`).
   With verification, the frames their own candidates placed, and then each other frame verified against
   the orthophoto around its fused estimate, are fixes; they enter the grid filter as sharp evidence
@@ -18,7 +18,9 @@ the frames' EXIF capture times (all of them, never going back), else from the fi
 
 from __future__ import annotations
 
+import sys
 import warnings
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from functools import partial
@@ -33,7 +35,7 @@ from index.gallery import GalleryIndex
 from locate.grid import Fix, MotionModel, point_evidence, smooth
 from locate.kalman import grid_fix_sigma, kalman_track
 from locate.plane import Plane
-from locate.posterior import calibrate_temperature, posterior, weighted_position
+from locate.posterior import PositionEstimate, calibrate_temperature, posterior, weighted_position
 from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier, VerifiedFix
 from locate.states import STATE_SIGMA_M, GalleryStates
 from model.errors import PosesError
@@ -132,11 +134,12 @@ def frame_scores(describer: Describer, index: GalleryIndex, flight: FlightFrames
 
 
 class FrameVerifier(GalleryVerifier):
-    """`GalleryVerifier` over a flight's frames by index, read from disk at full resolution."""
+    """`GalleryVerifier` over a flight's frames by index, read from disk at full resolution; with
+    `progress`, each pass over the frames shows a bar on stderr (none when it is not a terminal)."""
 
-    def __init__(self, flight: FlightFrames, states: GalleryStates) -> None:
+    def __init__(self, flight: FlightFrames, states: GalleryStates, progress: bool = False) -> None:
         super().__init__(states.records, states.ids, states.latlon)
-        self.paths = flight.paths
+        self.paths, self.progress = flight.paths, progress
 
     def image(self, t: int) -> np.ndarray:
         return np.asarray(open_rgb(self.paths[t]))
@@ -146,6 +149,13 @@ class FrameVerifier(GalleryVerifier):
 
     def frame_around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
         return self.around(self.image(t), lat, lon)
+
+    def each(self, frames: Sequence[int], desc: str) -> Iterable[int]:
+        """The frames of one verification pass, with its progress bar when asked for."""
+        from tqdm import tqdm
+
+        disable = None if self.progress else True  # None: tqdm shows it only on a terminal
+        return tqdm(frames, desc=desc, unit="frame", disable=disable, file=sys.stderr, leave=False)
 
 
 def track_flight(
@@ -158,15 +168,14 @@ def track_flight(
     verifier: FrameVerifier | None = None,
     displacements: list[tuple[float, float] | None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Per-frame, refined and fused (lat, lon) estimates [frames, 2], `<name>_radius_m` [frames] for the
-    refined and fused ones, `top1` [frames] (the state ranked first) and, with a `verifier`,
-    `refined_verified` / `fused_verified` [frames] bool and `reranked_top1` (first after verification).
-    `displacements`: the autopilot's (east, north) metres from each frame's predecessor, when known."""
+    """The estimates of the module doc, (lat, lon) [frames, 2] each, with `<name>_radius_m` [frames] for
+    `posterior`, `verified` and `fused`; `top1` [frames] (the state ranked first) and, with a `verifier`,
+    `verified_placed` (a homography placed the frame) / `fused_verified` [frames] bool and `reranked_top1`
+    (the state first after verification). `displacements`: the autopilot's (east, north) metres from each
+    frame's predecessor, when known."""
     order = np.argsort(-scores, axis=1, kind="stable")[:, :top_k]
-    out = {"per_frame": latlon[order[:, 0]], "top1": order[:, 0]}
-    refined = _refined(latlon, scores, order, temperature, verifier)
-    out["refined"] = np.array([(e.lat, e.lon) for e in refined])
-    out["refined_radius_m"] = np.array([e.radius_m for e in refined])
+    out = {"top_tile": latlon[order[:, 0]], "top1": order[:, 0]}
+    out |= _estimates("posterior", _posteriors(latlon, scores, order, temperature))
     plane = Plane(latlon)
     dts = np.diff(times_s, prepend=times_s[0])
     smoothed = partial(smooth, plane.states, list(scores), list(dts), motion, temperature, displacements)
@@ -175,20 +184,30 @@ def track_flight(
         out["fused"] = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
         out["fused_radius_m"] = np.array([f.radius_m for f in fixes])
         return out
-    out["refined_verified"] = np.array([r.verified for r in refined])
+    refined = [
+        verifier.frame_candidates(t, order[t], scores[t], temperature)
+        for t in verifier.each(range(len(order)), "verify candidates")
+    ]
+    out |= _estimates("verified", refined)
+    out["verified_placed"] = np.array([r.verified for r in refined])
     out["reranked_top1"] = np.array([top[r.order[0]] for r, top in zip(refined, order, strict=True)])
     return out | _verified_track(plane, refined, fixes, verifier, smoothed, motion.outlier_p, times_s)
 
 
-def _refined(latlon, scores, order, temperature: float, verifier: FrameVerifier | None) -> list:
-    """Each frame's refined estimate: the posterior centre of its top candidates, or (with a verifier)
-    where the best verified of them places it (`Refinement`)."""
-    if verifier is not None:
-        return [verifier.frame_candidates(t, top, scores[t], temperature) for t, top in enumerate(order)]
+def _posteriors(latlon, scores, order, temperature: float) -> list[PositionEstimate]:
+    """Each frame's posterior-weighted centre of its top candidates."""
     return [
         weighted_position(latlon[top, 0], latlon[top, 1], posterior(row[top], temperature))
         for row, top in zip(scores, order, strict=True)
     ]
+
+
+def _estimates(name: str, estimates: Sequence) -> dict[str, np.ndarray]:
+    """`name` ([frames, 2] lat, lon) and `name_radius_m` of per-frame estimates with lat, lon, radius_m."""
+    return {
+        name: np.array([(e.lat, e.lon) for e in estimates]),
+        f"{name}_radius_m": np.array([e.radius_m for e in estimates]),
+    }
 
 
 def _verified_track(plane: Plane, refined, fixes, verifier, smoothed, outlier_p: float, times_s) -> dict:
@@ -196,10 +215,11 @@ def _verified_track(plane: Plane, refined, fixes, verifier, smoothed, outlier_p:
     other frame verified around its fused estimate, as sharp evidence for the grid filter (`VERIFY_ROUNDS`
     times), and the Kalman smoother through them (`fused`, `fused_radius_m`, `fused_verified`)."""
     verified = {t: plane.point(r.lat, r.lon) for t, r in enumerate(refined) if r.verified}
-    for _ in range(VERIFY_ROUNDS):
+    for round_ in range(VERIFY_ROUNDS):
         estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
-        for t in range(len(fixes)):
-            if t not in verified and (found := verifier.frame_around(t, *estimates[t])) is not None:
+        unplaced = [t for t in range(len(fixes)) if t not in verified]
+        for t in verifier.each(unplaced, f"verify around the track {round_ + 1}/{VERIFY_ROUNDS}"):
+            if (found := verifier.frame_around(t, *estimates[t])) is not None:
                 verified[t] = plane.point(found.lat, found.lon)
         evidence = [
             point_evidence(plane.states, verified[t], STATE_SIGMA_M, outlier_p) if t in verified else None

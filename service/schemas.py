@@ -72,6 +72,19 @@ class IndexInfo(BaseModel):
     format_version: int
 
 
+class RefinedPosition(BaseModel):
+    """`/localize?refine=true`: where the image centre is on the ground, from the top candidates' pixels."""
+
+    ground: Point = Field(description="the image centre's ground point (verified, else the top-1 centre)")
+    radius_m: float = Field(ge=0, description="~95 % of the position's probability within this distance")
+    verified: bool = Field(description="whether a homography to a candidate's pixels placed the image")
+    inliers: int = Field(ge=0, description="RANSAC inliers of the verified candidate; 0 when none verified")
+    reranked: list[int] = Field(description="the candidates' ids, verified ones first (most inliers first)")
+    camera: Point | None = Field(
+        description="the camera's own position, given altitude_m, heading_deg, pitch_deg"
+    )
+
+
 class FeatureCollection(BaseModel):
     """A `/localize` or `/navigate` answer: the ranked gallery items as GeoJSON (RFC 7946)."""
 
@@ -83,8 +96,11 @@ class FeatureCollection(BaseModel):
         description="receive, decode, preprocess, queue, inference, search, total"
     )
     batch_size: int = Field(ge=1, description="images in the micro-batch this query ran in")
-    position: dict | None = Field(
-        None, description="/localize?refine=true: the refined ground point, radius, verification, camera"
+    position: RefinedPosition | None = Field(
+        None, description="/localize?refine=true: the refined position (null when no candidate has one)"
+    )
+    note: str | None = Field(
+        None, description="why `features` is empty, when it is (e.g. a prior with no item)"
     )
     query_footprint: Polygon | None = Field(
         None, description="/navigate: the query tile's footprint when it was a georeferenced GeoTIFF"

@@ -72,9 +72,9 @@ def test_fusing_scripted_scores_beats_the_top1_tile():
         scores.append(0.6 + 0.25 * np.exp(-((d / 60) ** 2)) + rng.normal(0, 0.03, len(d)))
     truth = np.array([moved(LAT0, LON0, pe, pn) for pe, pn in path])
     estimates = track_flight(latlon, np.array(scores), np.arange(30) * 3.0, 0.02, MotionModel(15.0))
-    per_frame, fused = (metre_errors(estimates[k], truth) for k in ("per_frame", "fused"))
-    assert fused["median_m"] < per_frame["median_m"] and fused["p95_m"] < per_frame["p95_m"] / 2
-    assert estimates["fused_radius_m"].shape == estimates["refined_radius_m"].shape == (30,)
+    top_tile, fused = (metre_errors(estimates[k], truth) for k in ("top_tile", "fused"))
+    assert fused["median_m"] < top_tile["median_m"] and fused["p95_m"] < top_tile["p95_m"] / 2
+    assert estimates["fused_radius_m"].shape == estimates["posterior_radius_m"].shape == (30,)
 
 
 def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
@@ -82,10 +82,10 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
     flight = tmp_path / "set" / "flights" / "flight-01"
     out = tmp_path / "track.json"
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--json", str(out)]
-    assert track_main(args) == 0
+    assert track_main([*args, "--no-refine"]) == 0
     report = json.loads(out.read_text())
     assert len(report["frames"]) == 4 and report["temperature"] == pytest.approx(DEFAULT_TEMPERATURE)
-    assert set(report["metrics"]) == {"per_frame", "refined", "fused"}
+    assert set(report["metrics"]) == {"top_tile", "posterior", "fused"} and not report["refine"]
     assert all(row["count"] == 4 for row in report["metrics"].values())
     assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
 
@@ -108,8 +108,9 @@ def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
     assert report["refine"] and report["verification"]["fused_verified_percent"] >= 40  # 2 of 5 frames
     assert report["verification"]["recall_at_1_reranked"] >= report["verification"]["recall_at_1"]
     metrics = report["metrics"]
+    assert set(metrics) == {"top_tile", "posterior", "verified", "fused"}
     assert metrics["fused"]["median_m"] < 10 and metrics["fused"]["MA@50m"] == 100
-    assert metrics["refined"]["mean_m"] <= metrics["per_frame"]["mean_m"]
+    assert metrics["verified"]["mean_m"] <= metrics["top_tile"]["mean_m"]
     assert all("verified" in frame["fused"] for frame in report["frames"])
 
 
@@ -154,3 +155,17 @@ def test_asa_track_names_a_missing_truth_table_in_one_line(tmp_path, capsys):
     assert track_main([str(tmp_path), str(flight), "--truth", str(missing)]) == 2
     err = capsys.readouterr().err
     assert err == f"asa-track: error: pose table not found: {missing}\n"
+
+
+def test_asa_track_prints_each_frame_and_verifies_by_default_where_opencv_is(tmp_path, capsys):
+    pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+    flight_world(tmp_path, "--flight-length-m", "150", "--frame-spacing-m", "50", size=64)
+    flight = tmp_path / "set" / "flights" / "flight-01"
+    capsys.readouterr()  # what building the world printed
+    assert track_main([str(tmp_path / "index"), str(flight), "--no-progress"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("verified: ")  # verification ran without being asked for
+    header = next(k for k, line in enumerate(out) if line.split()[:2] == ["file", "time_s"])
+    rows = [line.split() for line in out[header + 1 :]]
+    assert [r[0] for r in rows] == [f"frame-{k:04d}.jpeg" for k in range(1, 5)]
+    assert all(r[-1] in ("yes", "no") and float(r[4]) > 0 for r in rows)  # verified, radius in metres

@@ -11,10 +11,12 @@ import pytest
 
 from edge.cli.edge import build_parser as edge_parser
 from index.cli.index import build_parser as index_parser
+from locate.cli.track import build_parser as track_parser
 from model.cli.evaluate import build_parser as eval_parser
 from model.cli.export import build_parser as export_parser
 from model.cli.train import build_parser as train_parser
 from service.cli.serve import build_parser as serve_parser
+from service.schemas import FeatureCollection, RefinedPosition
 from synth.cli.synth import build_parser as synth_parser
 from tests.support import REPO
 
@@ -26,6 +28,7 @@ PARSERS = {
     "asa-serve": serve_parser,
     "asa-export": export_parser,
     "asa-edge": edge_parser,
+    "asa-track": track_parser,
 }
 MODULES = {"index.cli.index": "asa-index", "model.cli.train": "asa-train", "service.cli.serve": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
@@ -74,3 +77,18 @@ def test_readme_command_is_accepted(command):
         check(words)
     except SystemExit as exc:
         pytest.fail(f"{words[0]} rejects the README's arguments (exit {exc.code}): {command}")
+
+
+def members_listed(after: str) -> set[str]:
+    """The backticked names of the README sentence that starts at `after` (up to its full stop)."""
+    text = " ".join((REPO / "README.md").read_text().split())
+    sentence = re.split(r"\.(?:\s|$)", text[text.index(after) + len(after) :])[0]
+    return set(re.findall(r"`([a-z_]+)`", sentence))
+
+
+def test_the_readme_lists_the_answer_members_the_schema_has():
+    top_level = members_listed("The answer's members (the schema `FeatureCollection` of `/openapi.json`):")
+    assert top_level == set(FeatureCollection.model_fields) - {"position", "query_footprint"}
+    assert members_listed("(the schema `RefinedPosition`), whose members are:") == set(
+        RefinedPosition.model_fields
+    )

@@ -382,3 +382,10 @@ def test_unexpected_errors_are_counted(region):
         response = c.post("/localize", content=drone_photo(region).read_bytes())
         assert_problem(response, 500)
         assert 'asa_requests_total{endpoint="/localize",status="500"} 1.0' in c.get("/metrics").text
+
+
+def test_an_empty_answer_says_why(client, region):
+    photo = drone_photo(region).read_bytes()
+    far = client.post("/localize?lat=0&lon=0&radius_m=10", content=photo).json()
+    assert far["features"] == [] and far["note"] == "no gallery item lies within 10 m of (0, 0)"
+    assert "note" not in client.post("/localize?top_k=2", content=photo).json()

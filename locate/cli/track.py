@@ -9,6 +9,7 @@ Bad arguments end with one `asa-track: error: ...` line and exit 2.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -38,19 +39,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--fit-temperature", action="store_true", help="fit the temperature on --truth and report it"
     )
     parser.add_argument("--max-speed-m-s", type=float, default=20.0, help="motion model bound")
-    parser.add_argument("--top-k", type=int, default=10, help="candidates of the refined estimate")
+    parser.add_argument("--top-k", type=int, default=10, help="candidates of the posterior and verification")
     parser.add_argument(
         "--refine",
-        action="store_true",
-        help="verify frames against the gallery's pixels (SIFT + RANSAC; needs the [refine] extra)",
+        action=argparse.BooleanOptionalAction,
+        help="verify frames against the gallery's pixels (SIFT + RANSAC; the [refine] extra); by default on "
+        "where OpenCV is installed",
     )
     parser.add_argument("--frame-interval-s", type=float, default=1.0, help="when no poses.csv gives times")
     parser.add_argument("--device", default="auto", help="cpu, cuda, ... (default: cuda if available)")
     parser.add_argument("--json", type=Path, help="write the estimates (and metrics) here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
-
-
-ESTIMATES = ("per_frame", "refined", "fused")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,23 +63,54 @@ def run(args: argparse.Namespace) -> int:
         raise IndexConfigError("need --temperature > 0, --top-k >= 1 and --frame-interval-s > 0")
     if args.refine:
         require_opencv()
+    elif args.refine is None:
+        args.refine = opencv_installed()
     flight, temperature, estimates, verifier, latlon = _track(args)
-    report = {"temperature": temperature, "refine": args.refine, "frames": _frames(flight, estimates)}
+    names = estimate_names(estimates)
+    report = {"temperature": temperature, "refine": args.refine, "frames": _frames(flight, estimates, names)}
     if verifier is not None:
         report["verification"] = _verification(estimates, verifier, latlon, flight.truth)
         print(_verification_line(report["verification"]))
     if flight.truth is not None:
-        report["metrics"] = {name: metre_errors(estimates[name], flight.truth) for name in ESTIMATES}
-        for name, row in report["metrics"].items():
-            print(
-                f"{name:<10} median {row['median_m']:7.1f} m  mean {row['mean_m']:7.1f} m  "
-                f"p95 {row['p95_m']:7.1f} m  within 25 m {row['MA@25m']:5.1f}%  "
-                f"50 m {row['MA@50m']:5.1f}%"
-            )
-    print(f"{len(flight.paths)} frames, temperature {temperature:g}", file=sys.stderr)
+        report["metrics"] = {name: metre_errors(estimates[name], flight.truth) for name in names}
+        print(metrics_table(report["metrics"]))
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"{len(flight.paths)} frames' positions written to {args.json}", file=sys.stderr)
+    else:
+        print(positions_table(report["frames"]))
+    print(f"{len(flight.paths)} frames, temperature {temperature:g}", file=sys.stderr)
     return 0
+
+
+def opencv_installed() -> bool:
+    return importlib.util.find_spec("cv2") is not None
+
+
+def estimate_names(estimates: dict[str, np.ndarray]) -> list[str]:
+    """The estimates a track has, in the order of the module doc of `locate.flight`."""
+    return [name for name in ("top_tile", "posterior", "verified", "fused") if name in estimates]
+
+
+def metrics_table(metrics: dict[str, dict]) -> str:
+    return "\n".join(
+        f"{name:<10} median {row['median_m']:7.1f} m  mean {row['mean_m']:7.1f} m  "
+        f"p95 {row['p95_m']:7.1f} m  within 25 m {row['MA@25m']:5.1f}%  50 m {row['MA@50m']:5.1f}%"
+        for name, row in metrics.items()
+    )
+
+
+def positions_table(frames: list[dict]) -> str:
+    """The final (fused) position of each frame: file, time, lat, lon, 95 % radius, verified."""
+    lines = [f"{'file':<20} {'time_s':>8} {'lat':>12} {'lon':>12} {'radius_m':>9}  verified"]
+    for row in frames:
+        fused = row["fused"]
+        verified = {True: "yes", False: "no"}.get(fused.get("verified"), "-")
+        lines.append(
+            f"{row['file']:<20} {row['time_s']:8.2f} {fused['lat']:12.7f} {fused['lon']:12.7f} "
+            f"{fused['radius_m']:9.1f}  {verified}"
+        )
+    return "\n".join(lines)
 
 
 def _track(args: argparse.Namespace):
@@ -100,7 +131,7 @@ def _track(args: argparse.Namespace):
     if args.fit_temperature:
         temperature = fit_temperature(scored.scores, scored.latlon, flight.truth, args.top_k)
     motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
-    verifier = FrameVerifier(flight, scored.states) if args.refine else None
+    verifier = FrameVerifier(flight, scored.states, not args.no_progress) if args.refine else None
     estimates = track_flight(
         scored.latlon, scored.scores, flight.times_s, temperature, motion, args.top_k, verifier,
         flight.displacements,
@@ -108,20 +139,21 @@ def _track(args: argparse.Namespace):
     return flight, temperature, estimates, verifier, scored.latlon
 
 
-def _frames(flight, estimates: dict[str, np.ndarray]) -> list[dict]:
+def _frames(flight, estimates: dict[str, np.ndarray], names: list[str]) -> list[dict]:
     rows = []
     for k, path in enumerate(flight.paths):
         row = {"file": path.name, "time_s": float(flight.times_s[k])}
-        row["per_frame"] = [float(v) for v in estimates["per_frame"][k]]
-        for name in ("refined", "fused"):
+        row["top_tile"] = [float(v) for v in estimates["top_tile"][k]]
+        for name in names[1:]:
             lat, lon = estimates[name][k]
             row[name] = {
                 "lat": float(lat),
                 "lon": float(lon),
                 "radius_m": float(estimates[f"{name}_radius_m"][k]),
             }
-            if f"{name}_verified" in estimates:
-                row[name]["verified"] = bool(estimates[f"{name}_verified"][k])
+        if "verified" in row:
+            row["verified"]["placed"] = bool(estimates["verified_placed"][k])
+            row["fused"]["verified"] = bool(estimates["fused_verified"][k])
         rows.append(row)
     return rows
 
@@ -130,7 +162,7 @@ def _verification(estimates: dict[str, np.ndarray], verifier, latlon: np.ndarray
     """How often verification succeeded (the top candidates; the flight's frames around their estimates,
     every attempt counted) and, with the truth, R@1 before and after the re-ranking."""
     out = {
-        "refined_verified_percent": float(100 * estimates["refined_verified"].mean()),
+        "candidates_verified_percent": float(100 * estimates["verified_placed"].mean()),
         "fused_verified_percent": float(100 * estimates["fused_verified"].mean()),
         "attempts": verifier.attempts,
         "successes": verifier.successes,
@@ -145,7 +177,7 @@ def _verification(estimates: dict[str, np.ndarray], verifier, latlon: np.ndarray
 
 def _verification_line(v: dict) -> str:
     line = (
-        f"verified: {v['refined_verified_percent']:.1f}% of frames by their top candidates, "
+        f"verified: {v['candidates_verified_percent']:.1f}% of frames by their top candidates, "
         f"{v['fused_verified_percent']:.1f}% in the fused track"
     )
     if "recall_at_1" in v:

@@ -164,6 +164,8 @@ async def run_query(
         footprint = await loop.run_in_executor(loaded.decoder, footprint_of, data)
     timing_ms["total"] = (time.perf_counter() - started) * 1000
     body = answer_body(loaded, index, answer, timing_ms)
+    if near is not None and not answer.hits:
+        body["note"] = f"no gallery item lies within {near.radius_m:g} m of ({near.lat:g}, {near.lon:g})"
     if query.refine:
         body["position"] = position
     if query_footprint:
