@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from PIL import Image
+from PIL import Image, ImageDraw, ImageFont
 from torch import Tensor
 
 from model.asa import part_maps
@@ -34,6 +34,8 @@ RAMP = np.array(
     dtype=np.float64,
 )
 OVERLAY_ALPHA = 0.6  # heat-map share of an overlay pixel
+CAPTION_PX = 18  # the band under the panels that names each one
+LEGEND_PX = 48  # the colour scale's column at the right: each part's weights, min-max scaled
 
 
 @dataclass(frozen=True)
@@ -91,17 +93,35 @@ def overlay(image: Image.Image, grid: np.ndarray) -> Image.Image:
 def panels(
     image: Image.Image, explanation: Explanation, index: int = 0, part: int | None = None
 ) -> Image.Image:
-    """Figure 1(d)-style: the image, then one overlay per part (or only `part`), side by side."""
+    """Figure 1(d)-style: the image, then one overlay per part (or only `part`), side by side, each named
+    in a caption band below (`CAPTION_PX`), and the colour scale at the right (`LEGEND_PX`)."""
     k = explanation.weights.shape[1]
     chosen = range(k) if part is None else [part]
     if part is not None and not 0 <= part < k:
         raise ValueError(f"part must be in 0..{k - 1}, got {part}")
     tiles = [image.convert("RGB")] + [overlay(image, explanation.weights[index, p].numpy()) for p in chosen]
+    names = ["image"] + [f"part {p + 1} of {k}" for p in chosen]
     w, h = image.size
-    sheet = Image.new("RGB", (w * len(tiles), h))
-    for i, tile in enumerate(tiles):
+    sheet = Image.new("RGB", (w * len(tiles) + LEGEND_PX, h + CAPTION_PX), "white")
+    draw = ImageDraw.Draw(sheet)
+    font = ImageFont.load_default(size=CAPTION_PX - 6)
+    for i, (tile, name) in enumerate(zip(tiles, names, strict=True)):
         sheet.paste(tile, (i * w, 0))
+        draw.text((i * w + w // 2, h + CAPTION_PX // 2), name, fill="black", font=font, anchor="mm")
+    _legend(sheet, draw, font, (w * len(tiles), 0, sheet.width, h))
     return sheet
+
+
+def _legend(sheet: Image.Image, draw: ImageDraw.ImageDraw, font, box: tuple[int, int, int, int]) -> None:
+    """The colour scale in `box`: a vertical ramp from the part's highest weight (top) to its lowest."""
+    left, top, _, bottom = box
+    bar = colour(np.linspace(1, 0, max(bottom - top - 2 * CAPTION_PX, 2)))[:, None, :]
+    ramp = Image.fromarray(np.repeat(bar, LEGEND_PX // 3, axis=1))
+    sheet.paste(ramp, (left + LEGEND_PX // 3, top + CAPTION_PX))
+    centre = left + LEGEND_PX // 2
+    draw.text((centre, top + CAPTION_PX // 2), "high", fill="black", font=font, anchor="mm")
+    draw.text((centre, bottom - CAPTION_PX // 2), "low", fill="black", font=font, anchor="mm")
+    draw.text((centre, bottom + CAPTION_PX // 2), "weight", fill="black", font=font, anchor="mm")
 
 
 def as_json(explanation: Explanation, index: int = 0) -> dict:

@@ -12,7 +12,7 @@ from PIL import Image
 from index.torch_describer import TorchDescriber
 from model.asa import aggregate_parts
 from model.checkpoint import DEMO_CHECKPOINT
-from model.explain import as_json, colour, explain, panels
+from model.explain import CAPTION_PX, LEGEND_PX, as_json, colour, explain, panels
 
 
 @pytest.fixture(scope="module")
@@ -52,10 +52,15 @@ def test_panels_and_json_of_one_image(describer):
     explained = explain(describer.model, describer.preprocess(image).unsqueeze(0))
     k = describer.config.num_parts
     sheet = panels(image, explained)
-    assert sheet.size == (180 * (k + 1), 180)
-    assert np.array_equal(np.asarray(sheet)[:, :180], np.asarray(image))  # the photo itself first
-    assert not np.array_equal(np.asarray(sheet)[:, 180:360], np.asarray(image))
-    assert panels(image, explained, part=k - 1).size == (360, 180)
+    assert sheet.size == (180 * (k + 1) + LEGEND_PX, 180 + CAPTION_PX)  # captions and the colour scale
+    pixels = np.asarray(sheet)
+    assert np.array_equal(pixels[:180, :180], np.asarray(image))  # the photo itself first
+    assert not np.array_equal(pixels[:180, 180:360], np.asarray(image))
+    assert (pixels[180:, : 180 * (k + 1)] < 128).any()  # each panel's caption is written under it
+    scale = pixels[CAPTION_PX : 180 - CAPTION_PX, 180 * (k + 1) + LEGEND_PX // 2]  # high at the top
+    assert np.abs(scale[0].astype(int) - colour(np.array([1.0]))[0]).max() <= 8
+    assert np.abs(scale[-1].astype(int) - colour(np.array([0.0]))[0]).max() <= 8
+    assert panels(image, explained, part=k - 1).size == (360 + LEGEND_PX, 180 + CAPTION_PX)
     with pytest.raises(ValueError, match="part must be"):
         panels(image, explained, part=k)
     data = json.loads(json.dumps(as_json(explained)))
@@ -72,7 +77,7 @@ def test_asa_explain_writes_a_panel_per_image_and_refuses_bad_input(tmp_path, ca
     assert main([str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(out), "--json"]) == 0
     k = 2  # the demo model's parts
     for name in ("a", "b"):
-        assert Image.open(out / f"{name}.explain.png").size == (150 * (k + 1), 150)
+        assert Image.open(out / f"{name}.explain.png").size == (150 * (k + 1) + LEGEND_PX, 150 + CAPTION_PX)
         assert json.loads((out / f"{name}.explain.json").read_text())["grid"] == [20, 20]  # 320 px / 16
     (tmp_path / "bad.png").write_bytes(b"not an image")
     assert main([str(tmp_path / "bad.png"), "--out", str(tmp_path / "o2")]) == 2

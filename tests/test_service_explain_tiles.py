@@ -10,6 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
+from model.explain import CAPTION_PX, LEGEND_PX
 from service.app import create_app
 from tests.support.region import drone_photo, png_bytes
 from tests.support.service import assert_problem, settings
@@ -30,9 +31,10 @@ def test_explain_answers_a_panel_per_part_as_png(client, region):
     assert answer.status_code == 200 and answer.headers["content-type"] == "image/png"
     sheet = Image.open(io.BytesIO(answer.content))
     parts = client.app.state.loaded.describer.config.num_parts
-    assert abs(sheet.size[0] - side[0] * (parts + 1)) <= parts + 1 and abs(sheet.size[1] - side[1]) <= 1
+    width, height = sheet.size[0] - LEGEND_PX, sheet.size[1] - CAPTION_PX  # captions and the colour scale
+    assert abs(width - side[0] * (parts + 1)) <= parts + 1 and abs(height - side[1]) <= 1
     one = Image.open(io.BytesIO(client.post("/explain", params={"part": "1"}, content=photo).content))
-    assert abs(one.size[0] - 2 * side[0]) <= 2  # the image and that part's overlay
+    assert abs(one.size[0] - LEGEND_PX - 2 * side[0]) <= 2  # the image and that part's overlay
 
 
 def test_explain_json_gives_the_raw_grids(client, region):

@@ -230,3 +230,28 @@ def test_the_package_data_globs_ship_every_static_file():
         f for f in files if not any(fnmatch.fnmatch(f, g) and f.count("/") == g.count("/") for g in patterns)
     ]
     assert files and not unshipped, unshipped
+
+
+def test_every_map_opens_on_the_gallery_with_no_stray_control(browser_missing, region, tmp_path):
+    server, url = start_server(region)
+    browser, browser_ws = start_browser(tmp_path)
+    try:
+        page = DevTools(page_socket(browser_ws))
+        page.call("Page.enable")
+        page.call("Page.navigate", url=url + "/")
+        page.wait_for("document.getElementById('status').textContent.startsWith('ready')")
+        zooms = page.evaluate("['localize', 'navigate', 'track'].map(n => maps[n].getZoom())")
+        assert all(z > 10 for z in zooms), zooms  # the gallery's streets, not the whole world (zoom 2)
+        sat = page.evaluate("maps.localize.getCenter()")
+        nav = page.evaluate("maps.navigate.getCenter()")
+        assert abs(sat["lat"] - nav["lat"]) < 0.05 and abs(sat["lng"] - nav["lng"]) < 0.05
+        for name in ("navigate", "track"):  # the gallery's own tiles under every map, before any drop
+            page.wait_for(f"[...basemaps.{name}.values()].filter(o => o && o.getElement()).length > 3")
+        # the pointer's coordinates show only while it is over a map: nothing stray before
+        assert page.evaluate("[...document.querySelectorAll('.coords-control')].every(c => c.hidden)")
+        page.evaluate("maps.localize.fire('mousemove', {latlng: maps.localize.getCenter()}) && true")
+        assert not page.evaluate("document.querySelector('#localize-map .coords-control').hidden")
+    finally:
+        browser.kill()
+        server.terminate()
+        server.wait(timeout=30)

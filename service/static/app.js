@@ -14,7 +14,9 @@ const RANK_COLOURS = ["#d93025", "#f29900", "#f2c200", "#a8c023", "#5f9ea0"];
 let overview = {};
 const maps = {};
 const layers = { localize: null, navigate: null, prior: null, track: null };
-const basemap = new Map(); // gallery id -> its image overlay on the localize map
+const basemaps = { localize: new Map(), navigate: new Map(), track: new Map() }; // gallery id -> overlay
+const basemap = basemaps.localize; // the localize map's (what the page test reads)
+const tileUrls = new Map(); // gallery id -> its thumbnail's object URL, fetched once for every map
 
 // With API keys configured on the server, the key typed into the page is kept for this tab only.
 const apiKey = () => sessionStorage.getItem("asa-api-key") || "";
@@ -53,12 +55,17 @@ function makeMap(name) {
   map.attributionControl.setPrefix("Leaflet");
   L.control.scale({ imperial: false }).addTo(map);
   const coords = L.control({ position: "bottomright" });
-  coords.onAdd = () => el("div", { class: "coords-control" }, "—");
+  coords.onAdd = () => el("div", { class: "coords-control", hidden: "" }); // shown once the pointer moves
   coords.addTo(map);
   map.on("mousemove", (e) => {
-    coords.getContainer().textContent = `${e.latlng.lat.toFixed(6)}, ${e.latlng.lng.toFixed(6)}`;
+    const box = coords.getContainer();
+    box.hidden = false;
+    box.textContent = `${e.latlng.lat.toFixed(6)}, ${e.latlng.lng.toFixed(6)}`;
   });
-  const extent = overview[PANELS[name].view];
+  map.on("mouseout", () => { coords.getContainer().hidden = true; });
+  // a view without positions (no flight records, or none placed) opens on the satellite gallery
+  const own = overview[PANELS[name].view];
+  const extent = own && own.bbox ? own : overview.satellite;
   if (extent && extent.bbox) {
     const [w, s, e, n] = extent.bbox;
     map.fitBounds([[s, w], [n, e]]);
@@ -69,20 +76,22 @@ function makeMap(name) {
   return map;
 }
 
-async function loadBasemap() {
-  // the satellite tiles in view, drawn at their footprints; those already drawn are kept
-  const map = maps.localize;
+async function loadBasemap(name) {
+  // the satellite tiles in view of one map, drawn at their footprints; those already drawn are kept
+  const map = maps[name];
+  const drawn = basemaps[name];
   const b = map.getBounds();
   const box = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((v) => v.toFixed(6)).join(",");
   const response = await fetch(`/tiles?bbox=${box}&limit=${BASEMAP_LIMIT}`, { headers: authHeaders() });
   if (!response.ok) return;
   for (const f of (await response.json()).features) {
-    if (basemap.has(f.id) || !f.geometry) continue;
-    basemap.set(f.id, null);
-    const url = await imageUrl(`/tiles/${f.id}?size=256`);
+    if (drawn.has(f.id) || !f.geometry) continue;
+    drawn.set(f.id, null);
+    if (!tileUrls.has(f.id)) tileUrls.set(f.id, imageUrl(`/tiles/${f.id}?size=256`));
+    const url = await tileUrls.get(f.id);
     const overlay = L.imageOverlay(url, boundsOf(f.geometry.coordinates[0]), { className: "basemap-tile" });
     overlay.addTo(map).bringToBack();
-    basemap.set(f.id, overlay);
+    drawn.set(f.id, overlay);
   }
 }
 
@@ -294,11 +303,10 @@ async function start() {
       (ready.drone_vectors ? `, ${ready.drone_vectors} flight photos` : ", no flight records loaded");
     if (!ready.drone_vectors) document.getElementById("navigate-panel").classList.add("muted");
     if (!maps.localize) {
-      makeMap("localize").on("moveend", loadBasemap).on("click", (e) => setPrior(e.latlng));
-      makeMap("navigate");
-      makeMap("track");
+      for (const name of Object.keys(basemaps)) makeMap(name).on("moveend", () => loadBasemap(name));
+      maps.localize.on("click", (e) => setPrior(e.latlng));
     }
-    loadBasemap();
+    for (const name of Object.keys(basemaps)) loadBasemap(name);
   } catch (error) {
     status.textContent = `server not ready: ${error}`;
   }
