@@ -18,6 +18,7 @@ from locate.grid import MotionModel
 from locate.posterior import DEFAULT_TEMPERATURE
 from model.errors import PosesError
 from model.metres import metre_errors
+from tests.support import REPO
 from tests.support.flights import flight_world
 
 GEOD = Geod(ellps="WGS84")
@@ -169,3 +170,36 @@ def test_asa_track_prints_each_frame_and_verifies_by_default_where_opencv_is(tmp
     rows = [line.split() for line in out[header + 1 :]]
     assert [r[0] for r in rows] == [f"frame-{k:04d}.jpeg" for k in range(1, 5)]
     assert all(r[-1] in ("yes", "no") and float(r[4]) > 0 for r in rows)  # verified, radius in metres
+
+
+def test_verification_shows_progress_on_a_terminal_only(tmp_path):
+    pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+    import fcntl
+    import os
+    import pty
+    import struct
+    import subprocess
+    import sys
+    import termios
+
+    flight_world(tmp_path, "--flight-length-m", "150", "--frame-spacing-m", "50", size=64)
+    command = [sys.executable, "-m", "locate.cli.track", str(tmp_path / "index")]
+    command += [str(tmp_path / "set" / "flights" / "flight-01"), "--json", str(tmp_path / "t.json")]
+    piped = subprocess.run(command, capture_output=True, text=True, cwd=REPO, check=True)
+    assert "verify candidates" not in piped.stderr  # not a terminal: no bar
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 100, 0, 0))  # a 100-column terminal
+    with subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=follower, cwd=REPO) as job:
+        os.close(follower)
+        seen = b""
+        while True:
+            try:
+                chunk = os.read(leader, 4096)
+            except OSError:  # the terminal closed with the process
+                break
+            if not chunk:
+                break
+            seen += chunk
+    os.close(leader)
+    assert job.returncode == 0
+    assert b"verify candidates" in seen and b"verify around the track 2/2" in seen
