@@ -10,6 +10,7 @@ import re
 import shutil
 import subprocess
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -125,7 +126,9 @@ def test_no_static_file_names_an_external_url():
     assert checked >= 5  # the page, its script and style, Leaflet's script and style
 
 
-def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):
+@contextmanager
+def served_page(region: Path, tmp_path: Path):
+    """The page of a server over `region`, loaded and ready in headless Chromium (1280 x 1500)."""
     server, url = start_server(region)
     browser, browser_ws = start_browser(tmp_path)
     try:
@@ -136,7 +139,15 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
         )
         page.call("Page.navigate", url=url + "/")
         page.wait_for("document.getElementById('status').textContent.startsWith('ready')")
+        yield page
+    finally:
+        browser.kill()
+        server.terminate()
+        server.wait(timeout=30)
 
+
+def test_page_shows_results_for_both_directions(browser_missing, region, tmp_path):
+    with served_page(region, tmp_path) as page:
         tile = satellite_tile(region, 3)
         page.pick_file("#localize-file", tile)  # a gallery tile: its own location must come first
         page.wait_for("document.querySelectorAll('#localize-results li').length === 5")
@@ -206,10 +217,6 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
             "(document.getElementById('localize-message'))"
         )
         assert "Unsupported image format" in message
-    finally:
-        browser.kill()
-        server.terminate()
-        server.wait(timeout=30)
 
 
 def test_the_package_data_globs_ship_every_static_file():
@@ -233,13 +240,7 @@ def test_the_package_data_globs_ship_every_static_file():
 
 
 def test_every_map_opens_on_the_gallery_with_no_stray_control(browser_missing, region, tmp_path):
-    server, url = start_server(region)
-    browser, browser_ws = start_browser(tmp_path)
-    try:
-        page = DevTools(page_socket(browser_ws))
-        page.call("Page.enable")
-        page.call("Page.navigate", url=url + "/")
-        page.wait_for("document.getElementById('status').textContent.startsWith('ready')")
+    with served_page(region, tmp_path) as page:
         zooms = page.evaluate("['localize', 'navigate', 'track'].map(n => maps[n].getZoom())")
         assert all(z > 10 for z in zooms), zooms  # the gallery's streets, not the whole world (zoom 2)
         sat = page.evaluate("maps.localize.getCenter()")
@@ -251,7 +252,3 @@ def test_every_map_opens_on_the_gallery_with_no_stray_control(browser_missing, r
         assert page.evaluate("[...document.querySelectorAll('.coords-control')].every(c => c.hidden)")
         page.evaluate("maps.localize.fire('mousemove', {latlng: maps.localize.getCenter()}) && true")
         assert not page.evaluate("document.querySelector('#localize-map .coords-control').hidden")
-    finally:
-        browser.kill()
-        server.terminate()
-        server.wait(timeout=30)
