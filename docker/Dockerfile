@@ -19,11 +19,13 @@ WORKDIR /app
 
 # Dependencies first (cached while only the code changes).
 RUN pip install --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}"
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
 COPY model/ model/
 COPY index/ index/
+COPY locate/ locate/
 COPY service/ service/
 COPY synth/ synth/
+COPY edge/ edge/
 COPY weights/ weights/
 COPY configs/ configs/
 RUN pip install . && mkdir -p /indexes /data && chown asa:asa /indexes /data
