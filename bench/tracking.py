@@ -48,7 +48,6 @@ from locate.flight import (  # noqa: E402
 )
 from locate.grid import MotionModel  # noqa: E402
 from locate.live import LiveTrack  # noqa: E402
-from locate.states import GalleryStates  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
 from model.metres import metre_errors  # noqa: E402
 from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
@@ -138,9 +137,8 @@ def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, tempera
             scored.latlon, scored.scores, flight.times_s, temperature, motion, 10, verifier
         )
         refine_total_s = time.perf_counter() - started
-        gallery = GalleryStates.of(index)  # loaded once at a server's start-up: not part of a frame's cost
         started = time.perf_counter()
-        live = live_replay(gallery, flight, scored, temperature, motion, verifier)
+        live = live_replay(flight, scored, temperature, motion, verifier)
         live_s = time.perf_counter() - started
     finally:
         index.close()
@@ -167,10 +165,10 @@ def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, tempera
     return row
 
 
-def live_replay(gallery, flight, scored, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
+def live_replay(flight, scored, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
     """The flight replayed frame by frame through a live track (`locate.live`, what `/tracks` runs):
     [frames, 2] its online estimates (each frame's time includes reading it from disk)."""
-    track = LiveTrack(gallery, motion, temperature, max_frames=len(flight.paths))
+    track = LiveTrack(scored.states, motion, temperature, max_frames=len(flight.paths))  # the flight's states
     out = []
     for t, descriptor in enumerate(scored.descriptors):
         fix = track.step(descriptor, verifier.image(t), float(flight.times_s[t]))

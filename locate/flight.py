@@ -138,7 +138,7 @@ class FrameVerifier(GalleryVerifier):
     `progress`, each pass over the frames shows a bar on stderr (none when it is not a terminal)."""
 
     def __init__(self, flight: FlightFrames, states: GalleryStates, progress: bool = False) -> None:
-        super().__init__(states.records, states.ids, states.latlon)
+        super().__init__(states)
         self.paths, self.progress = flight.paths, progress
 
     def image(self, t: int) -> np.ndarray:

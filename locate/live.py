@@ -58,7 +58,7 @@ class LiveTrack:
         """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs)."""
         self.gallery, self.motion, self.top_k = gallery, motion, top_k
         self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
-        self.verifier = GalleryVerifier(gallery.records, gallery.ids, gallery.latlon)
+        self.verifier = GalleryVerifier(gallery)
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self.kalman = KalmanFilter()
         self.frames = 0

@@ -27,6 +27,7 @@ from index.geotiff import GroundPatch, read_ground
 from index.records import GalleryRecord
 from locate.plane import local_plane
 from locate.posterior import R95, posterior, weighted_position
+from locate.states import GalleryStates
 from locate.verify import LocalFeatures, local_features, verify
 from model.images import open_rgb
 
@@ -124,8 +125,8 @@ class GalleryVerifier:
     """Verification against a gallery's pixels: a query's ranked candidates, or the orthophoto around a
     position (a flight's frame around where its track puts it). Counts attempts and time spent."""
 
-    def __init__(self, records: dict[int, GalleryRecord], ids: np.ndarray, latlon: np.ndarray) -> None:
-        self.records, self.ids, self.latlon = records, ids, latlon  # ids / latlon: positioned items, aligned
+    def __init__(self, states: GalleryStates) -> None:
+        self.records, self.ids, self.latlon = states.records, states.ids, states.latlon
         self.attempts = 0  # verifications around a position, and how many placed the query
         self.successes = 0
         self.seconds = 0.0  # spent verifying (candidates and around positions)
