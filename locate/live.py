@@ -24,7 +24,6 @@ from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
 from locate.kalman import KalmanFilter, grid_fix_sigma
 from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier
 from locate.states import STATE_SIGMA_M, GalleryStates
-from locate.verify import local_features
 
 PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
@@ -114,7 +113,7 @@ class LiveTrack:
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
-        image = local_features(image)  # once, for both attempts
+        image = self.verifier.features(image)  # once, for both attempts
         if self.kalman.x is not None and dt is not None:
             ahead, radius = self.kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:

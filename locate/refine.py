@@ -25,10 +25,11 @@ from rasterio.transform import Affine
 
 from index.geotiff import GroundPatch, read_ground
 from index.records import GalleryRecord
+from locate.matchers import matcher_named
 from locate.plane import local_plane
 from locate.posterior import R95, posterior, weighted_position
 from locate.states import GalleryStates
-from locate.verify import LocalFeatures, local_features, verify
+from locate.verify import Matcher, QueryFeatures, query_features, verify
 from model.images import open_rgb
 
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
@@ -42,6 +43,8 @@ class VerifiedFix:
     lat: float
     lon: float
     inliers: int
+    confidence: float  # the verification's (`locate.verify.Verification.confidence`)
+    footprint: tuple[tuple[float, float], ...]  # the query's corners on the ground, (lon, lat), clockwise
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,9 @@ class Refinement:
     verified: bool  # whether a homography placed the query (else: the top-1 item's position)
     inliers: int  # of the verified candidate; 0 when none verified
     order: tuple[int, ...]  # the candidates re-ranked: indices into the list given, verified ones first
+    matcher: str  # the matcher that verified (or tried to)
+    confidence: float = 0.0  # of the verified candidate's verification; 0 when none verified
+    footprint: tuple[tuple[float, float], ...] | None = None  # the verified query's corners, (lon, lat)
 
 
 def reference_of(record: GalleryRecord) -> GroundPatch | None:
@@ -70,11 +76,10 @@ def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: floa
     return reference_of(record)
 
 
-def verified_fix(query: np.ndarray | LocalFeatures, reference: GroundPatch) -> VerifiedFix | None:
+def verified_fix(query: QueryFeatures, reference: GroundPatch, matcher: Matcher) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
-    falls on the reference. `query`: an image or its `locate.verify.local_features`."""
-    query = local_features(query)
-    result = verify(query, reference.image)
+    falls on the reference. `query`: its `locate.verify.query_features` for `matcher`."""
+    result = verify(query, reference.image, matcher)
     if not result.succeeded:
         return None
     x, y = result.map((query.width - 1) / 2, (query.height - 1) / 2)
@@ -82,34 +87,43 @@ def verified_fix(query: np.ndarray | LocalFeatures, reference: GroundPatch) -> V
     if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
         return None
     lon, lat = reference.lonlat(x, y)
-    return VerifiedFix(lat, lon, result.inliers)
+    footprint = tuple(reference.lonlat(u, v) for u, v in result.outline())
+    return VerifiedFix(lat, lon, result.inliers, result.confidence, footprint)
 
 
 def refine_candidates(
-    query: np.ndarray | LocalFeatures,
+    query: np.ndarray | QueryFeatures,
     records: Sequence[GalleryRecord],
     scores: Sequence[float],
     temperature: float,
     verify_top: int = VERIFY_TOP,
+    matcher: Matcher | None = None,
+    heading_deg: float | None = None,
 ) -> Refinement:
     """Verify the first `verify_top` of the retrieved candidates (in rank order, positioned ones) against
-    their own pixels."""
+    their own pixels with `matcher` (default `locate.verify.matcher_named()`); `heading_deg` (clockwise
+    from north), when known, spares a learned matcher its rotation search."""
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
+    matcher = matcher or matcher_named()
     fixes: dict[int, VerifiedFix] = {}
-    query_features = None  # computed once, for the first candidate that has pixels
+    features = None  # computed once, for the first candidate that has pixels
     for i, record in enumerate(records[:verify_top]):
         reference = reference_of(record)
         if reference is None:
             continue
-        query_features = query_features or local_features(query)
-        if (found := verified_fix(query_features, reference)) is not None:
+        features = features or query_features(query, matcher, heading_deg)
+        if (found := verified_fix(features, reference, matcher)) is not None:
             fixes[i] = found
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     order = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:
         best = fixes[verified[0]]
-        return Refinement(best.lat, best.lon, R95 * np.sqrt(2) * VERIFIED_SIGMA_M, True, best.inliers, order)
+        radius = R95 * np.sqrt(2) * VERIFIED_SIGMA_M
+        return Refinement(
+            best.lat, best.lon, radius, True, best.inliers, order, matcher.name,
+            confidence=best.confidence, footprint=best.footprint,
+        )  # fmt: skip
     placed = [i for i, r in enumerate(records) if r.has_position]
     if not placed:
         raise ValueError("no candidate has a position")
@@ -118,36 +132,45 @@ def refine_candidates(
         np.array([records[i].lat for i in placed]), np.array([records[i].lon for i in placed]), weights
     )
     top = records[placed[0]]
-    return Refinement(float(top.lat), float(top.lon), spread.radius_m, False, 0, order)
+    return Refinement(float(top.lat), float(top.lon), spread.radius_m, False, 0, order, matcher.name)
 
 
 class GalleryVerifier:
     """Verification against a gallery's pixels: a query's ranked candidates, or the orthophoto around a
     position (a flight's frame around where its track puts it). Counts attempts and time spent."""
 
-    def __init__(self, states: GalleryStates) -> None:
+    def __init__(self, states: GalleryStates, matcher: Matcher | None = None) -> None:
         self.records, self.ids, self.latlon = states.records, states.ids, states.latlon
+        self.matcher = matcher or matcher_named()
         self.attempts = 0  # verifications around a position, and how many placed the query
         self.successes = 0
         self.seconds = 0.0  # spent verifying (candidates and around positions)
 
+    def features(self, image: np.ndarray | QueryFeatures, heading_deg: float | None = None) -> QueryFeatures:
+        """A query's features for this verifier's matcher: computed once, verified against many."""
+        return query_features(image, self.matcher, heading_deg)
+
     def candidates(
-        self, image: np.ndarray | LocalFeatures, order: Sequence[int], scores: np.ndarray, temperature: float
+        self, image: np.ndarray | QueryFeatures, order: Sequence[int], scores: np.ndarray, temperature: float
     ) -> Refinement:
         """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
         started = time.perf_counter()
         records = [self.records[int(self.ids[i])] for i in order]
-        result = refine_candidates(image, records, [float(scores[i]) for i in order], temperature)
+        result = refine_candidates(
+            image, records, [float(scores[i]) for i in order], temperature, matcher=self.matcher
+        )
         self.seconds += time.perf_counter() - started
         return result
 
-    def around(self, image: np.ndarray | LocalFeatures, lat: float, lon: float) -> VerifiedFix | None:
+    def around(self, image: np.ndarray | QueryFeatures, lat: float, lon: float) -> VerifiedFix | None:
         """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon)."""
         started = time.perf_counter()
         nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # degrees: only nearby
         reference = reference_around(self.records[int(self.ids[nearest])], lat, lon, VERIFY_HALF_M)
         self.attempts += 1
-        found = verified_fix(image, reference) if reference is not None else None
+        found = None
+        if reference is not None:
+            found = verified_fix(self.features(image), reference, self.matcher)
         self.successes += found is not None
         self.seconds += time.perf_counter() - started
         return found

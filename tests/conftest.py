@@ -25,6 +25,17 @@ def no_service_settings_from_the_shell() -> Iterator[None]:
         yield
 
 
+@pytest.fixture(scope="session", autouse=True)
+def sift_unless_a_test_names_a_matcher(no_service_settings_from_the_shell) -> Iterator[None]:
+    """Verification defaults to a learned matcher where one is installed (the dev install has them). The
+    suite verifies many small generated tiles, in seconds with SIFT and in minutes with a learned one, so
+    it runs SIFT by default; the tests of the learned matchers name them (`ASA_MATCHER` or a matcher
+    argument: tests/test_matchers.py, tests/test_verify.py, the real-imagery tests)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("ASA_MATCHER", "sift")
+        yield
+
+
 @pytest.fixture(scope="session")
 def region(tmp_path_factory) -> Path:
     """A tiny asa-synth region with its satellite and drone indexes; read-only (tests copy what they edit)."""

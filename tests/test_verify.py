@@ -1,4 +1,5 @@
-"""locate.verify: SIFT + RANSAC homography of a query against an orthophoto window (OpenCV)."""
+"""locate.verify: a query against an orthophoto window, by each matcher (SIFT, and the learned ones where
+installed): RANSAC homography, plausibility, the query's centre in the reference."""
 
 from __future__ import annotations
 
@@ -8,10 +9,15 @@ import numpy as np
 import pytest
 import rasterio
 
-from locate.verify import MIN_INLIERS, verify
+from locate.matchers import learned_available, matcher_named
+from locate.verify import MIN_INLIERS, SiftMatcher, verify
 from tests.support.shared_data import shared_path
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+LEARNED = pytest.mark.skipif(
+    not learned_available(), reason="the learned matchers ([match] extra) are not installed"
+)
+MATCHERS = ["sift", pytest.param("aliked", marks=LEARNED)]
 
 
 def read_rgb(name: str) -> np.ndarray:
@@ -20,9 +26,20 @@ def read_rgb(name: str) -> np.ndarray:
 
 
 def similarity(angle_deg: float, scale: float, tx: float, ty: float) -> np.ndarray:
-    """Query pixels -> reference pixels: rotate and scale about the origin, then shift."""
+    """Query pixels -> reference pixels: rotate (clockwise on screen, y down) and scale about the origin,
+    then shift. A query so cut looks along `angle_deg` clockwise from the reference's up."""
     c, s = scale * math.cos(math.radians(angle_deg)), scale * math.sin(math.radians(angle_deg))
     return np.array([[c, -s, tx], [s, c, ty], [0, 0, 1.0]])
+
+
+def cut(reference: np.ndarray, truth: np.ndarray, size: int = 256) -> np.ndarray:
+    return cv2.warpPerspective(reference, truth, (size, size), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+
+
+def centre_error(result, truth: np.ndarray, size: int = 256) -> float:
+    centre = ((size - 1) / 2, (size - 1) / 2)
+    expected = truth @ np.array([*centre, 1.0])
+    return float(np.linalg.norm(np.array(result.map(*centre)) - expected[:2] / expected[2]))
 
 
 @pytest.fixture(scope="module")
@@ -30,31 +47,42 @@ def orthophoto() -> np.ndarray:
     return read_rgb("lausanne_1091-322_00.tif")  # 875 x 600 px at 0.5 m, Lausanne city
 
 
-def test_a_rotated_rescaled_crop_is_found_where_it_was_cut(orthophoto):
+@pytest.mark.parametrize("name", MATCHERS)
+def test_a_rotated_rescaled_crop_is_found_where_it_was_cut(orthophoto, name):
+    matcher = matcher_named(name)
     truth = similarity(25.0, 1.25, 330.0, 120.0)
-    query = cv2.warpPerspective(orthophoto, truth, (256, 256), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
-    query = np.clip(query.astype(np.float32) * 0.85 + 12, 0, 255).astype(np.uint8)  # another exposure
-    result = verify(query, orthophoto)
-    assert result.succeeded and result.inliers >= 3 * MIN_INLIERS, result.inliers
-    centre = (255 / 2, 255 / 2)
-    expected = truth @ np.array([*centre, 1.0])
-    found = np.array(result.map(*centre))
-    assert np.linalg.norm(found - expected[:2] / expected[2]) < 1.5  # pixels of 0.5 m
+    query = np.clip(cut(orthophoto, truth).astype(np.float32) * 0.85 + 12, 0, 255).astype(
+        np.uint8
+    )  # exposure
+    result = verify(query, orthophoto, matcher, heading_deg=25.0)
+    assert result.succeeded and result.inliers >= 3 * matcher.min_inliers, result.inliers
+    assert result.matcher == name and result.confidence > 0.9
+    assert centre_error(result, truth) < 1.5  # pixels of 0.5 m
 
 
-def test_an_unrelated_orthophoto_does_not_verify(orthophoto):
-    query = cv2.warpPerspective(
-        orthophoto, similarity(0, 1.0, 300, 100), (256, 256), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR
-    )
+@pytest.mark.parametrize("name", MATCHERS)
+def test_an_unrelated_orthophoto_does_not_verify(orthophoto, name):
+    matcher = matcher_named(name)
+    query = cut(orthophoto, similarity(0, 1.0, 300, 100))
     elsewhere = read_rgb("pix4d_alpha_nodata.tif")  # a rice-field mosaic on another continent
-    right, wrong = verify(query, orthophoto), verify(query, elsewhere)
+    right, wrong = verify(query, orthophoto, matcher, 0.0), verify(query, elsewhere, matcher, 0.0)
     assert right.succeeded
     assert not wrong.succeeded and wrong.inliers < right.inliers / 5, (wrong.inliers, right.inliers)
+    assert wrong.confidence < 0.5 < right.confidence
 
 
 def test_a_featureless_query_reports_no_homography():
     flat = np.full((128, 128, 3), 120, np.uint8)
-    result = verify(flat, flat)
-    assert result.homography is None and not result.succeeded
+    result = verify(flat, flat, SiftMatcher())
+    assert result.homography is None and not result.succeeded and result.confidence == 0.0
+    assert result.min_inliers == MIN_INLIERS
     with pytest.raises(ValueError, match="no homography"):
         result.map(1, 1)
+
+
+def test_the_outline_is_the_query_corners_through_the_homography(orthophoto):
+    truth = similarity(0, 1.0, 300, 100)
+    result = verify(cut(orthophoto, truth), orthophoto, SiftMatcher())
+    corners = np.array(result.outline())
+    expected = np.array([[300, 100], [555, 100], [555, 355], [300, 355]], np.float64)
+    assert np.abs(corners - expected).max() < 2.0
