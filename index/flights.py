@@ -10,7 +10,9 @@ Rules:
   shows when the describer decodes it.
 - Position: EXIF GPS (degrees/minutes/seconds with N/S/E/W refs; altitude negative when GPSAltitudeRef is
   1). A GPS block with latitude and longitude both exactly 0 is a receiver without a fix: no position.
-  Heading is GPSImgDirection (the camera's direction); GPSTrack (direction of travel) only goes to
+  Heading is GPSImgDirection (the camera's direction), else the camera's yaw in the XMP packet where a
+  maker writes one (`photo_heading`: DJI's GimbalYawDegree, then FlightYawDegree; senseFly's Yaw), taken
+  as the direction the image's top points; GPSTrack (direction of travel) only goes to
   `extra["gps_track"]`.
 - Time: DateTimeOriginal (else DateTime) with its sub-seconds, as ISO 8601; with the EXIF offset
   (OffsetTimeOriginal / OffsetTime) if the camera wrote one, otherwise naive camera-local time. The GPS
@@ -152,9 +154,35 @@ def _read_exif(path: Path) -> _Position:
             return found  # Pillow would decode the pixels to look for a late eXIf chunk
         exif = image.getexif()
         gps, sub = exif.get_ifd(_GPS_IFD), exif.get_ifd(_EXIF_IFD)
+        found.heading = photo_heading(image)
     _read_gps(gps, found)
     found.timestamp = _capture_time(sub, exif)
     return found
+
+
+# XMP yaw tags, most specific first, as attribute (tag="12.5") or element (<tag>12.5</tag>)
+_XMP_YAW = ("drone-dji:GimbalYawDegree", "drone-dji:FlightYawDegree", "sensefly:Yaw")
+
+
+def photo_heading(image: Image.Image) -> float | None:
+    """The camera's heading (degrees clockwise from north, [0, 360)) from an opened image's header:
+    EXIF GPSImgDirection, else an XMP yaw (`_XMP_YAW`); None when it writes neither."""
+    direction = _number(image.getexif().get_ifd(_GPS_IFD).get(17))
+    if direction is None:
+        direction = _xmp_yaw(image.info.get("xmp"))
+    return None if direction is None else direction % 360.0
+
+
+def _xmp_yaw(xmp: Any) -> float | None:
+    if isinstance(xmp, bytes):
+        xmp = xmp.decode("utf-8", "replace")
+    if not isinstance(xmp, str):
+        return None
+    for tag in _XMP_YAW:
+        found = re.search(rf'{tag}\s*=\s*"([^"]*)"|<{tag}>([^<]*)</{tag}>', xmp)
+        if found and (value := _number((found.group(1) or found.group(2) or "").strip())) is not None:
+            return value
+    return None
 
 
 def _read_gps(gps: dict[int, Any], out: _Position) -> None:

@@ -50,6 +50,7 @@ _MASK_MAX_SIDE = 4096  # planning mask cells on the long side: <= 16 MiB whateve
 _STRETCH_MAX_SIDE = 512  # decimated read for the non-uint8 percentile stretch
 _STRETCH_PERCENTILES = (2.0, 98.0)
 _CACHE_SIZE = 8  # open datasets per process and thread
+MAX_WHOLE_SIDE = 8192  # `read_whole`: a tile, not an orthomosaic
 
 
 def plan_tiles(
@@ -139,6 +140,23 @@ def read_ground(path: str | os.PathLike[str], lat: float, lon: float, half_m: fl
     image = np.asarray(raster.read(window, None))
     to_wgs84 = pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
     return GroundPatch(image, src.transform @ Affine.translation(c0, r0), to_wgs84)
+
+
+def read_whole(path: str | os.PathLike[str], max_side: int = MAX_WHOLE_SIDE) -> GroundPatch | None:
+    """A whole georeferenced raster's pixels and where they lie (a tile, not an orthomosaic: at most
+    `max_side` pixels a side, else `GeoTiffError`); None when the file has no georeferencing."""
+    raster = _reader(Path(path).resolve())
+    src = raster.src
+    if src.crs is None or src.transform.is_identity:
+        return None
+    if max(src.width, src.height) > max_side:
+        raise GeoTiffError(
+            f"{path}: {src.width}x{src.height} px is more than a tile ({max_side} px a side): cut the window "
+            "to match against first (e.g. gdal_translate -srcwin)"
+        )
+    image = np.asarray(raster.read(Window(0, 0, src.width, src.height), None))
+    to_wgs84 = pyproj.Transformer.from_crs(pyproj.CRS(src.crs.to_wkt()), "EPSG:4326", always_xy=True)
+    return GroundPatch(image, src.transform, to_wgs84)
 
 
 def footprint_of(data: bytes) -> dict[str, Any] | None:

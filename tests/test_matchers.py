@@ -8,15 +8,12 @@ import pytest
 
 from index.errors import IndexConfigError
 from locate import matchers
-from locate.matchers import default_matcher_name, learned_available, matcher_named
+from locate.matchers import default_matcher_name, matcher_named
 from locate.verify import verify
-from tests.support.ground import textured_ground
-from tests.test_verify import centre_error, cut, similarity
+from tests.support.ground import centre_error, cut, similarity, textured_ground
+from tests.support.matchers import learned
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
-learned = pytest.mark.skipif(
-    not learned_available(), reason="the learned matchers ([match] extra) are not installed"
-)
 
 
 @pytest.fixture(scope="module")

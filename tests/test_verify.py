@@ -3,43 +3,23 @@ installed): RANSAC homography, plausibility, the query's centre in the reference
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import rasterio
 
-from locate.matchers import learned_available, matcher_named
+from locate.matchers import matcher_named
 from locate.verify import MIN_INLIERS, SiftMatcher, verify
+from tests.support.ground import centre_error, cut, similarity
+from tests.support.matchers import learned
 from tests.support.shared_data import shared_path
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
-LEARNED = pytest.mark.skipif(
-    not learned_available(), reason="the learned matchers ([match] extra) are not installed"
-)
-MATCHERS = ["sift", pytest.param("aliked", marks=LEARNED)]
+MATCHERS = ["sift", pytest.param("aliked", marks=learned)]
 
 
 def read_rgb(name: str) -> np.ndarray:
     with rasterio.open(shared_path(f"geotiff/{name}")) as raster:
         return np.ascontiguousarray(raster.read([1, 2, 3]).transpose(1, 2, 0))
-
-
-def similarity(angle_deg: float, scale: float, tx: float, ty: float) -> np.ndarray:
-    """Query pixels -> reference pixels: rotate (clockwise on screen, y down) and scale about the origin,
-    then shift. A query so cut looks along `angle_deg` clockwise from the reference's up."""
-    c, s = scale * math.cos(math.radians(angle_deg)), scale * math.sin(math.radians(angle_deg))
-    return np.array([[c, -s, tx], [s, c, ty], [0, 0, 1.0]])
-
-
-def cut(reference: np.ndarray, truth: np.ndarray, size: int = 256) -> np.ndarray:
-    return cv2.warpPerspective(reference, truth, (size, size), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
-
-
-def centre_error(result, truth: np.ndarray, size: int = 256) -> float:
-    centre = ((size - 1) / 2, (size - 1) / 2)
-    expected = truth @ np.array([*centre, 1.0])
-    return float(np.linalg.norm(np.array(result.map(*centre)) - expected[:2] / expected[2]))
 
 
 @pytest.fixture(scope="module")

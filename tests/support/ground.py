@@ -1,7 +1,10 @@
-"""A generated top-down ground image: coloured blocks and discs on a plain field, like roofs and trees seen
-from above; enough corners and blobs for any local feature, no shared data needed."""
+"""Ground to match against: a generated top-down image (coloured blocks and discs on a plain field, like
+roofs and trees seen from above; corners and blobs for any local feature, no shared data needed), and
+photos cut from a reference by a known similarity."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFilter
@@ -19,3 +22,22 @@ def textured_ground(size: int, seed: int) -> np.ndarray:
         shape = draw.rectangle if rng.random() < 0.7 else draw.ellipse
         shape([x, y, x + w, y + h], fill=colour)
     return np.asarray(image.filter(ImageFilter.GaussianBlur(0.7)))
+
+
+def similarity(angle_deg: float, scale: float, tx: float, ty: float) -> np.ndarray:
+    """Query pixels -> reference pixels: rotate (clockwise on screen, y down) and scale about the origin,
+    then shift. A query so cut looks along `angle_deg` clockwise from the reference's up."""
+    c, s = scale * math.cos(math.radians(angle_deg)), scale * math.sin(math.radians(angle_deg))
+    return np.array([[c, -s, tx], [s, c, ty], [0, 0, 1.0]])
+
+
+def cut(reference: np.ndarray, truth: np.ndarray, size: int = 256) -> np.ndarray:
+    import cv2
+
+    return cv2.warpPerspective(reference, truth, (size, size), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+
+
+def centre_error(result, truth: np.ndarray, size: int = 256) -> float:
+    centre = ((size - 1) / 2, (size - 1) / 2)
+    expected = truth @ np.array([*centre, 1.0])
+    return float(np.linalg.norm(np.array(result.map(*centre)) - expected[:2] / expected[2]))
