@@ -32,18 +32,21 @@ from index.describer import Describer, describe_files
 from index.errors import FlightRecordError
 from index.flights import FlightRecordWarning, read_flight
 from index.gallery import GalleryIndex
+from index.records import GalleryRecord
 from locate.grid import Fix, MotionModel, point_evidence, smooth
 from locate.kalman import grid_fix_sigma, kalman_track
 from locate.plane import Plane
 from locate.posterior import PositionEstimate, calibrate_temperature, posterior, weighted_position
 from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier, VerifiedFix
 from locate.states import STATE_SIGMA_M, GalleryStates
+from locate.verify import Matcher, QueryFeatures
 from model.errors import PosesError
 from model.images import IMAGE_FORMATS, is_image_name, open_rgb
 from model.metres import geodesic_m
 from model.poses import POSES_FILE, Pose, read_poses
 
 BATCH = 32
+FEATURE_CACHE_BYTES = 512 * 2**20  # frames' local features kept between verification passes
 VERIFY_ROUNDS = 2
 
 
@@ -53,6 +56,7 @@ class FlightFrames:
     times_s: np.ndarray
     truth: np.ndarray | None  # [n, 2] (lat, lon) of the image-centre ground points, when known
     displacements: list[tuple[float, float] | None] | None = None  # autopilot (east, north) m since the last
+    headings: list[float | None] | None = None  # the camera's heading (clockwise from north) where known
 
 
 def read_frames(folder: Path, truth_csv: Path | None = None, frame_interval_s: float = 1.0) -> FlightFrames:
@@ -64,7 +68,8 @@ def read_frames(folder: Path, truth_csv: Path | None = None, frame_interval_s: f
     if not paths:
         raise FlightRecordError(f"{folder}: no {'/'.join(IMAGE_FORMATS)} frames")
     poses = _frame_poses(folder, truth_csv, paths)
-    times = _frame_times(folder, paths, poses, frame_interval_s)
+    records = _photo_records(folder)
+    times = _frame_times(paths, poses, records, frame_interval_s)
     truth = None
     if truth_csv is not None:
         if any(pose.centre is None for pose in poses):
@@ -73,7 +78,25 @@ def read_frames(folder: Path, truth_csv: Path | None = None, frame_interval_s: f
     moves = None
     if poses and all(pose.move is not None for pose in poses):
         moves = [pose.move for pose in poses]
-    return FlightFrames(paths, times, truth, moves)
+    return FlightFrames(paths, times, truth, moves, _frame_headings(paths, poses, records))
+
+
+def _photo_records(folder: Path) -> dict[str, GalleryRecord]:
+    """The frames' EXIF / XMP headers by file name (`index.flights`' rules); unreadable files have none."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlightRecordWarning)
+        return {Path(r.path).name: r for r in read_flight(folder)}
+
+
+def _frame_headings(paths: list[Path], poses: list[Pose], records: dict[str, GalleryRecord]) -> list | None:
+    """Each frame's heading: its pose's, else its EXIF / XMP one; None when no frame has one."""
+    headings = []
+    for k, path in enumerate(paths):
+        heading = poses[k].heading_deg if poses else None
+        if heading is None and path.name in records:
+            heading = records[path.name].heading
+        headings.append(heading)
+    return headings if any(h is not None for h in headings) else None
 
 
 def _frame_poses(folder: Path, truth_csv: Path | None, paths: list[Path]) -> list[Pose]:
@@ -88,20 +111,19 @@ def _frame_poses(folder: Path, truth_csv: Path | None, paths: list[Path]) -> lis
     return [rows[p.name] for p in paths]
 
 
-def _frame_times(folder: Path, paths: list[Path], poses: list[Pose], interval_s: float) -> np.ndarray:
+def _frame_times(
+    paths: list[Path], poses: list[Pose], records: dict[str, GalleryRecord], interval_s: float
+) -> np.ndarray:
     """The poses' `time_s`, else the frames' EXIF capture times, else the file order at `interval_s`."""
     if poses and all(pose.time_s is not None for pose in poses):
         return np.array([pose.time_s for pose in poses])
-    times = exif_times(folder, paths)
+    times = exif_times(paths, records)
     return times if times is not None else np.arange(len(paths)) * interval_s
 
 
-def exif_times(folder: Path, paths: list[Path]) -> np.ndarray | None:
+def exif_times(paths: list[Path], records: dict[str, GalleryRecord]) -> np.ndarray | None:
     """Seconds since the first frame from the frames' EXIF capture times (`index.flights`' rules:
     DateTimeOriginal with sub-seconds), or None unless every frame has one and they never go back."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FlightRecordWarning)  # unreadable files are simply not timed
-        records = {Path(r.path).name: r for r in read_flight(folder)}
     stamps = [records[p.name].timestamp if p.name in records else None for p in paths]
     if not all(stamps):
         return None
@@ -137,12 +159,29 @@ class FrameVerifier(GalleryVerifier):
     """`GalleryVerifier` over a flight's frames by index, read from disk at full resolution; with
     `progress`, each pass over the frames shows a bar on stderr (none when it is not a terminal)."""
 
-    def __init__(self, flight: FlightFrames, states: GalleryStates, progress: bool = False) -> None:
-        super().__init__(states)
-        self.paths, self.progress = flight.paths, progress
+    def __init__(
+        self,
+        flight: FlightFrames,
+        states: GalleryStates,
+        progress: bool = False,
+        matcher: Matcher | None = None,
+    ) -> None:
+        super().__init__(states, matcher)
+        self.paths, self.headings, self.progress = flight.paths, flight.headings, progress
+        self.cached: dict[int, QueryFeatures] = {}  # a frame's features, for its later passes
+        self.cached_bytes = 0
 
-    def image(self, t: int) -> np.ndarray:
-        return np.asarray(open_rgb(self.paths[t]))
+    def image(self, t: int) -> QueryFeatures:
+        """Frame t's features (with its heading where known), extracted once while `FEATURE_CACHE_BYTES`
+        holds them."""
+        if (features := self.cached.get(t)) is not None:
+            return features
+        heading = self.headings[t] if self.headings is not None else None
+        features = self.features(np.asarray(open_rgb(self.paths[t])), heading)
+        size = features.nbytes
+        if self.cached_bytes + size <= FEATURE_CACHE_BYTES:
+            self.cached[t], self.cached_bytes = features, self.cached_bytes + size
+        return features
 
     def frame_candidates(self, t: int, order: np.ndarray, scores: np.ndarray, temperature: float):
         return self.candidates(self.image(t), order, scores, temperature)

@@ -24,6 +24,7 @@ from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
 from locate.kalman import KalmanFilter, grid_fix_sigma
 from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier
 from locate.states import STATE_SIGMA_M, GalleryStates
+from locate.verify import Matcher
 
 PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
@@ -53,11 +54,13 @@ class LiveTrack:
         max_frames: int,
         top_k: int = 5,
         transition: Transition | None = None,
+        matcher: Matcher | None = None,
     ) -> None:
-        """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs)."""
+        """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs);
+        `matcher`: what verifies the frames (default `locate.matchers.matcher_named()`)."""
         self.gallery, self.motion, self.top_k = gallery, motion, top_k
         self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
-        self.verifier = GalleryVerifier(gallery)
+        self.verifier = GalleryVerifier(gallery, matcher)
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self.kalman = KalmanFilter()
         self.frames = 0
@@ -72,9 +75,11 @@ class LiveTrack:
         image: np.ndarray | None,
         time_s: float,
         displacement: tuple[float, float] | None = None,
+        heading_deg: float | None = None,
     ) -> LiveFix:
         """Fold in one frame: its unit descriptor [dim], its pixels (None: no verification), its time and,
-        when the autopilot reports it, its (east, north) displacement in metres since the previous frame."""
+        when the autopilot reports them, its (east, north) displacement in metres since the previous frame
+        and the camera's heading (clockwise from north: spares a learned matcher its rotation search)."""
         last = self.last_time_s
         if last is not None and time_s < last:
             raise FlightRecordError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
@@ -82,7 +87,7 @@ class LiveTrack:
         scores = self.gallery.scores(descriptor)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
         move = displacement if self.frames else None
-        point = self._verify(image, scores, order, dt, move) if image is not None else None
+        point = self._verify(image, heading_deg, scores, order, dt, move) if image is not None else None
         evidence = None
         if point is not None:
             evidence = point_evidence(self.gallery.plane.states, point, STATE_SIGMA_M, self.motion.outlier_p)
@@ -109,11 +114,11 @@ class LiveTrack:
         self.history.append(live)
         return live
 
-    def _verify(self, image: np.ndarray, scores: np.ndarray, order: np.ndarray, dt: float | None, move):
+    def _verify(self, image: np.ndarray, heading_deg: float | None, scores, order, dt: float | None, move):
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
         prediction, else the grid filter's, when either is sure enough; else among the top candidates."""
         plane = self.gallery.plane
-        image = self.verifier.features(image)  # once, for both attempts
+        image = self.verifier.features(image, heading_deg)  # once, for both attempts
         if self.kalman.x is not None and dt is not None:
             ahead, radius = self.kalman.predict(dt)
             if radius > PREDICTION_RADIUS_M:

@@ -140,6 +140,12 @@ class QueryFeatures:
     def matcher(self) -> str:
         return self.views[0].matcher
 
+    @property
+    def nbytes(self) -> int:
+        return sum(
+            v.points.nbytes + (0 if v.descriptors is None else v.descriptors.nbytes) for v in self.views
+        )
+
 
 class Matcher(Protocol):
     name: str

@@ -29,7 +29,9 @@ from index.errors import IndexConfigError, IndexFormatError
 from index.gallery import GalleryIndex
 from index.onnx_describer import OnnxDescriber
 from index.torch_describer import TorchDescriber
+from locate.matchers import matcher_named
 from locate.states import GalleryStates
+from locate.verify import Matcher
 from model.config import ModelConfig
 from model.errors import CheckpointError, OnnxModelError, UserError
 from service.batching import BatchSettings, MicroBatcher
@@ -65,6 +67,7 @@ class Loaded:
     decoder: ThreadPoolExecutor
     limits: ImageLimits
     live: GalleryStates | None = None  # the satellite gallery as live tracks need it (None: not trackable)
+    matcher: Matcher | None = None  # what verifies queries and frames (None: OpenCV missing, refine is 501)
     ready: bool = False
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # one reload at a time
     model_info: dict[str, Any] = field(init=False)  # the answers' `model` member, the same for every query
@@ -203,12 +206,27 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     batcher = MicroBatcher(describer, batch_settings(settings), metrics)
     decoder = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
     limits = ImageLimits(settings.max_pixels, settings.min_side)
-    loaded = Loaded(describer, served, batcher, decoder, limits, live_gallery(served["satellite"].index))
+    live = live_gallery(served["satellite"].index)
+    loaded = Loaded(describer, served, batcher, decoder, limits, live, load_matcher(settings.matcher))
     for view, one in served.items():
         metrics.show_index(view, one.version.name, len(one.index))
     for name in GAUGED_SETTINGS:
         metrics.setting.labels(name).set(float(getattr(settings, name)))
     return loaded
+
+
+def load_matcher(name: str | None) -> Matcher | None:
+    """The verification matcher, loaded once: the one named (a `StartupError` when it cannot load), else
+    the default; None when none can load (no OpenCV): refine and verified tracks then answer 501."""
+    try:
+        matcher = matcher_named(name)
+    except IndexConfigError as exc:
+        if name is not None:
+            raise StartupError(f"matcher {name}: {exc}") from exc
+        log.warning("verification is off: %s", exc)
+        return None
+    log.info("verification: the %s matcher", matcher.name)
+    return matcher
 
 
 def live_gallery(satellite: GalleryIndex) -> GalleryStates | None:
@@ -247,7 +265,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     metrics: ServiceMetrics = app.state.metrics
     loaded = await asyncio.to_thread(load_everything, settings, metrics)
     app.state.loaded = loaded
-    app.state.tracks = TrackStore(loaded.live, settings)  # without a gallery, opening a track is a 501
+    # without a gallery, opening a track is a 501
+    app.state.tracks = TrackStore(loaded.live, settings, loaded.matcher)
     loaded.batcher.start()
     await warm_up(loaded)
     loaded.ready = True

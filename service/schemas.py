@@ -79,6 +79,13 @@ class RefinedPosition(BaseModel):
     radius_m: float = Field(ge=0, description="~95 % of the position's probability within this distance")
     verified: bool = Field(description="whether a homography to a candidate's pixels placed the image")
     inliers: int = Field(ge=0, description="RANSAC inliers of the verified candidate; 0 when none verified")
+    confidence: float = Field(
+        ge=0, le=1, description="the verification's confidence (0.5 at the matcher's threshold); 0 when none"
+    )
+    matcher: str = Field(description="the matcher that verified (or tried to): sift, aliked or disk")
+    footprint: Polygon | None = Field(
+        description="the verified image's outline on the ground (its corners through the homography)"
+    )
     reranked: list[int] = Field(description="the candidates' ids, verified ones first (most inliers first)")
     camera: Point | None = Field(
         description="the camera's own position, given altitude_m, heading_deg, pitch_deg"

@@ -73,6 +73,11 @@ class ServiceSettings(BaseSettings):
         description="softmax temperature of the scores (refined positions and tracks; the demo model's, "
         "fitted on flights of a training world)",
     )
+    matcher: Literal["sift", "aliked", "disk"] | None = Field(
+        None,
+        description="refine and tracks: the local-feature matcher (default: aliked where the [match] extra "
+        "and its weights are installed, else sift)",
+    )
     verify_max_side: int = Field(
         1024, ge=64, le=8192, description="refine and tracks: longest side an upload is verified at (pixels)"
     )

@@ -21,6 +21,7 @@ from datetime import datetime
 from locate.grid import MotionModel, Transition
 from locate.live import LiveTrack
 from locate.states import GalleryStates
+from locate.verify import Matcher
 from service.problems import Problem
 from service.settings import ServiceSettings
 
@@ -41,8 +42,11 @@ class TrackEntry:
 
 
 class TrackStore:
-    def __init__(self, gallery: GalleryStates | None, settings: ServiceSettings) -> None:
-        self.settings = settings
+    def __init__(
+        self, gallery: GalleryStates | None, settings: ServiceSettings, matcher: Matcher | None = None
+    ) -> None:
+        """`matcher`: what verifies the frames (None: tracks run unverified; verify=true is a 501)."""
+        self.settings, self.matcher = settings, matcher
         self.motion = MotionModel(max_speed_m_s=settings.track_max_speed_m_s)
         self.use_gallery(gallery)
         self.tracks: dict[str, TrackEntry] = {}
@@ -66,7 +70,12 @@ class TrackStore:
                 headers={"Retry-After": str(int(self.settings.track_ttl_s))},
             )
         track = LiveTrack(
-            self.gallery, self.motion, self.settings.temperature, self.settings.track_max_frames
+            self.gallery,
+            self.motion,
+            self.settings.temperature,
+            self.settings.track_max_frames,
+            transition=self.transition,
+            matcher=self.matcher,
         )
         entry = TrackEntry(secrets.token_urlsafe(16), owner, track, now)
         self.tracks[entry.id] = entry

@@ -57,7 +57,8 @@ def test_keio_exif_gps_agrees_with_the_pose_table(tmp_path, no_pixel_decoding):
         assert 150 < record.altitude < 260  # ~150 m above a campus near sea level
         moment = datetime.fromisoformat(record.timestamp)
         assert moment.tzinfo is None and moment.date().isoformat() == "2014-07-16"  # naive camera time
-        assert record.heading is None  # keio writes GPSTrack, not GPSImgDirection
+        # keio writes no GPSImgDirection, but GPSTrack and senseFly's XMP Yaw: the heading is the yaw
+        assert record.heading == pytest.approx(float(row["heading"]) % 360, abs=1e-4)
         assert record.extra["gps_track"] == pytest.approx(float(row["heading"]) % 360, abs=1e-4)
         assert (record.extra["width"], record.extra["height"]) == (4608, 3456)
         assert record.path == str(tmp_path / "keio_exif" / record.name)
@@ -250,3 +251,29 @@ def test_photos_without_a_position_are_counted_in_one_warning(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", FlightRecordWarning)  # all placed: no warning
         assert all(r.has_position for r in read_flight(folder))
+
+
+@pytest.mark.parametrize(
+    ("exif_direction", "xmp", "expected"),
+    [
+        (None, b'<rdf:Description drone-dji:GimbalYawDegree="-93.5" drone-dji:FlightYawDegree="10"/>', 266.5),
+        (None, b'<rdf:Description drone-dji:FlightYawDegree="+10.25"/>', 10.25),
+        (None, b"<sensefly:Yaw>370.5</sensefly:Yaw>", 10.5),
+        (45.0, b'<rdf:Description drone-dji:GimbalYawDegree="-93.5"/>', 45.0),  # GPSImgDirection first
+        (None, b'<rdf:Description drone-dji:GimbalYawDegree="n/a"/>', None),
+        (None, None, None),
+    ],
+)
+def test_a_photo_heading_comes_from_exif_else_the_xmp_yaw(tmp_path, exif_direction, xmp, expected):
+    from PIL import Image
+
+    from index.flights import photo_heading
+
+    path = tmp_path / "frame.jpg"
+    exif = Image.Exif()
+    if exif_direction is not None:
+        exif.get_ifd(0x8825)[17] = exif_direction
+    Image.new("RGB", (16, 16)).save(path, "JPEG", exif=exif, **({"xmp": xmp} if xmp else {}))
+    with Image.open(path) as image:
+        found = photo_heading(image)
+    assert found == (pytest.approx(expected) if expected is not None else None)

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from pyproj import Geod
 
@@ -151,12 +152,24 @@ def test_localize_refine_places_a_frame_and_its_camera(server, flight_world):
     )
     assert answer.status_code == 200, answer.text
     position = answer.json()["position"]
-    assert set(position) == {"ground", "radius_m", "verified", "inliers", "reranked", "camera"}
+    assert set(position) == {
+        "ground", "radius_m", "verified", "inliers", "confidence", "matcher", "footprint", "reranked",
+        "camera",
+    }  # fmt: skip
     assert len(position["reranked"]) == 8 and "refine" in answer.json()["timing_ms"]
+    assert position["matcher"] == "sift"  # the suite's matcher (ASA_MATCHER, tests/conftest.py)
     if position["verified"]:
         assert (
             metres(position["ground"]["coordinates"], float(row["centre_lat"]), float(row["centre_lon"])) < 10
         )
+        ring = np.array(position["footprint"]["coordinates"][0])
+        assert len(ring) == 5 and (ring[0] == ring[-1]).all() and position["confidence"] > 0.5
+        west, south = ring.min(axis=0)
+        east, north = ring.max(axis=0)
+        lon, lat = position["ground"]["coordinates"]
+        assert west < lon < east and south < lat < north  # the image's outline holds its centre
+    else:
+        assert position["footprint"] is None and position["confidence"] == 0
     plain = server.post("/localize", params={"top_k": 8}, content=image, headers=KEYS).json()
     assert "position" not in plain
     assert_problem(server.post("/localize", params={"altitude_m": "80"}, content=image, headers=KEYS), 422)

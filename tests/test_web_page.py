@@ -155,6 +155,8 @@ def test_page_shows_results_for_both_directions(browser_missing, region, tmp_pat
         assert first == tile.parent.name
         assert page.evaluate("document.querySelectorAll('#localize-map path.hit').length") == 5  # on the map
         assert page.evaluate("document.querySelectorAll('#localize-map path.rank-1').length") == 1
+        # the page refines: a gallery tile verifies against itself, and its outline is drawn
+        assert page.evaluate("document.querySelectorAll('#localize-map path.verified-footprint').length") == 1
         assert page.evaluate("!document.getElementById('localize-query').hidden")  # the photo itself
         # the basemap: gallery tiles drawn where their footprints are
         page.wait_for(

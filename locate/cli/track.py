@@ -43,8 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--refine",
         action=argparse.BooleanOptionalAction,
-        help="verify frames against the gallery's pixels (SIFT + RANSAC; the [refine] extra); by default on "
-        "where OpenCV is installed",
+        help="verify frames against the gallery's pixels (local features + RANSAC; the [refine] extra); by "
+        "default on where OpenCV is installed",
+    )
+    parser.add_argument(
+        "--matcher",
+        help="sift, aliked or disk (default: $ASA_MATCHER, else aliked where installed, else sift); frames "
+        "are turned north-up by the heading of poses.csv or their EXIF / XMP where known",
     )
     parser.add_argument("--frame-interval-s", type=float, default=1.0, help="when no poses.csv gives times")
     parser.add_argument("--device", default="auto", help="cpu, cuda, ... (default: cuda if available)")
@@ -55,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from index.errors import IndexConfigError
+    from locate.matchers import matcher_named
     from locate.verify import require_opencv
 
     if args.fit_temperature and args.truth is None:
@@ -65,9 +71,12 @@ def run(args: argparse.Namespace) -> int:
         require_opencv()
     elif args.refine is None:
         args.refine = opencv_installed()
+    args.matcher = matcher_named(args.matcher) if args.refine else None  # loaded (or refused) up front
     flight, temperature, estimates, verifier, latlon = _track(args)
     names = estimate_names(estimates)
     report = {"temperature": temperature, "refine": args.refine, "frames": _frames(flight, estimates, names)}
+    if args.matcher is not None:
+        report["matcher"] = args.matcher.name
     if verifier is not None:
         report["verification"] = _verification(estimates, verifier, latlon, flight.truth)
         print(_verification_line(report["verification"]))
@@ -131,7 +140,9 @@ def _track(args: argparse.Namespace):
     if args.fit_temperature:
         temperature = fit_temperature(scored.scores, scored.latlon, flight.truth, args.top_k)
     motion = MotionModel(max_speed_m_s=args.max_speed_m_s)
-    verifier = FrameVerifier(flight, scored.states, not args.no_progress) if args.refine else None
+    verifier = None
+    if args.refine:
+        verifier = FrameVerifier(flight, scored.states, not args.no_progress, args.matcher)
     estimates = track_flight(
         scored.latlon, scored.scores, flight.times_s, temperature, motion, args.top_k, verifier,
         flight.displacements,

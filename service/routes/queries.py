@@ -21,7 +21,7 @@ from index.gallery import GalleryIndex, Near
 from index.geojson import feature_collection
 from index.geotiff import footprint_of
 from locate.refine import refine_candidates
-from locate.verify import require_opencv
+from locate.verify import Matcher, require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
@@ -135,7 +135,7 @@ async def run_query(
     if query.pose.given() and not query.refine:
         raise Problem(422, "Invalid request", "altitude_m, heading_deg and pitch_deg go with refine=true")
     if query.refine:
-        require_refinement()
+        require_refinement(query.loaded)
     loaded, settings = query.loaded, query.settings
     started = time.perf_counter()
     data = await image_bytes(query.http, settings.max_body_bytes)
@@ -155,7 +155,7 @@ async def run_query(
         refined_at = time.perf_counter()
         loop = asyncio.get_running_loop()
         position = await loop.run_in_executor(
-            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose
+            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, loaded.matcher
         )
         timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
     footprint = None
@@ -173,25 +173,41 @@ async def run_query(
     return GeoJSONResponse(body)
 
 
-def require_refinement() -> None:
-    """501 when the optional OpenCV extra is not installed on this server."""
-    try:
-        require_opencv()
-    except IndexConfigError as exc:
-        raise Problem(501, "Refinement unavailable", str(exc)) from None
+def require_refinement(loaded: Loaded) -> None:
+    """501 when this server has no matcher (the optional OpenCV extra is not installed)."""
+    if loaded.matcher is None:
+        try:
+            require_opencv()
+            reason = "no matcher loaded at start-up"
+        except IndexConfigError as exc:
+            reason = str(exc)
+        raise Problem(501, "Refinement unavailable", reason)
 
 
-def refined_position(pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose) -> dict | None:
-    """The `position` member of a refined answer: the top candidates verified against their pixels."""
+def refined_position(
+    pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose, matcher: Matcher
+) -> dict | None:
+    """The `position` member of a refined answer: the top candidates verified against their pixels (the
+    pose's heading, when given, turns the query for a learned matcher)."""
     placed = [h for h in answer.hits if h.record.has_position]
     if not placed:
         return None
-    result = refine_candidates(pixels, [h.record for h in placed], [h.score for h in placed], temperature)
+    records, scores = [h.record for h in placed], [h.score for h in placed]
+    result = refine_candidates(
+        pixels, records, scores, temperature, matcher=matcher, heading_deg=pose.heading_deg
+    )
+    footprint = None
+    if result.footprint is not None:
+        ring = [list(corner) for corner in result.footprint]
+        footprint = {"type": "Polygon", "coordinates": [[*ring, ring[0]]]}
     return {
         "ground": {"type": "Point", "coordinates": [result.lon, result.lat]},
         "radius_m": round(result.radius_m, 2),
         "verified": result.verified,
         "inliers": result.inliers,
+        "confidence": round(result.confidence, 4),
+        "matcher": result.matcher,
+        "footprint": footprint,
         "reranked": [placed[i].id for i in result.order],
         "camera": pose.camera_point(result.lat, result.lon),
     }

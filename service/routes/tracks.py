@@ -86,7 +86,7 @@ async def add_frame(
         raise Problem(422, "Invalid request", "a displacement needs both east_m and north_m")
     move = (east_m, north_m) if east_m is not None else None
     if verify:
-        require_refinement()
+        require_refinement(loaded)
     entry = store(request).get(track_id, caller)
     data = await image_bytes(request, settings.max_body_bytes)
     received = datetime.now(UTC)
@@ -96,7 +96,7 @@ async def add_frame(
         answer = await loaded.batcher.submit(tensor, satellite, 1)
     async with entry.lock:
         at = time_s if time_s is not None else time.monotonic() - entry.opened
-        fix = await _step(loaded, entry.track, answer.descriptor, pixels, at, move)
+        fix = await _step(loaded, entry.track, answer.descriptor, pixels, at, move, heading_deg)
         entry.receipts.append((received, altitude_m))
         entry.last_seen = time.monotonic()
     return GeoJSONResponse(frame_feature(entry.track, fix, pose))
@@ -145,10 +145,10 @@ async def delete_track(request: Request, loaded: LoadedDep, caller: CallerDep, t
     return Response(status_code=204)
 
 
-async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float, move) -> LiveFix:
+async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float, move, heading) -> LiveFix:
     loop = asyncio.get_running_loop()
     try:
-        return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at, move)
+        return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at, move, heading)
     except FlightRecordError as exc:  # a frame time before the previous one's
         raise Problem(422, "Invalid request", str(exc)) from None
 

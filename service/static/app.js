@@ -119,7 +119,12 @@ function drawResults(name, collection) {
   }
   if (collection.position) {
     const [lon, lat] = collection.position.ground.coordinates;
-    const how = collection.position.verified ? `verified (${collection.position.inliers} inliers)` : "top-1 centre";
+    const how = collection.position.verified
+      ? `verified by ${collection.position.matcher} (${collection.position.inliers} inliers)` : "top-1 centre";
+    if (collection.position.footprint) {  // the photo's outline through the verified homography
+      L.polygon(latLngs(collection.position.footprint.coordinates[0]), { color: "#1a73e8", weight: 2, fillOpacity: 0.12, className: "verified-footprint" })
+        .bindTooltip(`the photo on the ground (${collection.position.matcher})`).addTo(group);
+    }
     L.circle([lat, lon], { radius: collection.position.radius_m, color: "#1a73e8", className: "refined-radius" }).addTo(group);
     L.circleMarker([lat, lon], { radius: 4, color: "#1a73e8", fillOpacity: 1, className: "refined" })
       .bindTooltip(`refined position, ${how}, ±${collection.position.radius_m.toFixed(0)} m`).addTo(group);
