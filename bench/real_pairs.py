@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,10 +38,10 @@ from common import machine  # noqa: E402
 from real_check_sues200 import DEFAULT_DATA, PHOTOS, TRUE_TILE, distractor_pool, evenly  # noqa: E402
 
 from locate.matchers import MATCHERS, matcher_named  # noqa: E402
-from locate.verify import Matcher, query_features, verify  # noqa: E402
+from locate.verify import Matcher, Verification, query_features, verify  # noqa: E402
 
 TILE_PX = 512  # the SUES-200 satellite tile's size; the distractors are read at it
-SECTIONS = ("sues",)
+SECTIONS = ("sues", "orthos")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -48,10 +49,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--section", choices=(*SECTIONS, "all"), default="all")
     parser.add_argument("--matchers", default=",".join(MATCHERS), help="comma-separated (default: all)")
     parser.add_argument("--distractors", type=int, default=40, help="SUES-200: distractor tiles")
+    parser.add_argument("--photos", default=",".join(PHOTOS), help="SUES-200: which photos (default: all 8)")
+    parser.add_argument("--per-raster", type=int, default=20, help="orthos: queries rendered per raster")
+    parser.add_argument("--seed", type=int, default=0, help="orthos: the queries' random seed")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
     args.matchers = [m.strip() for m in args.matchers.split(",") if m.strip()]
+    args.photos = [p.strip() for p in args.photos.split(",") if p.strip()]
+    if unknown := [p for p in args.photos if p not in PHOTOS]:
+        parser.error(f"unknown photo(s) {', '.join(unknown)}: choose from {', '.join(PHOTOS)}")
     if unknown := [m for m in args.matchers if m not in MATCHERS]:
         parser.error(f"unknown matcher(s) {', '.join(unknown)}: choose from {', '.join(MATCHERS)}")
     if args.distractors < 1:
@@ -73,14 +80,16 @@ def sues_tiles(data: Path, distractors: int) -> tuple[list[str], list[np.ndarray
     return names, pixels
 
 
-def sues_section(matcher: Matcher, data: Path, names: list[str], tiles: list[np.ndarray]) -> dict[str, Any]:
+def sues_section(
+    matcher: Matcher, data: Path, photos: list[str], names: list[str], tiles: list[np.ndarray]
+) -> dict[str, Any]:
     from model.images import open_rgb
 
     started = time.perf_counter()
     references = [matcher.reference(tile) for tile in tiles]
     reference_s = (time.perf_counter() - started) / len(tiles)
     rows, query_s, pair_s = [], [], []
-    for name in PHOTOS:
+    for name in photos:
         photo = np.asarray(open_rgb(data / "sues200" / f"{name}.jpg"))
         started = time.perf_counter()
         query = query_features(photo, matcher)  # heading unknown
@@ -117,14 +126,184 @@ def sues_section(matcher: Matcher, data: Path, names: list[str], tiles: list[np.
     }
 
 
-def print_sues(result: dict[str, Any]) -> None:
+# --- orthophotos under change ---------------------------------------------------------------------------
+
+ORTHO_RASTERS = ("lausanne_1091-322_00.tif", "lausanne_lakeshore_ref-img.tif", "pix4d_alpha_nodata.tif")
+QUERY_SIZE = (320, 240)  # width, height of a rendered query
+FOV_DEG = 50.0  # horizontal field of view of the rendered camera
+TILE_M, STRIDE_M = 100.0, 50.0  # the gallery grid a query's own reference window belongs to
+WINDOW_HALF_M = TILE_M  # the reference: its tile and half a tile around it (locate.refine.MARGIN)
+MIN_VALID = 0.7  # share of a rendered query that must fall on the raster
+HEADING_NOISE_DEG = 5.0  # the heading handed to the matcher: the truth plus this much noise (sd)
+
+
+@dataclass(frozen=True)
+class RenderedQuery:
+    raster: str
+    image: np.ndarray
+    truth_lonlat: tuple[float, float]  # the ground point at the image centre
+    heading_deg: float  # what the matcher is told (truth + noise)
+    tilt_deg: float
+    scale: float  # query pixels per orthophoto pixel at the image centre
+    reference: Any  # GroundPatch: the window of the gallery tile nearest the truth
+
+
+def camera_turn(tilt_deg: float, width: int, height: int) -> np.ndarray:
+    """The homography tilted-view pixels -> nadir-view pixels of one camera turned forward by `tilt_deg`
+    about its own centre (K R K^-1: exact for any scene, the camera does not move)."""
+    f = width / 2 / np.tan(np.radians(FOV_DEG / 2))
+    k = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    t = np.radians(tilt_deg)
+    turn = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    return k @ turn @ np.linalg.inv(k)
+
+
+def render_query(whole: Any, raster: str, rng: np.random.Generator) -> RenderedQuery | None:
+    """One query from the orthophoto: a camera over a random point, heading, tilt (0-45 deg off nadir) and
+    scale (0.5-2x), then another season's colours, blur and JPEG; None when too little of it falls on the
+    raster."""
+    import cv2
+
+    width, height = QUERY_SIZE
+    rows, cols = whole.image.shape[:2]
+    heading, tilt, scale = (
+        rng.uniform(0, 360),
+        rng.uniform(0, 45),
+        float(np.exp(rng.uniform(np.log(0.5), np.log(2)))),
+    )
+    centre = rng.uniform([0.2 * cols, 0.2 * rows], [0.8 * cols, 0.8 * rows])
+    c, s = np.cos(np.radians(heading)) / scale, np.sin(np.radians(heading)) / scale
+    nadir = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])  # query px -> ortho px, looking along `heading`
+    nadir[:2, 2] = centre - nadir[:2, :2] @ [(width - 1) / 2, (height - 1) / 2]
+    truth = nadir @ camera_turn(tilt, width, height)  # query px -> ortho px
+    image = cv2.warpPerspective(
+        whole.image, truth, (width, height), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_AREA
+    )
+    if (image.max(axis=2) > 0).mean() < MIN_VALID:
+        return None
+    x, y, w = truth @ [(width - 1) / 2, (height - 1) / 2, 1.0]
+    image = change_season(image, rng)
+    centre_scale = 1 / np.sqrt(abs(np.linalg.det(Verification(1, 1, truth, width, height).jacobian())))
+    return RenderedQuery(
+        raster, image, whole.lonlat(x / w, y / w), float(heading + rng.normal(0, HEADING_NOISE_DEG)) % 360,
+        float(tilt), float(centre_scale), own_window(whole, x / w, y / w),
+    )  # fmt: skip
+
+
+def change_season(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Another season or hour: per-channel gain, gamma and offset; then blur and JPEG."""
+    import cv2
+
+    x = image.astype(np.float32) / 255
+    x = np.clip(x ** rng.uniform(0.7, 1.4) * rng.uniform(0.75, 1.25, 3) + rng.uniform(-0.08, 0.08, 3), 0, 1)
+    out = (x * 255).round().astype(np.uint8)
+    if (sigma := rng.uniform(0, 1.5)) > 0.3:
+        out = cv2.GaussianBlur(out, (0, 0), sigma)
+    _, jpeg = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 91))])
+    return cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def own_window(whole: Any, x: float, y: float) -> Any:
+    """The reference a gallery would verify the query against: the window around the grid tile nearest
+    the point (tiles of `TILE_M` at `STRIDE_M`), grown by half a tile each side, clipped to the raster."""
+    from rasterio.transform import Affine
+
+    from index.geotiff import GroundPatch
+
+    gsd = float(np.hypot(whole.transform.a, whole.transform.d))
+    stride, half = STRIDE_M / gsd, WINDOW_HALF_M / gsd
+    cx, cy = (np.round(np.array([x, y]) / stride) * stride).tolist()
+    rows, cols = whole.image.shape[:2]
+    c0, r0 = max(0, round(cx - half)), max(0, round(cy - half))
+    c1, r1 = min(cols, round(cx + half)), min(rows, round(cy + half))
+    window = whole.image[r0:r1, c0:c1]
+    return GroundPatch(window, whole.transform * Affine.translation(c0, r0), whole.to_wgs84)
+
+
+def ortho_queries(data: Path, per_raster: int, seed: int) -> tuple[list[RenderedQuery], dict[str, Any]]:
+    from index.geotiff import read_whole
+
+    rng = np.random.default_rng(seed)
+    wholes = {name: read_whole(data / "geotiff" / name) for name in ORTHO_RASTERS}
+    queries = []
+    for name, whole in wholes.items():
+        made = 0
+        while made < per_raster:
+            if (query := render_query(whole, name, rng)) is not None:
+                queries.append(query)
+                made += 1
+    return queries, wholes
+
+
+def ortho_section(matcher: Matcher, queries: list[RenderedQuery], wholes: dict[str, Any]) -> dict[str, Any]:
+    from model.metres import geodesic_m
+
+    negatives = {name: matcher.reference(w.image) for name, w in wholes.items()}  # each raster once
+    rows, seconds = [], []
+    for q in queries:
+        started = time.perf_counter()
+        features = query_features(q.image, matcher, q.heading_deg)
+        own = verify(features, q.reference.image, matcher)
+        seconds.append(time.perf_counter() - started)
+        error = None
+        if own.succeeded:
+            lon, lat = q.reference.lonlat(*own.map((q.image.shape[1] - 1) / 2, (q.image.shape[0] - 1) / 2))
+            error = float(geodesic_m(np.array([[lat, lon]]), np.array([q.truth_lonlat[::-1]]))[0])
+        false = [
+            n for n, ref in negatives.items() if n != q.raster and verify(features, ref, matcher).succeeded
+        ]
+        rows.append(
+            {"raster": q.raster, "tilt_deg": round(q.tilt_deg, 1), "scale": round(q.scale, 2),
+             "inliers": own.inliers, "verified": own.succeeded, "error_m": error,
+             "false_verifications": false}
+        )  # fmt: skip
+    errors = [r["error_m"] for r in rows if r["error_m"] is not None]
+    return {
+        "matcher": matcher.name,
+        "queries": len(rows),
+        "verified_percent": round(100 * sum(r["verified"] for r in rows) / len(rows), 1),
+        "median_error_m": round(float(np.median(errors)), 2) if errors else None,
+        "p95_error_m": round(float(np.percentile(errors, 95)), 2) if errors else None,
+        "false_verifications": sum(len(r["false_verifications"]) for r in rows),
+        "negative_pairs": len(rows) * (len(wholes) - 1),
+        "seconds_per_query": round(float(np.mean(seconds)), 3),
+        "by_tilt": by_tilt(rows),
+        "rows": rows,
+    }
+
+
+def by_tilt(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Verified percent per 15-degree tilt band."""
+    bands = {}
+    for low in (0, 15, 30):
+        band = [r for r in rows if low <= r["tilt_deg"] < low + 15]
+        if band:
+            bands[f"{low}-{low + 15} deg"] = round(100 * sum(r["verified"] for r in band) / len(band), 1)
+    return bands
+
+
+def print_orthos(result: dict[str, Any]) -> None:
     print(
-        f"\nSUES-200: {len(result['photos'])} photos, each vs its own tile + {result['distractors']} "
-        "distractor tiles from the shared GeoTIFFs (inliers; * verified)"
+        f"\nOrthophotos under change: {result['per_raster']} queries from each of {', '.join(ORTHO_RASTERS)} "
+        f"(tilt 0-45 deg, scale 0.5-2x, colour, blur, JPEG; heading known to +-{HEADING_NOISE_DEG:g} deg)"
+    )
+    for m in result["matchers"]:
+        print(
+            f"{m['matcher']:>7}: verified {m['verified_percent']}% (by tilt {m['by_tilt']}), median error "
+            f"{m['median_error_m']} m, p95 {m['p95_error_m']} m, false verifications "
+            f"{m['false_verifications']}/{m['negative_pairs']}, {m['seconds_per_query']} s per query"
+        )
+
+
+def print_sues(result: dict[str, Any]) -> None:
+    photos = len(result["matchers"][0]["photos"])
+    print(
+        f"\nSUES-200: {photos} photos, each vs its own tile + {result['distractors']} distractor tiles "
+        "from the shared GeoTIFFs (inliers; * verified)"
     )
     matchers = result["matchers"]
     print(f"{'photo':<8}" + "".join(f"{m['matcher'] + ' own':>12}{'best neg':>10}" for m in matchers))
-    for i, name in enumerate(PHOTOS):
+    for i, name in enumerate(row["photo"] for row in matchers[0]["photos"]):
         cells = []
         for m in matchers:
             row = m["photos"][i]
@@ -150,13 +329,25 @@ def main(argv: list[str] | None = None) -> int:
     report: dict[str, Any] = {"machine": machine()}
     if args.section in ("sues", "all"):
         names, tiles = sues_tiles(args.data, args.distractors)
-        matchers = [sues_section(matcher_named(m), args.data, names, tiles) for m in args.matchers]
+        matchers = [
+            sues_section(matcher_named(m), args.data, args.photos, names, tiles) for m in args.matchers
+        ]
         report["sues"] = {"distractors": args.distractors, "matchers": matchers}
+        write_json(args.json, report)  # first: the table is a view of this record
         print_sues(report["sues"])
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    if args.section in ("orthos", "all"):
+        queries, wholes = ortho_queries(args.data, args.per_raster, args.seed)
+        matchers = [ortho_section(matcher_named(m), queries, wholes) for m in args.matchers]
+        report["orthos"] = {"per_raster": args.per_raster, "seed": args.seed, "matchers": matchers}
+        write_json(args.json, report)
+        print_orthos(report["orthos"])
     return 0
+
+
+def write_json(path: Path | None, report: dict[str, Any]) -> None:
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":
