@@ -30,6 +30,9 @@ FILTER_THRESHOLD = 0.1
 # RANSAC inliers a verification needs: true SUES-200 pairs gave 18-115 with ALIKED, no negative above 14
 # (docs/real-imagery.md).
 MIN_INLIERS = 25
+# LightGlue runs on this many of a query's candidates: those whose mutual-nearest matches look best
+# (docs/real-imagery.md: the cost table).
+FULL_MATCHES = 2
 SEARCH_ROTATIONS = tuple(float(a) for a in range(0, 360, 45))  # the heading unknown: every 45 deg
 
 
@@ -39,6 +42,7 @@ class LearnedMatcher:
     rotation_invariant = False
     search_rotations = SEARCH_ROTATIONS
     min_inliers = MIN_INLIERS
+    full_matches = FULL_MATCHES
 
     def __init__(
         self,

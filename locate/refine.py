@@ -29,7 +29,15 @@ from locate.matchers import matcher_named
 from locate.plane import local_plane
 from locate.posterior import R95, posterior, weighted_position
 from locate.states import GalleryStates
-from locate.verify import Matcher, QueryFeatures, query_features, verify
+from locate.verify import (
+    LocalFeatures,
+    Matcher,
+    QueryFeatures,
+    query_features,
+    reference_features,
+    shortlist,
+    verify,
+)
 from model.images import open_rgb
 
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
@@ -76,10 +84,13 @@ def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: floa
     return reference_of(record)
 
 
-def verified_fix(query: QueryFeatures, reference: GroundPatch, matcher: Matcher) -> VerifiedFix | None:
+def verified_fix(
+    query: QueryFeatures, reference: GroundPatch, matcher: Matcher, features: LocalFeatures | None = None
+) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
-    falls on the reference. `query`: its `locate.verify.query_features` for `matcher`."""
-    result = verify(query, reference.image, matcher)
+    falls on the reference. `query`: its `locate.verify.query_features` for `matcher`; `features`: the
+    reference's, when already computed."""
+    result = verify(query, reference.image if features is None else features, matcher)
     if not result.succeeded:
         return None
     x, y = result.map((query.width - 1) / 2, (query.height - 1) / 2)
@@ -101,20 +112,21 @@ def refine_candidates(
     heading_deg: float | None = None,
 ) -> Refinement:
     """Verify the first `verify_top` of the retrieved candidates (in rank order, positioned ones) against
-    their own pixels with `matcher` (default `locate.verify.matcher_named()`); `heading_deg` (clockwise
-    from north), when known, spares a learned matcher its rotation search."""
+    their own pixels with `matcher` (default `locate.matchers.matcher_named()`; a learned one runs
+    LightGlue on the `full_matches` of them whose quick matches look best, `locate.verify.shortlist`);
+    `heading_deg` (clockwise from north), when known, spares a learned matcher its rotation search."""
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
     matcher = matcher or matcher_named()
     fixes: dict[int, VerifiedFix] = {}
-    features = None  # computed once, for the first candidate that has pixels
-    for i, record in enumerate(records[:verify_top]):
-        reference = reference_of(record)
-        if reference is None:
-            continue
-        features = features or query_features(query, matcher, heading_deg)
-        if (found := verified_fix(features, reference, matcher)) is not None:
-            fixes[i] = found
+    patches = {i: p for i, r in enumerate(records[:verify_top]) if (p := reference_of(r)) is not None}
+    if patches:
+        features = query_features(query, matcher, heading_deg)  # once, for every candidate
+        ranked = list(patches)
+        references = [reference_features(patches[i].image, matcher) for i in ranked]
+        for k in shortlist(features, references, matcher):
+            if (found := verified_fix(features, patches[ranked[k]], matcher, references[k])) is not None:
+                fixes[ranked[k]] = found
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     order = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:

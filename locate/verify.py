@@ -22,6 +22,7 @@ that it is missing. This module is torch-free.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -152,6 +153,9 @@ class Matcher(Protocol):
     min_inliers: int  # RANSAC inliers a verification needs (measured per matcher: docs/real-imagery.md)
     search_rotations: tuple[float, ...]  # tried when the heading is unknown; (0.0,) if rotation invariant
     rotation_invariant: bool
+    # Of several references, how many the full matcher runs on: those whose quick matches give the most
+    # inliers (`shortlist`); None: all of them.
+    full_matches: int | None
 
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
         """Features of an RGB (or grey) uint8 image turned clockwise by `rotation_deg` before extraction."""
@@ -177,6 +181,7 @@ class SiftMatcher:
     min_inliers = MIN_INLIERS
     search_rotations = (0.0,)
     rotation_invariant = True
+    full_matches = None  # its matching is the quick one
 
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
         cv2 = _cv2()
@@ -277,6 +282,22 @@ def verify(
         raise ValueError(f"query features are {q.matcher}'s, not {matcher.name}'s")
     r = reference_features(reference, matcher)
     return homography_of(view := best_view(q, r, matcher), r, matcher.pairs(view, r), matcher)
+
+
+def shortlist(query: QueryFeatures, references: Sequence[LocalFeatures], matcher: Matcher) -> list[int]:
+    """The references (indices, in their order) the full matcher should run on: all of them, or the
+    matcher's `full_matches` whose quick matches at the best orientation give the most RANSAC inliers
+    (ties: the earlier, i.e. the better-ranked, first). The others count as not verified."""
+    keep = matcher.full_matches
+    if keep is None or len(references) <= keep:
+        return list(range(len(references)))
+    quick = [
+        homography_of(view, r, matcher.quick_pairs(view, r), matcher).inliers
+        for r in references
+        for view in [best_view(query, r, matcher)]
+    ]
+    best = sorted(range(len(references)), key=lambda i: (-quick[i], i))[:keep]
+    return sorted(best)
 
 
 def best_view(query: QueryFeatures, reference: LocalFeatures, matcher: Matcher) -> LocalFeatures:

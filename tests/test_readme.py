@@ -11,6 +11,7 @@ import pytest
 
 from edge.cli.edge import build_parser as edge_parser
 from index.cli.index import build_parser as index_parser
+from locate.cli.match import build_parser as match_parser
 from locate.cli.track import build_parser as track_parser
 from model.cli.evaluate import build_parser as eval_parser
 from model.cli.export import build_parser as export_parser
@@ -29,6 +30,7 @@ PARSERS = {
     "asa-export": export_parser,
     "asa-edge": edge_parser,
     "asa-track": track_parser,
+    "asa-match": match_parser,
 }
 MODULES = {"index.cli.index": "asa-index", "model.cli.train": "asa-train", "service.cli.serve": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
