@@ -11,11 +11,20 @@ any distractor, and whether each verifies; in all: own tiles verified and false 
 
 Goal (issue 29): at least 7 of 8 own tiles verified, no false verification, for the default learned matcher.
 
-Times are wall-clock on this machine with whatever else runs; the cost figures of docs/real-imagery.md come
-from a quiet run of `--section cost`.
+Section `cost`: one SUES-200 photo with its heading known (the orientation the default matcher's search
+finds on its own tile; the photos carry none) against five references whose features are cached: the
+seconds of a frame (one extraction, the shortlist, LightGlue, RANSAC) for SIFT and for the learned matcher
+at several input sizes, keypoint budgets and shortlist lengths (`COST_CONFIGS`). Run it on a quiet machine.
 
-Usage: python bench/real_pairs.py [--section sues] [--matchers sift,aliked,disk] [--distractors 40]
-       [--data ../shared/data] [--json OUT]
+Section `orthos`: queries rendered from the shared orthophotos (`ORTHO_RASTERS`) by a pinhole camera over a
+random point with a random heading, 0-45 deg off nadir and 0.5-2x the orthophoto's scale, then another
+season's colours, blur and JPEG; each against the window of its own gallery tile (what `locate.refine`
+verifies against) and against the other rasters whole. The matcher is told the heading with 5 deg of
+noise. Reported: verified share, placement error of the image centre in metres, false verifications.
+
+Usage: python bench/real_pairs.py [--section sues|cost|orthos|all] [--matchers sift,aliked,disk]
+       [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--data ../shared/data]
+       [--json OUT]
 """
 
 from __future__ import annotations
@@ -41,7 +50,7 @@ from locate.matchers import MATCHERS, matcher_named  # noqa: E402
 from locate.verify import Matcher, Verification, query_features, verify  # noqa: E402
 
 TILE_PX = 512  # the SUES-200 satellite tile's size; the distractors are read at it
-SECTIONS = ("sues", "orthos")
+SECTIONS = ("sues", "cost", "orthos")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -135,6 +144,9 @@ TILE_M, STRIDE_M = 100.0, 50.0  # the gallery grid a query's own reference windo
 WINDOW_HALF_M = TILE_M  # the reference: its tile and half a tile around it (locate.refine.MARGIN)
 MIN_VALID = 0.7  # share of a rendered query that must fall on the raster
 HEADING_NOISE_DEG = 5.0  # the heading handed to the matcher: the truth plus this much noise (sd)
+# A query counts as "water" (open water, no local feature to match) when fewer than this share of its
+# pixels differ from their right-hand neighbour by more than 8 grey levels; reported apart, not dropped.
+MIN_TEXTURE = 0.015
 
 
 @dataclass(frozen=True)
@@ -255,13 +267,15 @@ def ortho_section(matcher: Matcher, queries: list[RenderedQuery], wholes: dict[s
         rows.append(
             {"raster": q.raster, "tilt_deg": round(q.tilt_deg, 1), "scale": round(q.scale, 2),
              "inliers": own.inliers, "verified": own.succeeded, "error_m": error,
-             "false_verifications": false}
+             "false_verifications": false, "water": texture(q.image) < MIN_TEXTURE}
         )  # fmt: skip
     errors = [r["error_m"] for r in rows if r["error_m"] is not None]
     return {
         "matcher": matcher.name,
         "queries": len(rows),
         "verified_percent": round(100 * sum(r["verified"] for r in rows) / len(rows), 1),
+        "water_queries": sum(r["water"] for r in rows),
+        "verified_percent_with_land": percent([r["verified"] for r in rows if not r["water"]]),
         "median_error_m": round(float(np.median(errors)), 2) if errors else None,
         "p95_error_m": round(float(np.percentile(errors, 95)), 2) if errors else None,
         "false_verifications": sum(len(r["false_verifications"]) for r in rows),
@@ -270,6 +284,16 @@ def ortho_section(matcher: Matcher, queries: list[RenderedQuery], wholes: dict[s
         "by_tilt": by_tilt(rows),
         "rows": rows,
     }
+
+
+def texture(image: np.ndarray) -> float:
+    """The share of pixels that differ from their right-hand neighbour by more than 8 grey levels."""
+    grey = image.astype(np.float32).mean(axis=2)
+    return float((np.abs(np.diff(grey, axis=1)) > 8).mean())
+
+
+def percent(flags: list[bool]) -> float | None:
+    return round(100 * sum(flags) / len(flags), 1) if flags else None
 
 
 def by_tilt(rows: list[dict[str, Any]]) -> dict[str, float]:
@@ -289,9 +313,73 @@ def print_orthos(result: dict[str, Any]) -> None:
     )
     for m in result["matchers"]:
         print(
-            f"{m['matcher']:>7}: verified {m['verified_percent']}% (by tilt {m['by_tilt']}), median error "
+            f"{m['matcher']:>7}: verified {m['verified_percent']}% "
+            f"({m['verified_percent_with_land']}% of the {m['queries'] - m['water_queries']} with land in "
+            f"view; by tilt {m['by_tilt']}), median error "
             f"{m['median_error_m']} m, p95 {m['p95_error_m']} m, false verifications "
             f"{m['false_verifications']}/{m['negative_pairs']}, {m['seconds_per_query']} s per query"
+        )
+
+
+# --- cost: a frame against five cached references ------------------------------------------------------
+
+# (long side px, query keypoints, reference keypoints, candidates LightGlue runs on): the default first
+COST_CONFIGS = ((640, 1024, 2048, 2), (640, 1024, 2048, 5), (512, 1024, 2048, 2), (640, 512, 1024, 2),
+                (512, 512, 1024, 1))  # fmt: skip
+COST_CANDIDATES = 5  # the own tile and the first four distractors
+
+
+def cost_section(data: Path, photos: list[str], tiles: list[np.ndarray]) -> dict[str, Any]:
+    """Per configuration: the seconds of one frame with a known heading against `COST_CANDIDATES`
+    references whose features are cached (one extraction, the shortlist, LightGlue on it, RANSAC), and
+    whether the own tile verified and a distractor did. The heading is each photo's orientation found by
+    the default matcher's search on its own tile (the SUES-200 photos carry none)."""
+    from locate.learned import LearnedMatcher
+    from locate.matchers import weight_files
+    from locate.verify import SiftMatcher, shortlist
+    from model.images import open_rgb
+
+    images = {n: np.asarray(open_rgb(data / "sues200" / f"{n}.jpg")) for n in photos}
+    default = matcher_named("aliked")
+    headings = {n: verify(images[n], tiles[0], default).rotation_deg for n in photos}
+    candidates = tiles[:COST_CANDIDATES]
+    rows = []
+    for config in (None, *COST_CONFIGS):
+        if config is None:
+            matcher, label = SiftMatcher(), "sift"
+        else:
+            side, query_kp, reference_kp, full = config
+            matcher = LearnedMatcher("aliked", *weight_files("aliked"), side, query_kp, reference_kp)
+            matcher.full_matches = full
+            label = f"aliked {side} px, {query_kp}/{reference_kp} keypoints, LightGlue on {full}"
+        started = time.perf_counter()
+        references = [matcher.reference(t) for t in candidates]
+        reference_s = (time.perf_counter() - started) / len(candidates)
+        frame_s, own, false = [], 0, 0
+        for name in photos:
+            started = time.perf_counter()
+            query = query_features(images[name], matcher, headings[name])
+            results = {
+                k: verify(query, references[k], matcher) for k in shortlist(query, references, matcher)
+            }
+            frame_s.append(time.perf_counter() - started)
+            own += bool(0 in results and results[0].succeeded)
+            false += sum(r.succeeded for k, r in results.items() if k != 0)
+        rows.append(
+            {"config": label, "frame_s": round(float(np.median(frame_s)), 3), "own_verified": own,
+             "false_verifications": false, "reference_s": round(reference_s, 3)}
+        )  # fmt: skip
+    return {"photos": photos, "candidates": COST_CANDIDATES, "headings": headings, "rows": rows}
+
+
+def print_cost(result: dict[str, Any]) -> None:
+    n = len(result["photos"])
+    print(f"\nCost: a SUES-200 photo, heading known, vs {result['candidates']} cached references (median s)")
+    for r in result["rows"]:
+        print(
+            f"{r['frame_s']:>7.2f} s  own verified {r['own_verified']}/{n}, "
+            f"false {r['false_verifications']}  (reference features {r['reference_s']:.2f} s each, "
+            f"offline)  {r['config']}"
         )
 
 
@@ -335,6 +423,11 @@ def main(argv: list[str] | None = None) -> int:
         report["sues"] = {"distractors": args.distractors, "matchers": matchers}
         write_json(args.json, report)  # first: the table is a view of this record
         print_sues(report["sues"])
+    if args.section in ("cost", "all"):
+        names, tiles = sues_tiles(args.data, max(args.distractors, COST_CANDIDATES - 1))
+        report["cost"] = cost_section(args.data, args.photos, tiles)
+        write_json(args.json, report)
+        print_cost(report["cost"])
     if args.section in ("orthos", "all"):
         queries, wholes = ortho_queries(args.data, args.per_raster, args.seed)
         matchers = [ortho_section(matcher_named(m), queries, wholes) for m in args.matchers]

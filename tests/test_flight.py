@@ -20,6 +20,7 @@ from model.errors import PosesError
 from model.metres import metre_errors
 from tests.support import REPO
 from tests.support.flights import flight_world
+from tests.support.matchers import learned
 
 GEOD = Geod(ellps="WGS84")
 LAT0, LON0 = 35.0, 139.0
@@ -97,15 +98,17 @@ def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
     assert err.startswith("asa-track: error: --fit-temperature needs --truth") and err.count("\n") == 1
 
 
-def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path):
+@pytest.mark.parametrize("matcher", ["sift", pytest.param("aliked", marks=learned)])
+def test_asa_track_refine_verifies_frames_and_places_them_in_metres(tmp_path, matcher):
     pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
     oblique = ["--flight-length-m", "120", "--frame-spacing-m", "30", "--altitude-m", "80"]
     flight_world(tmp_path, *oblique, "--flight-size", "384")
     flight = tmp_path / "set" / "flights" / "flight-01"
     out = tmp_path / "track.json"
     args = [str(tmp_path / "index"), str(flight), "--truth", str(flight / "poses.csv"), "--refine"]
-    assert track_main([*args, "--json", str(out)]) == 0
+    assert track_main([*args, "--matcher", matcher, "--json", str(out)]) == 0
     report = json.loads(out.read_text())
+    assert report["matcher"] == matcher  # the learned one turned north-up by poses.csv's headings
     assert report["refine"] and report["verification"]["fused_verified_percent"] >= 40  # 2 of 5 frames
     assert report["verification"]["recall_at_1_reranked"] >= report["verification"]["recall_at_1"]
     metrics = report["metrics"]
