@@ -30,9 +30,11 @@ FILTER_THRESHOLD = 0.1
 # RANSAC inliers a verification needs: true SUES-200 pairs gave 18-115 with ALIKED, no negative above 14
 # (docs/real-imagery.md).
 MIN_INLIERS = 25
-# LightGlue runs on this many of a query's candidates: those whose mutual-nearest matches look best
-# (docs/real-imagery.md: the cost table).
-FULL_MATCHES = 2
+# LightGlue runs on this many of a query's candidates, those whose mutual-nearest matches look best; None:
+# on all of them. A shortlist of 2 cuts the cost (docs/real-imagery.md, the cost table) but on generated
+# worlds it missed candidates that verify (mutual-nearest inliers of 10 on a pair LightGlue gives 51), so
+# it is off until the quick score earns it.
+FULL_MATCHES: int | None = None
 SEARCH_ROTATIONS = tuple(float(a) for a in range(0, 360, 45))  # the heading unknown: every 45 deg
 
 

@@ -101,11 +101,14 @@ def test_other_ground_does_not_verify(ground):
 
 @learned
 def test_the_shortlist_keeps_the_true_reference_among_look_alikes(ground):
+    from locate.learned import LearnedMatcher
+    from locate.matchers import weight_files
     from locate.verify import query_features, reference_features, shortlist
 
-    matcher = matcher_named("aliked")
+    matcher = LearnedMatcher("aliked", *weight_files("aliked"))
     query = query_features(cut(ground, similarity(0.0, 1.0, 200.0, 200.0)), matcher, 0.0)
     others = [textured_ground(512, seed=s) for s in (5, 6, 7)]
     references = [reference_features(image, matcher) for image in (*others[:2], ground, others[2])]
-    assert matcher.full_matches == 2 and 2 in shortlist(query, references, matcher)
-    assert len(shortlist(query, references, matcher)) == 2
+    assert shortlist(query, references, matcher) == [0, 1, 2, 3]  # the default: every candidate
+    matcher.full_matches = 2
+    assert 2 in shortlist(query, references, matcher) and len(shortlist(query, references, matcher)) == 2
