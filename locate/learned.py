@@ -27,8 +27,8 @@ QUERY_KEYPOINTS = 1024  # LightGlue's cost grows with both sides' counts; the re
 REFERENCE_KEYPOINTS = 2048  # (SUES-200, 150 m photos: 14-21 inliers at 1024 / 1024, 36-68 at 1024 / 2048)
 # Putative matches below this LightGlue score are dropped (LightGlue's own default).
 FILTER_THRESHOLD = 0.1
-# RANSAC inliers a verification needs: true SUES-200 pairs gave 18-115 with ALIKED, no negative above 14
-# (docs/real-imagery.md).
+# RANSAC inliers a verification needs: the true SUES-200 pairs that verify give 55-144 with ALIKED, no
+# distractor of 320 pairs more than 15 (docs/real-imagery.md).
 MIN_INLIERS = 25
 # LightGlue runs on this many of a query's candidates, those whose mutual-nearest matches look best; None:
 # on all of them. A shortlist of 2 cuts the cost (docs/real-imagery.md, the cost table) but on generated
