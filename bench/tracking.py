@@ -49,6 +49,7 @@ from locate.flight import (  # noqa: E402
 from locate.grid import MotionModel  # noqa: E402
 from locate.live import LiveTrack  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
+from model.images import open_rgb  # noqa: E402
 from model.metres import metre_errors  # noqa: E402
 from model.poses import POSES_FILE, Pose, read_poses  # noqa: E402
 from synth.cli.synth import main as synth_main  # noqa: E402
@@ -168,10 +169,13 @@ def run_flight(describer: TorchDescriber, index_dir: Path, folder: Path, tempera
 def live_replay(flight, scored, temperature: float, motion: MotionModel, verifier) -> np.ndarray:
     """The flight replayed frame by frame through a live track (`locate.live`, what `/tracks` runs):
     [frames, 2] its online estimates (each frame's time includes reading it from disk)."""
-    track = LiveTrack(scored.states, motion, temperature, max_frames=len(flight.paths))  # the flight's states
+    states, frames = scored.states, len(flight.paths)  # the flight's states; the recorded pass's matcher
+    track = LiveTrack(states, motion, temperature, max_frames=frames, matcher=verifier.matcher)
     out = []
     for t, descriptor in enumerate(scored.descriptors):
-        fix = track.step(descriptor, verifier.image(t), float(flight.times_s[t]))
+        image = np.asarray(open_rgb(flight.paths[t]))  # read and extracted again, as /tracks would
+        heading = flight.headings[t] if flight.headings is not None else None
+        fix = track.step(descriptor, image, float(flight.times_s[t]), heading_deg=heading)
         out.append((fix.lat, fix.lon))
     return np.array(out)
 

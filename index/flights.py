@@ -192,10 +192,8 @@ def _read_gps(gps: dict[int, Any], out: _Position) -> None:
         out.lat, out.lon = lat, lon
     if (altitude := _number(gps.get(6))) is not None:
         out.altitude = -altitude if _byte(gps.get(5)) == 1 else altitude
-    if (direction := _number(gps.get(17))) is not None:
-        out.heading = direction % 360.0
-        if _text(gps.get(16)) == "M":
-            out.extra["heading_ref"] = "magnetic"
+    if _number(gps.get(17)) is not None and _text(gps.get(16)) == "M":  # the heading: `photo_heading`
+        out.extra["heading_ref"] = "magnetic"
     if (track := _number(gps.get(15))) is not None:
         out.extra["gps_track"] = track % 360.0
     if (utc := _gps_time(gps.get(29), gps.get(7))) is not None:

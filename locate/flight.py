@@ -68,7 +68,8 @@ def read_frames(folder: Path, truth_csv: Path | None = None, frame_interval_s: f
     if not paths:
         raise FlightRecordError(f"{folder}: no {'/'.join(IMAGE_FORMATS)} frames")
     poses = _frame_poses(folder, truth_csv, paths)
-    records = _photo_records(folder)
+    headers_needed = not poses or any(p.time_s is None or p.heading_deg is None for p in poses)
+    records = _photo_records(folder) if headers_needed else {}  # the poses say all the headers would
     times = _frame_times(paths, poses, records, frame_interval_s)
     truth = None
     if truth_csv is not None:
@@ -171,7 +172,7 @@ class FrameVerifier(GalleryVerifier):
         self.cached: dict[int, QueryFeatures] = {}  # a frame's features, for its later passes
         self.cached_bytes = 0
 
-    def image(self, t: int) -> QueryFeatures:
+    def frame_features(self, t: int) -> QueryFeatures:
         """Frame t's features (with its heading where known), extracted once while `FEATURE_CACHE_BYTES`
         holds them."""
         if (features := self.cached.get(t)) is not None:
@@ -184,10 +185,10 @@ class FrameVerifier(GalleryVerifier):
         return features
 
     def frame_candidates(self, t: int, order: np.ndarray, scores: np.ndarray, temperature: float):
-        return self.candidates(self.image(t), order, scores, temperature)
+        return self.candidates(self.frame_features(t), order, scores, temperature)
 
     def frame_around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
-        return self.around(self.image(t), lat, lon)
+        return self.around(self.frame_features(t), lat, lon)
 
     def each(self, frames: Sequence[int], desc: str) -> Iterable[int]:
         """The frames of one verification pass, with its progress bar when asked for."""
