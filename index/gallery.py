@@ -10,6 +10,7 @@ import numpy as np
 
 from index.errors import IndexConfigError, IndexFormatError
 from index.faiss_index import enable_reconstruction, search_parameters, widest_search_params
+from index.local_features import LocalFeatureStore, open_feature_sets
 from index.records import GalleryRecord
 from index.store import FAISS_FILE, SQLITE_FILE, GalleryTable, Manifest, read_manifest
 
@@ -45,8 +46,16 @@ class Near:
 
 
 class GalleryIndex:
-    def __init__(self, path: Path, manifest: Manifest, index: faiss.Index, table: GalleryTable) -> None:
+    def __init__(
+        self,
+        path: Path,
+        manifest: Manifest,
+        index: faiss.Index,
+        table: GalleryTable,
+        local_features: dict[str, LocalFeatureStore] | None = None,
+    ) -> None:
         self.path, self.manifest, self.index, self.table = path, manifest, index, table
+        self.local_features = local_features or {}  # by matcher name (`index.local_features`)
 
     @classmethod
     def open(cls, path: str | Path, checkpoint_sha256: str | None = None, mmap: bool = True) -> GalleryIndex:
@@ -67,11 +76,12 @@ class GalleryIndex:
         table = GalleryTable(path / SQLITE_FILE)
         try:
             _check_consistent(path, manifest, index, table, checkpoint_sha256)
+            local_features = open_feature_sets(path, manifest.local_features)
         except IndexFormatError:
             table.close()
             raise
         enable_reconstruction(index)
-        return cls(path, manifest, index, table)
+        return cls(path, manifest, index, table, local_features)
 
     @property
     def dim(self) -> int:
@@ -169,6 +179,11 @@ def _check_consistent(
     low, high = table.id_range()
     if rows and (low, high) != (0, rows - 1):
         problems.append(f"{SQLITE_FILE} ids span {low}..{high}, expected 0..{rows - 1}")
+    for entry in manifest.local_features:
+        if entry.count != manifest.count:
+            problems.append(
+                f"local features {entry.name!r} cover {entry.count} items, manifest count is {manifest.count}"
+            )
     if checkpoint_sha256 is not None and checkpoint_sha256 != manifest.checkpoint_sha256:
         problems.append(
             f"built with checkpoint {manifest.checkpoint_sha256[:12]}…, "

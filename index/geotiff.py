@@ -106,11 +106,12 @@ def read_tile(path: str | os.PathLike[str], window: Window, size: int | None = N
 
 
 @dataclass(frozen=True)
-class GroundPatch:
-    """Pixels of a piece of ground and where each lies: `lonlat` maps pixel coordinates (x right, y down,
-    pixel centres at integers: OpenCV's convention) to WGS-84 (lon, lat)."""
+class GroundFrame:
+    """Where the pixels of a piece of ground lie, without the pixels: `lonlat` maps pixel coordinates (x
+    right, y down, pixel centres at integers: OpenCV's convention) to WGS-84 (lon, lat)."""
 
-    image: np.ndarray  # [H, W, 3] uint8
+    width: int
+    height: int
     transform: Any  # affine: (col, row) of pixel corners -> the CRS
     to_wgs84: pyproj.Transformer
 
@@ -120,11 +121,36 @@ class GroundPatch:
         return float(lon), float(lat)
 
 
+@dataclass(frozen=True)
+class GroundPatch:
+    """Pixels of a piece of ground and where each lies (`frame`)."""
+
+    image: np.ndarray  # [H, W, 3] uint8
+    transform: Any  # affine: (col, row) of pixel corners -> the CRS
+    to_wgs84: pyproj.Transformer
+
+    @property
+    def frame(self) -> GroundFrame:
+        rows, cols = self.image.shape[:2]
+        return GroundFrame(cols, rows, self.transform, self.to_wgs84)
+
+    def lonlat(self, x: float, y: float) -> tuple[float, float]:
+        return self.frame.lonlat(x, y)
+
+
 def read_ground(path: str | os.PathLike[str], lat: float, lon: float, half_m: float) -> GroundPatch:
     """The raster's pixels within `half_m` ground metres of (lat, lon), clipped to the raster (a square
-    window in pixels of the raster's own grid)."""
-    raster = _reader(Path(path).resolve())
-    src = raster.src
+    window in pixels of the raster's own grid: `ground_window`)."""
+    window, frame = ground_window(path, lat, lon, half_m)
+    image = np.asarray(_reader(Path(path).resolve()).read(window, None))
+    return GroundPatch(image, frame.transform, frame.to_wgs84)
+
+
+def ground_window(
+    path: str | os.PathLike[str], lat: float, lon: float, half_m: float
+) -> tuple[Window, GroundFrame]:
+    """The raster window `read_ground` reads, and where its pixels lie (no pixels are read)."""
+    src = _reader(Path(path).resolve()).src
     crs = pyproj.CRS(src.crs.to_wkt())
     east, north = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(lon, lat)
     col, row = ~src.transform @ (east, north)
@@ -136,10 +162,9 @@ def read_ground(path: str | os.PathLike[str], lat: float, lon: float, half_m: fl
     c1, r1 = min(src.width, _round(col + half_cols)), min(src.height, _round(row + half_rows))
     if c1 - c0 < 2 or r1 - r0 < 2:
         raise GeoTiffError(f"{path}: ({lat:.6f}, {lon:.6f}) is outside the raster")
-    window = Window(c0, r0, c1 - c0, r1 - r0)
-    image = np.asarray(raster.read(window, None))
     to_wgs84 = pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-    return GroundPatch(image, src.transform @ Affine.translation(c0, r0), to_wgs84)
+    frame = GroundFrame(c1 - c0, r1 - r0, src.transform @ Affine.translation(c0, r0), to_wgs84)
+    return Window(c0, r0, c1 - c0, r1 - r0), frame
 
 
 def read_whole(path: str | os.PathLike[str], max_side: int = MAX_WHOLE_SIDE) -> GroundPatch | None:

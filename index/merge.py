@@ -1,9 +1,15 @@
 """`asa-index merge`: indexes built separately (same checkpoint, same factory, same trained quantizer)
-combined into one; ids are renumbered shard after shard, so they stay unique and equal the SQLite rows."""
+combined into one; ids are renumbered shard after shard, so they stay unique and equal the SQLite rows.
+
+Stored local features (`index.local_features`) are carried: a set every shard has, made with the same
+settings, is joined in shard order; any other set is left out of the merged index (`dropped_feature_sets`
+says which; run `asa-features` on the merged index)."""
 
 from __future__ import annotations
 
 import time
+import warnings
+from functools import partial
 from pathlib import Path
 
 import faiss
@@ -11,6 +17,7 @@ from pydantic import ValidationError
 
 from index.errors import IndexFormatError
 from index.gallery import GalleryIndex
+from index.local_features import FeatureSet, store_chunk, write_feature_set
 from index.publish import check_replaceable, publish_index
 from index.store import TRAINED_FILE, Manifest
 from model.config import ModelConfig
@@ -59,6 +66,36 @@ def _append(target: faiss.Index, shard: faiss.Index) -> None:
         target.add(shard.reconstruct_n(0, shard.ntotal))
 
 
+def common_feature_sets(shards: list[GalleryIndex]) -> list[str]:
+    """The feature sets every shard has with the same settings (what a merge carries)."""
+    first = shards[0].manifest.local_features
+    return [
+        e.name
+        for e in first
+        if all(
+            any(o.name == e.name and o.settings == e.settings for o in s.manifest.local_features)
+            for s in shards[1:]
+        )
+    ]
+
+
+def dropped_feature_sets(shards: list[GalleryIndex]) -> list[str]:
+    kept = set(common_feature_sets(shards))
+    return sorted({e.name for s in shards for e in s.manifest.local_features} - kept)
+
+
+def _join_feature_sets(shards: list[GalleryIndex], staging: Path) -> list[FeatureSet]:
+    return [
+        write_feature_set(
+            staging,
+            name,
+            shards[0].local_features[name].entry.settings,
+            [store_chunk(s.local_features[name]) for s in shards],
+        )
+        for name in common_feature_sets(shards)
+    ]
+
+
 def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
     if len(shard_paths) < 2:
         raise IndexFormatError("merge needs at least two index directories")
@@ -68,6 +105,12 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
     shards = [GalleryIndex.open(p, mmap=False) for p in shard_paths]  # merge_from empties a shard
     try:
         check_compatible(shards)
+        for name in dropped_feature_sets(shards):
+            warnings.warn(
+                f"{name} features are not in every shard with the same settings: left out of the merged "
+                "index (run asa-features on it)",
+                stacklevel=2,
+            )
         merged = faiss.clone_index(shards[0].index)
         for shard in shards[1:]:
             _append(merged, shard.index)
@@ -82,7 +125,9 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
         trained_file = shards[0].path / TRAINED_FILE  # the shards share it: check_compatible
         trained = trained_file.read_bytes() if trained_file.is_file() else None
         records = (r for s in shards for r in s.table.all_records())
-        return publish_index(out, merged, records, manifest, started, trained)
+        return publish_index(
+            out, merged, records, manifest, started, trained, partial(_join_feature_sets, shards)
+        )
     finally:
         for shard in shards:
             shard.close()

@@ -8,13 +8,14 @@ import ctypes.util
 import json
 import os
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import faiss
 
 from index.errors import IndexFormatError
+from index.local_features import FeatureSet
 from index.records import GalleryRecord
 from index.store import (
     FAISS_FILE,
@@ -106,12 +107,16 @@ def publish_index(
     manifest: Manifest,
     started: float,
     trained: bytes | None = None,
+    local_features: Callable[[Path], list[FeatureSet]] | None = None,
 ) -> Manifest:
     """Write a whole index (FAISS file, trained quantizer if any, gallery table, the manifest last) and
-    publish it as `out`; returns the manifest stamped with the build time since `started`."""
+    publish it as `out`; returns the manifest stamped with the build time since `started`.
+    `local_features` writes feature sets into the staging directory and returns their manifest entries."""
     with staged_directory(out) as staging:
         faiss.write_index(index, str(staging / FAISS_FILE))
         if trained is not None:
             (staging / TRAINED_FILE).write_bytes(trained)
         write_gallery(staging / SQLITE_FILE, records)
+        if local_features is not None:
+            manifest = manifest.model_copy(update={"local_features": local_features(staging)})
         return write_manifest(staging, manifest, started)

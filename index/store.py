@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -22,6 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from index.errors import IndexFormatError
+from index.local_features import FEATURES_DIR, FeatureSet
 from index.records import GalleryRecord, Window
 
 FORMAT = "asa-geoloc-index"
@@ -63,6 +66,7 @@ class Manifest(BaseModel):
     built_at: str
     build_seconds: float
     sources: list[str]
+    local_features: list[FeatureSet] = []  # the matchers' features of the items (`index.local_features`)
 
 
 def write_manifest(directory: Path, manifest: Manifest, started: float) -> Manifest:
@@ -75,6 +79,24 @@ def write_manifest(directory: Path, manifest: Manifest, started: float) -> Manif
         }
     )
     (directory / MANIFEST_FILE).write_text(manifest.model_dump_json(indent=2) + "\n")
+    return manifest
+
+
+def add_feature_set(directory: Path, entry: FeatureSet) -> Manifest:
+    """Name a feature set just written under `directory` in its manifest (replacing one of that name);
+    the manifest is replaced in one rename, so a reader sees it before or after, never half written."""
+    manifest = read_manifest(directory)
+    kept = [e for e in manifest.local_features if e.name != entry.name]
+    manifest = manifest.model_copy(update={"local_features": [*kept, entry]})
+    temporary = directory / f".{MANIFEST_FILE}.tmp"
+    temporary.write_text(manifest.model_dump_json(indent=2) + "\n")
+    os.replace(temporary, directory / MANIFEST_FILE)
+    # Sets the manifest no longer names (replaced, or left by a run stopped before this step) are deleted;
+    # a server still reading one keeps its mapped files until it reloads.
+    named = {directory / e.directory for e in manifest.local_features}
+    for child in (directory / FEATURES_DIR).iterdir():
+        if child.is_dir() and not child.name.startswith(".") and child not in named:
+            shutil.rmtree(child, ignore_errors=True)
     return manifest
 
 

@@ -60,7 +60,16 @@ class LearnedMatcher:
         self.name, self.max_side = name, max_side
         self.query_keypoints, self.reference_keypoints = query_keypoints, reference_keypoints
         self.extractor = _extractor(name, extractor_file, max(query_keypoints, reference_keypoints))
+        self.extractor_file = extractor_file
         self.glue = _lightglue(glue_file)
+
+    @property
+    def reference_settings(self) -> dict[str, object]:
+        return {
+            "max_side": self.max_side,
+            "keypoints": self.reference_keypoints,
+            "weights": self.extractor_file.name,
+        }
 
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
         return self._features(image, rotation_deg, self.query_keypoints)

@@ -1,17 +1,10 @@
 """A position inside the retrieved tiles: geometric verification (`locate.verify`) of the query against the
-gallery's own pixels, and the answer it gives in metres.
-
-References (`GroundPatch`: pixels and where each lies):
-- a GeoTIFF item: its window of the orthomosaic grown by `MARGIN` of the tile on each side (the query's
-  centre may lie near the tile's edge), or any square of the orthomosaic around a point (`reference_around`,
-  for the frames of a flight around their fused estimate);
-- a tile image with a footprint (asa-synth, University-1652-style folders): the image, assumed north-up, on
-  the footprint's bounding box in a local plane around the tile's centre.
-Items with neither (no footprint, flight records) cannot be verified; they keep their retrieval rank.
+gallery's own pixels or their stored features (`locate.references`), and the answer it gives in metres.
 
 `refine_candidates` verifies the top candidates, ranks the verified ones first (most inliers first), and
 gives the position where the homography maps the query's centre. When nothing verifies, the position is
-the top-1 item's (never worse than retrieval alone), with the posterior's radius.
+the top-1 item's (never worse than retrieval alone), with the posterior's radius. Items that cannot be
+verified (no footprint, flight records) keep their retrieval rank.
 """
 
 from __future__ import annotations
@@ -21,26 +14,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from rasterio.transform import Affine
 
-from index.geotiff import GroundPatch, read_ground
 from index.records import GalleryRecord
 from locate.matchers import matcher_named
-from locate.plane import local_plane
 from locate.posterior import R95, posterior, weighted_position
+from locate.references import Reference, References
 from locate.states import GalleryStates
-from locate.verify import (
-    LocalFeatures,
-    Matcher,
-    QueryFeatures,
-    query_features,
-    reference_features,
-    shortlist,
-    verify,
-)
-from model.images import open_rgb
+from locate.verify import Matcher, QueryFeatures, query_features, shortlist, verify
 
-MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
 VERIFY_TOP = 5  # candidates verified per query
 VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
@@ -68,37 +49,18 @@ class Refinement:
     footprint: tuple[tuple[float, float], ...] | None = None  # the verified query's corners, (lon, lat)
 
 
-def reference_of(record: GalleryRecord) -> GroundPatch | None:
-    """A candidate's pixels and their ground positions, or None when the item cannot be verified."""
-    if record.source == "geotiff" and record.has_position and "tile_size_m" in record.extra:
-        return _geotiff_window(record)
-    if record.source == "images" and record.footprint is not None and record.has_position:
-        return _north_up_tile(record)
-    return None
-
-
-def reference_around(record: GalleryRecord, lat: float, lon: float, half_m: float) -> GroundPatch | None:
-    """The orthomosaic of a GeoTIFF item within `half_m` of (lat, lon); other items: their own pixels."""
-    if record.source == "geotiff":
-        return read_ground(record.path, lat, lon, half_m)
-    return reference_of(record)
-
-
-def verified_fix(
-    query: QueryFeatures, reference: GroundPatch, matcher: Matcher, features: LocalFeatures | None = None
-) -> VerifiedFix | None:
+def verified_fix(query: QueryFeatures, reference: Reference, matcher: Matcher) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
-    falls on the reference. `query`: its `locate.verify.query_features` for `matcher`; `features`: the
-    reference's, when already computed."""
-    result = verify(query, reference.image if features is None else features, matcher)
+    falls on the reference. `query`: its `locate.verify.query_features` for `matcher`."""
+    result = verify(query, reference.features, matcher)
     if not result.succeeded:
         return None
     x, y = result.map((query.width - 1) / 2, (query.height - 1) / 2)
-    rows, cols = reference.image.shape[:2]
-    if not (0 <= x <= cols - 1 and 0 <= y <= rows - 1):
+    frame = reference.frame
+    if not (0 <= x <= frame.width - 1 and 0 <= y <= frame.height - 1):
         return None
-    lon, lat = reference.lonlat(x, y)
-    footprint = tuple(reference.lonlat(u, v) for u, v in result.outline())
+    lon, lat = frame.lonlat(x, y)
+    footprint = tuple(frame.lonlat(u, v) for u, v in result.outline())
     return VerifiedFix(lat, lon, result.inliers, result.confidence, footprint)
 
 
@@ -110,23 +72,33 @@ def refine_candidates(
     verify_top: int = VERIFY_TOP,
     matcher: Matcher | None = None,
     heading_deg: float | None = None,
+    references: References | None = None,
+    ids: Sequence[int] | None = None,
 ) -> Refinement:
     """Verify the first `verify_top` of the retrieved candidates (in rank order, positioned ones) against
-    their own pixels with `matcher` (default `locate.matchers.matcher_named()`; a learned one runs
-    LightGlue on the `full_matches` of them whose quick matches look best, `locate.verify.shortlist`);
+    their references with `matcher` (default: `references`'s, else `locate.matchers.matcher_named()`; a
+    learned one runs LightGlue on the `full_matches` of them whose quick matches look best,
+    `locate.verify.shortlist`). `references` with the candidates' gallery `ids` reads stored features;
     `heading_deg` (clockwise from north), when known, spares a learned matcher its rotation search."""
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
-    matcher = matcher or matcher_named()
+    if ids is not None and len(ids) != len(records):
+        raise ValueError("need as many ids as candidates")
+    matcher = matcher or (references.matcher if references is not None else matcher_named())
+    if references is None or references.matcher is not matcher:
+        references = References(matcher)
     fixes: dict[int, VerifiedFix] = {}
-    patches = {i: p for i, r in enumerate(records[:verify_top]) if (p := reference_of(r)) is not None}
-    if patches:
+    found = {
+        i: ref
+        for i, r in enumerate(records[:verify_top])
+        if (ref := references.of(r, None if ids is None else int(ids[i]))) is not None
+    }
+    if found:
         features = query_features(query, matcher, heading_deg)  # once, for every candidate
-        ranked = list(patches)
-        references = [reference_features(patches[i].image, matcher) for i in ranked]
-        for k in shortlist(features, references, matcher):
-            if (found := verified_fix(features, patches[ranked[k]], matcher, references[k])) is not None:
-                fixes[ranked[k]] = found
+        ranked = list(found)
+        for k in shortlist(features, [found[i].features for i in ranked], matcher):
+            if (fix := verified_fix(features, found[ranked[k]], matcher)) is not None:
+                fixes[ranked[k]] = fix
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     order = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:
@@ -148,12 +120,14 @@ def refine_candidates(
 
 
 class GalleryVerifier:
-    """Verification against a gallery's pixels: a query's ranked candidates, or the orthophoto around a
-    position (a flight's frame around where its track puts it). Counts attempts and time spent."""
+    """Verification against a gallery's references (stored features where the index has them for this
+    matcher): a query's ranked candidates, or the orthophoto around a position (a flight's frame around where
+    its track puts it). Counts attempts and time spent."""
 
     def __init__(self, states: GalleryStates, matcher: Matcher | None = None) -> None:
         self.records, self.ids, self.latlon = states.records, states.ids, states.latlon
         self.matcher = matcher or matcher_named()
+        self.references = References(self.matcher, states.local_features.get(self.matcher.name))
         self.attempts = 0  # verifications around a position, and how many placed the query
         self.successes = 0
         self.seconds = 0.0  # spent verifying (candidates and around positions)
@@ -167,18 +141,25 @@ class GalleryVerifier:
     ) -> Refinement:
         """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
         started = time.perf_counter()
-        records = [self.records[int(self.ids[i])] for i in order]
+        ids = [int(self.ids[i]) for i in order]
+        records = [self.records[i] for i in ids]
         result = refine_candidates(
-            image, records, [float(scores[i]) for i in order], temperature, matcher=self.matcher
+            image,
+            records,
+            [float(scores[i]) for i in order],
+            temperature,
+            references=self.references,
+            ids=ids,
         )
         self.seconds += time.perf_counter() - started
         return result
 
     def around(self, image: np.ndarray | QueryFeatures, lat: float, lon: float) -> VerifiedFix | None:
-        """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon)."""
+        """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon) (with
+        stored features: the nearest item's, `locate.references.References.around`)."""
         started = time.perf_counter()
-        nearest = int(np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1)))  # degrees: only nearby
-        reference = reference_around(self.records[int(self.ids[nearest])], lat, lon, VERIFY_HALF_M)
+        nearest = int(self.ids[np.argmin(np.sum((self.latlon - (lat, lon)) ** 2, axis=1))])  # degrees: nearby
+        reference = self.references.around(self.records[nearest], lat, lon, VERIFY_HALF_M, nearest)
         self.attempts += 1
         found = None
         if reference is not None:
@@ -186,20 +167,3 @@ class GalleryVerifier:
         self.successes += found is not None
         self.seconds += time.perf_counter() - started
         return found
-
-
-def _geotiff_window(record: GalleryRecord) -> GroundPatch:
-    """The tile's window of the orthomosaic and `MARGIN` of its side around it (clipped to the raster)."""
-    half_m = (1 + 2 * MARGIN) * float(record.extra["tile_size_m"]) / 2
-    return read_ground(record.path, float(record.lat), float(record.lon), half_m)
-
-
-def _north_up_tile(record: GalleryRecord) -> GroundPatch:
-    image = np.asarray(open_rgb(record.path))
-    forward, inverse = local_plane(float(record.lat), float(record.lon))
-    ring = np.asarray(record.footprint["coordinates"][0], dtype=np.float64)
-    x, y = forward.transform(ring[:, 0], ring[:, 1])
-    rows, cols = image.shape[:2]
-    west, east, south, north = float(np.min(x)), float(np.max(x)), float(np.min(y)), float(np.max(y))
-    transform = Affine((east - west) / cols, 0.0, west, 0.0, -(north - south) / rows, north)
-    return GroundPatch(image, transform, inverse)

@@ -6,13 +6,14 @@ The grid filter (`locate.grid`) holds a belief over all of them, so the gallery 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
+from index.local_features import LocalFeatureStore
 from index.records import GalleryRecord
 from locate.plane import Plane
 
@@ -26,6 +27,7 @@ class GalleryStates:
     latlon: np.ndarray  # [N, 2]
     vectors: np.ndarray  # [N, dim] float32 unit descriptors, C-contiguous
     records: dict[int, GalleryRecord]  # by gallery id
+    local_features: dict[str, LocalFeatureStore] = field(default_factory=dict)  # the index's, by matcher
 
     @classmethod
     def of(cls, index: GalleryIndex) -> GalleryStates:
@@ -41,7 +43,7 @@ class GalleryStates:
             raise IndexConfigError("no gallery item has a position: nothing to track over")
         latlon = np.array([[records[i].lat, records[i].lon] for i in ids])
         vectors = np.ascontiguousarray(index.index.reconstruct_batch(ids), dtype=np.float32)
-        return cls(ids, latlon, vectors, {int(i): records[int(i)] for i in ids})
+        return cls(ids, latlon, vectors, {int(i): records[int(i)] for i in ids}, index.local_features)
 
     def __len__(self) -> int:
         return len(self.ids)

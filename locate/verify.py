@@ -157,6 +157,11 @@ class Matcher(Protocol):
     # inliers (`shortlist`); None: all of them.
     full_matches: int | None
 
+    @property
+    def reference_settings(self) -> dict[str, object]:
+        """What decides a reference's features (stored ones stand in only when these are the same)."""
+        ...
+
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
         """Features of an RGB (or grey) uint8 image turned clockwise by `rotation_deg` before extraction."""
         ...
@@ -182,6 +187,10 @@ class SiftMatcher:
     search_rotations = (0.0,)
     rotation_invariant = True
     full_matches = None  # its matching is the quick one
+
+    @property
+    def reference_settings(self) -> dict[str, object]:
+        return {"max_features": MAX_FEATURES}
 
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
         cv2 = _cv2()

@@ -30,6 +30,7 @@ from index.gallery import GalleryIndex
 from index.onnx_describer import OnnxDescriber
 from index.torch_describer import TorchDescriber
 from locate.matchers import matcher_named
+from locate.references import References
 from locate.states import GalleryStates
 from locate.verify import Matcher
 from model.config import ModelConfig
@@ -208,6 +209,7 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     limits = ImageLimits(settings.max_pixels, settings.min_side)
     live = live_gallery(served["satellite"].index)
     loaded = Loaded(describer, served, batcher, decoder, limits, live, load_matcher(settings.matcher))
+    log_references(served["satellite"].index, loaded.matcher)
     for view, one in served.items():
         metrics.show_index(view, one.version.name, len(one.index))
     for name in GAUGED_SETTINGS:
@@ -227,6 +229,17 @@ def load_matcher(name: str | None) -> Matcher | None:
         return None
     log.info("verification: the %s matcher", matcher.name)
     return matcher
+
+
+def log_references(satellite: GalleryIndex, matcher: Matcher | None) -> None:
+    """Say whether verification reads the index's stored features (`asa-features`) or extracts them."""
+    if matcher is None:
+        return
+    references = References(matcher, satellite.local_features.get(matcher.name))
+    if references.stored:
+        log.info("verification reads the index's stored %s features", matcher.name)
+    elif references.mismatch:
+        log.warning("stored features unused (%s): run asa-features again", references.mismatch)
 
 
 def live_gallery(satellite: GalleryIndex) -> GalleryStates | None:

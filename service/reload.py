@@ -30,6 +30,7 @@ from service.lifecycle import (
     current_version,
     index_paths,
     live_gallery,
+    log_references,
     open_versioned,
     warm_up_index,
 )
@@ -104,6 +105,7 @@ async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> Galler
             raise refused(loaded, view, served.index.path, reason) from exc
     if "satellite" not in fresh:
         return None
+    log_references(fresh["satellite"].index, loaded.matcher)
     return await asyncio.to_thread(live_gallery, fresh["satellite"].index)
 
 

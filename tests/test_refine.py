@@ -13,7 +13,8 @@ from PIL import Image
 from pyproj import Geod
 
 from index.geotiff import GeoTiffError, plan_tiles, read_ground
-from locate.refine import reference_of, refine_candidates
+from locate.references import reference_of
+from locate.refine import refine_candidates
 from tests.support.shared_data import shared_path
 
 cv2 = pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")

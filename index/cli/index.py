@@ -216,6 +216,10 @@ def format_info(manifest: dict, path: Path) -> str:
         f"K={model['num_parts']})",
         f"built      {manifest['built_at']} in {manifest['build_seconds']:.1f} s",
         *(f"source     {s}" for s in manifest["sources"]),
+        *(
+            f"features   {f['name']}: {f['keypoints']} keypoints, {f['dim']}-d  {f['settings']}"
+            for f in manifest.get("local_features", [])
+        ),
     ]
     return "\n".join(lines)
 
@@ -255,7 +259,8 @@ def run_merge(args: argparse.Namespace) -> int:
     from index.merge import merge_indexes
 
     manifest = merge_indexes(args.out, args.shards)
-    print(f"{args.out}: {manifest.count} vectors from {len(args.shards)} shards")
+    carried = "".join(f", {f.name} features" for f in manifest.local_features)
+    print(f"{args.out}: {manifest.count} vectors from {len(args.shards)} shards{carried}")
     return 0
 
 

@@ -20,8 +20,9 @@ from index.errors import IndexConfigError
 from index.gallery import GalleryIndex, Near
 from index.geojson import feature_collection
 from index.geotiff import footprint_of
+from locate.references import References
 from locate.refine import refine_candidates
-from locate.verify import Matcher, require_opencv
+from locate.verify import require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
@@ -154,8 +155,9 @@ async def run_query(
     if query.refine and answer.hits:
         refined_at = time.perf_counter()
         loop = asyncio.get_running_loop()
+        references = References(loaded.matcher, index.local_features.get(loaded.matcher.name))
         position = await loop.run_in_executor(
-            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, loaded.matcher
+            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, references
         )
         timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
     footprint = None
@@ -185,16 +187,17 @@ def require_refinement(loaded: Loaded) -> None:
 
 
 def refined_position(
-    pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose, matcher: Matcher
+    pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose, references: References
 ) -> dict | None:
-    """The `position` member of a refined answer: the top candidates verified against their pixels (the
-    pose's heading, when given, turns the query for a learned matcher)."""
+    """The `position` member of a refined answer: the top candidates verified against their references
+    (stored features where the index has them; the pose's heading, when given, turns the query for a
+    learned matcher)."""
     placed = [h for h in answer.hits if h.record.has_position]
     if not placed:
         return None
-    records, scores = [h.record for h in placed], [h.score for h in placed]
+    records, scores, ids = [h.record for h in placed], [h.score for h in placed], [h.id for h in placed]
     result = refine_candidates(
-        pixels, records, scores, temperature, matcher=matcher, heading_deg=pose.heading_deg
+        pixels, records, scores, temperature, heading_deg=pose.heading_deg, references=references, ids=ids
     )
     footprint = None
     if result.footprint is not None:
