@@ -120,10 +120,13 @@ class FeatureWriter:
     """Writes a feature set part by part (`write_part`), resuming from the parts a killed run left when
     the settings are the same; `finish` publishes it."""
 
-    def __init__(self, index_dir: Path, name: str, settings: dict[str, Any], count: int) -> None:
+    def __init__(
+        self, index_dir: Path, name: str, settings: dict[str, Any], count: int, part_items: int = PART_ITEMS
+    ) -> None:
         self.index_dir, self.name, self.settings, self.count = index_dir, name, settings, count
+        self.part_items = part_items
         self.work = index_dir / FEATURES_DIR / f".{name}.work"
-        stamp = json.dumps({"settings": settings, "count": count}, sort_keys=True)
+        stamp = json.dumps({"settings": settings, "count": count, "part_items": part_items}, sort_keys=True)
         self._stamp = hashlib.sha256(stamp.encode()).hexdigest()
         marker = self.work / "settings.sha256"
         if not marker.is_file() or marker.read_text() != self._stamp:
@@ -132,15 +135,25 @@ class FeatureWriter:
             marker.write_text(self._stamp)
 
     def parts(self) -> int:
-        """How many parts are written (the first `parts() * PART_ITEMS` items are done)."""
+        """How many parts are written (the first `parts() * part_items` items are done)."""
         done = 0
         while (self.work / f"part-{done:06d}.npz").is_file():
             done += 1
         return done
 
+    def part_ids(self, part: int) -> range:
+        """The item ids of part `part`."""
+        return range(part * self.part_items, min(self.count, (part + 1) * self.part_items))
+
+    @property
+    def total_parts(self) -> int:
+        return -(-self.count // self.part_items)
+
     def write_part(self, part: int, items: Sequence[ItemFeatures | None]) -> None:
-        if len(items) != min(PART_ITEMS, self.count - part * PART_ITEMS):
-            raise ValueError(f"part {part} needs {min(PART_ITEMS, self.count - part * PART_ITEMS)} items")
+        if part != self.parts() or len(items) != len(self.part_ids(part)):
+            raise ValueError(
+                f"part {part} must follow part {self.parts() - 1} with {len(self.part_ids(part))} items"
+            )
         arrays = _pack(items)
         path = self.work / f"part-{part:06d}.npz"
         temporary = path.with_suffix(".tmp.npz")
@@ -151,8 +164,8 @@ class FeatureWriter:
         """Join the parts into the set's arrays; returns the manifest entry (the caller writes the manifest:
         `index.store.add_feature_set`)."""
         parts = self.parts()
-        if parts * PART_ITEMS < self.count:
-            raise IndexFormatError(f"{self.work}: {parts} of {-(-self.count // PART_ITEMS)} parts written")
+        if parts < self.total_parts:
+            raise IndexFormatError(f"{self.work}: {parts} of {self.total_parts} parts written")
         files = [np.load(self.work / f"part-{k:06d}.npz") for k in range(parts)]
         try:
             entry = write_feature_set(self.index_dir, self.name, self.settings, files)

@@ -34,8 +34,11 @@ class FeatureReport:
     seconds: float
 
 
-def extract_gallery_features(index_dir: str | Path, matcher: Matcher, progress: bool = True) -> FeatureReport:
-    """Extract, store and name in the manifest `matcher`'s features of the gallery's references."""
+def extract_gallery_features(
+    index_dir: str | Path, matcher: Matcher, progress: bool = True, part_items: int = PART_ITEMS
+) -> FeatureReport:
+    """Extract, store and name in the manifest `matcher`'s features of the gallery's references (saved
+    every `part_items` items)."""
     started = time.perf_counter()
     index_dir = Path(index_dir).resolve()
     gallery = GalleryIndex.open(index_dir)
@@ -43,12 +46,12 @@ def extract_gallery_features(index_dir: str | Path, matcher: Matcher, progress: 
         count = len(gallery)
         if count == 0:
             raise IndexConfigError(f"{index_dir}: the index is empty")
-        writer = FeatureWriter(index_dir, matcher.name, stored_settings(matcher), count)
+        writer = FeatureWriter(index_dir, matcher.name, stored_settings(matcher), count, part_items)
         first = writer.parts()
-        parts = -(-count // PART_ITEMS)
-        bar = _bar(count, first * PART_ITEMS, matcher.name, progress)
-        for part in range(first, parts):
-            ids = list(range(part * PART_ITEMS, min(count, (part + 1) * PART_ITEMS)))
+        resumed = min(count, first * part_items)
+        bar = _bar(count, resumed, matcher.name, progress)
+        for part in range(first, writer.total_parts):
+            ids = list(writer.part_ids(part))
             records = gallery.table.records(ids)
             writer.write_part(part, [_features_of(records[i], matcher) for i in ids])
             bar.update(len(ids))
@@ -62,7 +65,7 @@ def extract_gallery_features(index_dir: str | Path, matcher: Matcher, progress: 
     with_reference = int((store.sizes[:, 0] > 0).sum())
     return FeatureReport(
         entry.name, entry.directory, count, with_reference, entry.keypoints, size,
-        min(count, first * PART_ITEMS), time.perf_counter() - started,
+        resumed, time.perf_counter() - started,
     )  # fmt: skip
 
 

@@ -313,3 +313,21 @@ def test_reload_needs_a_key_when_keys_are_set(served):
         assert_problem(client.post("/admin/reload", headers={"X-API-Key": "beta"}), 403)
         answer = client.post("/admin/reload", headers={"Authorization": "Bearer alpha"})
         assert answer.status_code == 200 and answer.json()["unchanged"] == ["satellite", "drone"]
+
+
+def test_features_stored_under_a_running_server_are_used_after_a_reload(region, served, monkeypatch):
+    pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+    import locate.references as references_module
+    from locate.features import extract_gallery_features
+    from locate.matchers import matcher_named
+
+    photo = drone_photo(region, PHOTO).read_bytes()
+    with TestClient(create_app(settings(served))) as client:
+        before = client.post("/localize?refine=true&top_k=3", content=photo).json()["position"]
+        extract_gallery_features(served / "satellite", matcher_named("sift"), progress=False)
+        assert client.post("/admin/reload").json()["reloaded"] == ["satellite"]  # the manifest changed
+        monkeypatch.setattr(references_module, "open_rgb", lambda *a: pytest.fail("read a tile's pixels"))
+        after = client.post("/localize?refine=true&top_k=3", content=photo).json()["position"]
+    assert after["matcher"] == "sift" and after["verified"] == before["verified"]
+    assert abs(after["inliers"] - before["inliers"]) <= 3  # float16 descriptors
+    assert after["reranked"][:1] == before["reranked"][:1]
