@@ -12,9 +12,11 @@ any distractor, and whether each verifies; in all: own tiles verified and false 
 Goal (issue 29): at least 7 of 8 own tiles verified, no false verification, for the default learned matcher.
 
 Section `cost`: one SUES-200 photo with its heading known (the orientation the default matcher's search
-finds on its own tile; the photos carry none) against five references whose features are cached: the
-seconds of a frame (one extraction, the shortlist, LightGlue, RANSAC) for SIFT and for the learned matcher
-at several input sizes, keypoint budgets and shortlist lengths (`COST_CONFIGS`). Run it on a quiet machine.
+finds on its own tile; the photos carry none) against five references whose features are cached (the own
+tile ranked `--own-rank`, 1-5): the seconds of a frame (one extraction, the references ordered by quick
+matches, LightGlue down that order to the first confident verification, RANSAC: `verify_in_order`) for
+SIFT and for the learned matcher at several input sizes and keypoint budgets (`COST_CONFIGS`), and how many
+LightGlue runs it took. Run it on a quiet machine.
 
 Section `orthos`: queries rendered from the shared orthophotos (`ORTHO_RASTERS`) by a pinhole camera over a
 random point with a random heading, 0-45 deg off nadir and 0.5-2x the orthophoto's scale, then another
@@ -23,7 +25,8 @@ verifies against) and against the other rasters whole. The matcher is told the h
 noise. Reported: verified share, placement error of the image centre in metres, false verifications.
 
 Usage: python bench/real_pairs.py [--section sues|cost|orthos|all] [--matchers sift,aliked,disk]
-       [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--data ../shared/data]
+       [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--own-rank 1]
+       [--data ../shared/data]
        [--json OUT]
 """
 
@@ -61,6 +64,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--photos", default=",".join(PHOTOS), help="SUES-200: which photos (default: all 8)")
     parser.add_argument("--per-raster", type=int, default=20, help="orthos: queries rendered per raster")
     parser.add_argument("--seed", type=int, default=0, help="orthos: the queries' random seed")
+    parser.add_argument(
+        "--own-rank", type=int, default=1, choices=range(1, 6), help="cost: the own tile's rank"
+    )
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
@@ -323,63 +329,70 @@ def print_orthos(result: dict[str, Any]) -> None:
 
 # --- cost: a frame against five cached references ------------------------------------------------------
 
-# (long side px, query keypoints, reference keypoints, candidates LightGlue runs on): the default first
-COST_CONFIGS = ((640, 1024, 2048, 2), (640, 1024, 2048, 5), (512, 1024, 2048, 2), (640, 512, 1024, 2),
-                (512, 512, 1024, 1))  # fmt: skip
+# (long side px, query keypoints, reference keypoints): the default first
+COST_CONFIGS = ((640, 1024, 2048), (512, 1024, 2048), (640, 512, 2048), (640, 512, 1024), (512, 512, 1024))
 COST_CANDIDATES = 5  # the own tile and the first four distractors
 
 
-def cost_section(data: Path, photos: list[str], tiles: list[np.ndarray]) -> dict[str, Any]:
+def cost_section(data: Path, photos: list[str], tiles: list[np.ndarray], own_rank: int) -> dict[str, Any]:
     """Per configuration: the seconds of one frame with a known heading against `COST_CANDIDATES`
-    references whose features are cached (one extraction, the shortlist, LightGlue on it, RANSAC), and
+    references whose features are cached, the own tile at `own_rank` (`verify_in_order`: quick-match
+    order, full matches to the first confident verification), how many full matches that took, and
     whether the own tile verified and a distractor did. The heading is each photo's orientation found by
     the default matcher's search on its own tile (the SUES-200 photos carry none)."""
     from locate.learned import LearnedMatcher
     from locate.matchers import weight_files
-    from locate.verify import SiftMatcher, shortlist
+    from locate.verify import SiftMatcher, verify_in_order
     from model.images import open_rgb
 
     images = {n: np.asarray(open_rgb(data / "sues200" / f"{n}.jpg")) for n in photos}
     default = matcher_named("aliked")
     headings = {n: verify(images[n], tiles[0], default).rotation_deg for n in photos}
-    candidates = tiles[:COST_CANDIDATES]
+    candidates = tiles[1:COST_CANDIDATES]
+    candidates.insert(own_rank - 1, tiles[0])
+    own_at = own_rank - 1
     rows = []
     for config in (None, *COST_CONFIGS):
         if config is None:
             matcher, label = SiftMatcher(), "sift"
         else:
-            side, query_kp, reference_kp, full = config
+            side, query_kp, reference_kp = config
             matcher = LearnedMatcher("aliked", *weight_files("aliked"), side, query_kp, reference_kp)
-            matcher.full_matches = full
-            label = f"aliked {side} px, {query_kp}/{reference_kp} keypoints, LightGlue on {full}"
+            label = f"aliked {side} px, {query_kp}/{reference_kp} keypoints"
         started = time.perf_counter()
         references = [matcher.reference(t) for t in candidates]
         reference_s = (time.perf_counter() - started) / len(candidates)
-        frame_s, own, false = [], 0, 0
+        frame_s, runs, own, false = [], [], 0, 0
         for name in photos:
             started = time.perf_counter()
             query = query_features(images[name], matcher, headings[name])
-            results = {
-                k: verify(query, references[k], matcher) for k in shortlist(query, references, matcher)
-            }
+            results = verify_in_order(query, references, matcher)
             frame_s.append(time.perf_counter() - started)
-            own += bool(0 in results and results[0].succeeded)
-            false += sum(r.succeeded for k, r in results.items() if k != 0)
+            runs.append(len(results))
+            own += bool(own_at in results and results[own_at].succeeded)
+            false += sum(r.succeeded for k, r in results.items() if k != own_at)
         rows.append(
             {"config": label, "frame_s": round(float(np.median(frame_s)), 3), "own_verified": own,
-             "false_verifications": false, "reference_s": round(reference_s, 3)}
+             "false_verifications": false, "reference_s": round(reference_s, 3),
+             "full_matches_mean": round(float(np.mean(runs)), 2)}
         )  # fmt: skip
-    return {"photos": photos, "candidates": COST_CANDIDATES, "headings": headings, "rows": rows}
+    return {
+        "photos": photos, "candidates": COST_CANDIDATES, "own_rank": own_rank, "headings": headings,
+        "rows": rows,
+    }  # fmt: skip
 
 
 def print_cost(result: dict[str, Any]) -> None:
     n = len(result["photos"])
-    print(f"\nCost: a SUES-200 photo, heading known, vs {result['candidates']} cached references (median s)")
+    print(
+        f"\nCost: a SUES-200 photo, heading known, vs {result['candidates']} cached references, its own "
+        f"tile ranked {result['own_rank']} (median s)"
+    )
     for r in result["rows"]:
         print(
             f"{r['frame_s']:>7.2f} s  own verified {r['own_verified']}/{n}, "
-            f"false {r['false_verifications']}  (reference features {r['reference_s']:.2f} s each, "
-            f"offline)  {r['config']}"
+            f"false {r['false_verifications']}, full matches {r['full_matches_mean']:.1f}  (reference "
+            f"features {r['reference_s']:.2f} s each, offline)  {r['config']}"
         )
 
 
@@ -425,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         print_sues(report["sues"])
     if args.section in ("cost", "all"):
         names, tiles = sues_tiles(args.data, max(args.distractors, COST_CANDIDATES - 1))
-        report["cost"] = cost_section(args.data, args.photos, tiles)
+        report["cost"] = cost_section(args.data, args.photos, tiles, args.own_rank)
         write_json(args.json, report)
         print_cost(report["cost"])
     if args.section in ("orthos", "all"):

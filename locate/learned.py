@@ -30,11 +30,6 @@ FILTER_THRESHOLD = 0.1
 # RANSAC inliers a verification needs: the true SUES-200 pairs that verify give 55-144 with ALIKED, no
 # distractor of 320 pairs more than 15 (docs/real-imagery.md).
 MIN_INLIERS = 25
-# LightGlue runs on this many of a query's candidates, those whose mutual-nearest matches look best; None:
-# on all of them. A shortlist of 2 cuts the cost (docs/real-imagery.md, the cost table) but on generated
-# worlds it missed candidates that verify (mutual-nearest inliers of 10 on a pair LightGlue gives 51), so
-# it is off until the quick score earns it.
-FULL_MATCHES: int | None = None
 SEARCH_ROTATIONS = tuple(float(a) for a in range(0, 360, 45))  # the heading unknown: every 45 deg
 
 
@@ -44,7 +39,10 @@ class LearnedMatcher:
     rotation_invariant = False
     search_rotations = SEARCH_ROTATIONS
     min_inliers = MIN_INLIERS
-    full_matches = FULL_MATCHES
+    # LightGlue costs ~0.7 s a pair: candidates in the order of their mutual-nearest matches, stopping at the
+    # first confident one. Not a shortlist: on generated worlds the quick score ranked low candidates that
+    # verify (10 mutual-nearest inliers on a pair LightGlue gives 51), so the others stay in the search.
+    ordered_search = True
 
     def __init__(
         self,

@@ -12,18 +12,21 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from index.geotiff import GroundFrame
 from index.records import GalleryRecord
 from locate.matchers import matcher_named
 from locate.posterior import R95, posterior, weighted_position
 from locate.references import Reference, References
 from locate.states import GalleryStates
-from locate.verify import Matcher, QueryFeatures, query_features, shortlist, verify
+from locate.verify import Matcher, QueryFeatures, Verification, query_features, verify, verify_in_order
 
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
 VERIFY_TOP = 5  # candidates verified per query
+Order = Literal["quick", "retrieval"]  # the order an ordered search verifies candidates in
 VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
 
 
@@ -47,16 +50,20 @@ class Refinement:
     matcher: str  # the matcher that verified (or tried to)
     confidence: float = 0.0  # of the verified candidate's verification; 0 when none verified
     footprint: tuple[tuple[float, float], ...] | None = None  # the verified query's corners, (lon, lat)
+    tried: int = 0  # verifications run (an ordered search stops at the first confident one)
 
 
 def verified_fix(query: QueryFeatures, reference: Reference, matcher: Matcher) -> VerifiedFix | None:
     """Where the query's image centre lies, when its homography to the reference verifies and the centre
     falls on the reference. `query`: its `locate.verify.query_features` for `matcher`."""
-    result = verify(query, reference.features, matcher)
+    return fix_of(verify(query, reference.features, matcher), query, reference.frame)
+
+
+def fix_of(result: Verification, query: QueryFeatures, frame: GroundFrame) -> VerifiedFix | None:
+    """A verification's fix: None unless it succeeded and the query's centre falls on the reference."""
     if not result.succeeded:
         return None
     x, y = result.map((query.width - 1) / 2, (query.height - 1) / 2)
-    frame = reference.frame
     if not (0 <= x <= frame.width - 1 and 0 <= y <= frame.height - 1):
         return None
     lon, lat = frame.lonlat(x, y)
@@ -74,12 +81,15 @@ def refine_candidates(
     heading_deg: float | None = None,
     references: References | None = None,
     ids: Sequence[int] | None = None,
+    order: Order = "quick",
 ) -> Refinement:
-    """Verify the first `verify_top` of the retrieved candidates (in rank order, positioned ones) against
-    their references with `matcher` (default: `references`'s, else `locate.matchers.matcher_named()`; a
-    learned one runs LightGlue on the `full_matches` of them whose quick matches look best,
-    `locate.verify.shortlist`). `references` with the candidates' gallery `ids` reads stored features;
-    `heading_deg` (clockwise from north), when known, spares a learned matcher its rotation search."""
+    """Verify the first `verify_top` of the retrieved candidates (positioned ones) against their references
+    with `matcher` (default: `references`'s, else `locate.matchers.matcher_named()`). A matcher with an
+    `ordered_search` (the learned ones) verifies them in the order of their quick matches (`order="quick"`)
+    or in rank order (`"retrieval"`) and stops at the first confident verification
+    (`locate.verify.verify_in_order`); SIFT verifies them all. `references` with the candidates' gallery `ids`
+    reads stored features; `heading_deg` (clockwise from north), when known, spares a learned matcher its
+    rotation search."""
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
     if ids is not None and len(ids) != len(records):
@@ -93,20 +103,23 @@ def refine_candidates(
         for i, r in enumerate(records[:verify_top])
         if (ref := references.of(r, None if ids is None else int(ids[i]))) is not None
     }
+    tried = 0
     if found:
         features = query_features(query, matcher, heading_deg)  # once, for every candidate
         ranked = list(found)
-        for k in shortlist(features, [found[i].features for i in ranked], matcher):
-            if (fix := verified_fix(features, found[ranked[k]], matcher)) is not None:
+        results = verify_in_order(features, [found[i].features for i in ranked], matcher, order == "quick")
+        for k, result in results.items():
+            if (fix := fix_of(result, features, found[ranked[k]].frame)) is not None:
                 fixes[ranked[k]] = fix
+        tried = len(results)
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
-    order = (*verified, *(i for i in range(len(records)) if i not in fixes))
+    ranking = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:
         best = fixes[verified[0]]
         radius = R95 * np.sqrt(2) * VERIFIED_SIGMA_M
         return Refinement(
-            best.lat, best.lon, radius, True, best.inliers, order, matcher.name,
-            confidence=best.confidence, footprint=best.footprint,
+            best.lat, best.lon, radius, True, best.inliers, ranking, matcher.name,
+            confidence=best.confidence, footprint=best.footprint, tried=tried,
         )  # fmt: skip
     placed = [i for i, r in enumerate(records) if r.has_position]
     if not placed:
@@ -116,7 +129,9 @@ def refine_candidates(
         np.array([records[i].lat for i in placed]), np.array([records[i].lon for i in placed]), weights
     )
     top = records[placed[0]]
-    return Refinement(float(top.lat), float(top.lon), spread.radius_m, False, 0, order, matcher.name)
+    return Refinement(
+        float(top.lat), float(top.lon), spread.radius_m, False, 0, ranking, matcher.name, tried=tried
+    )
 
 
 class GalleryVerifier:

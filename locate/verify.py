@@ -36,6 +36,9 @@ RANSAC_PX = 5.0  # reprojection threshold in reference pixels
 MAX_FEATURES = 2000
 MAX_STRETCH = 6.0  # ratio of the centre Jacobian's singular values (1 / sin(elevation) for a tilted view)
 CONFIDENCE_SCALE = 0.25  # the logistic's width, as a share of the matcher's threshold
+# A verification this confident ends an ordered search (`candidate_order`): 1.55 x the threshold's inliers
+# (ALIKED: 39; its true SUES-200 pairs give 55-144, its false ones at most 15).
+STOP_CONFIDENCE = 0.9
 
 
 @dataclass(frozen=True)
@@ -153,9 +156,9 @@ class Matcher(Protocol):
     min_inliers: int  # RANSAC inliers a verification needs (measured per matcher: docs/real-imagery.md)
     search_rotations: tuple[float, ...]  # tried when the heading is unknown; (0.0,) if rotation invariant
     rotation_invariant: bool
-    # Of several references, how many the full matcher runs on: those whose quick matches give the most
-    # inliers (`shortlist`); None: all of them.
-    full_matches: int | None
+    # Whether the full matches cost enough that several references are verified in the order of their quick
+    # matches, stopping at the first confident verification (`candidate_order`, `STOP_CONFIDENCE`).
+    ordered_search: bool
 
     @property
     def reference_settings(self) -> dict[str, object]:
@@ -186,7 +189,7 @@ class SiftMatcher:
     min_inliers = MIN_INLIERS
     search_rotations = (0.0,)
     rotation_invariant = True
-    full_matches = None  # its matching is the quick one
+    ordered_search = False  # its matching is the quick one: every candidate is verified
 
     @property
     def reference_settings(self) -> dict[str, object]:
@@ -293,20 +296,33 @@ def verify(
     return homography_of(view := best_view(q, r, matcher), r, matcher.pairs(view, r), matcher)
 
 
-def shortlist(query: QueryFeatures, references: Sequence[LocalFeatures], matcher: Matcher) -> list[int]:
-    """The references (indices, in their order) the full matcher should run on: all of them, or the
-    matcher's `full_matches` whose quick matches at the best orientation give the most RANSAC inliers
-    (ties: the earlier, i.e. the better-ranked, first). The others count as not verified."""
-    keep = matcher.full_matches
-    if keep is None or len(references) <= keep:
+def candidate_order(query: QueryFeatures, references: Sequence[LocalFeatures], matcher: Matcher) -> list[int]:
+    """The order to verify references in (indices): for an `ordered_search` matcher, the most RANSAC
+    inliers of quick matches at the best orientation first (ties: the earlier, i.e. the better-ranked,
+    first); otherwise as given."""
+    if not matcher.ordered_search or len(references) < 2:
         return list(range(len(references)))
     quick = [
         homography_of(view, r, matcher.quick_pairs(view, r), matcher).inliers
         for r in references
         for view in [best_view(query, r, matcher)]
     ]
-    best = sorted(range(len(references)), key=lambda i: (-quick[i], i))[:keep]
-    return sorted(best)
+    return sorted(range(len(references)), key=lambda i: (-quick[i], i))
+
+
+def verify_in_order(
+    query: QueryFeatures, references: Sequence[LocalFeatures], matcher: Matcher, quick_order: bool = True
+) -> dict[int, Verification]:
+    """The verifications of a query against several references, by index: for an `ordered_search` matcher
+    in `candidate_order` (`quick_order`) or as given, up to the first that succeeds with at least
+    `STOP_CONFIDENCE`; for the others, all of them."""
+    order = candidate_order(query, references, matcher) if quick_order else range(len(references))
+    results = {}
+    for k in order:
+        results[k] = result = verify(query, references[k], matcher)
+        if matcher.ordered_search and result.succeeded and result.confidence >= STOP_CONFIDENCE:
+            break
+    return results
 
 
 def best_view(query: QueryFeatures, reference: LocalFeatures, matcher: Matcher) -> LocalFeatures:

@@ -100,15 +100,40 @@ def test_other_ground_does_not_verify(ground):
 
 
 @learned
-def test_the_shortlist_keeps_the_true_reference_among_look_alikes(ground):
+def test_an_ordered_search_verifies_the_true_reference_first_and_stops_there(ground):
+    from pyproj import Transformer
+    from rasterio.transform import Affine
+
+    from index.geotiff import GroundFrame
+    from index.records import GalleryRecord
     from locate.learned import LearnedMatcher
     from locate.matchers import weight_files
-    from locate.verify import query_features, reference_features, shortlist
+    from locate.references import Reference
+    from locate.refine import refine_candidates
+    from locate.verify import SiftMatcher, candidate_order, query_features, reference_features
 
     matcher = LearnedMatcher("aliked", *weight_files("aliked"))
     query = query_features(cut(ground, similarity(0.0, 1.0, 200.0, 200.0)), matcher, 0.0)
     others = [textured_ground(512, seed=s) for s in (5, 6, 7)]
-    references = [reference_features(image, matcher) for image in (*others[:2], ground, others[2])]
-    assert shortlist(query, references, matcher) == [0, 1, 2, 3]  # the default: every candidate
-    matcher.full_matches = 2
-    assert 2 in shortlist(query, references, matcher) and len(shortlist(query, references, matcher)) == 2
+    images = (*others[:2], ground, others[2])
+    references = [reference_features(image, matcher) for image in images]
+    assert candidate_order(query, references, matcher)[0] == 2  # quick matches put the true one first
+    assert candidate_order(query, references, SiftMatcher()) == [0, 1, 2, 3]  # SIFT: as given, all
+
+    lv95 = Transformer.from_crs("EPSG:2056", "EPSG:4326", always_xy=True)
+    frame = GroundFrame(512, 512, Affine(0.5, 0, 2_538_000, 0, -0.5, 1_152_000), lv95)
+
+    class Stored:  # the four references as a gallery's stored features would give them
+        def __init__(self) -> None:
+            self.matcher = matcher
+
+        def of(self, record, item_id):
+            return Reference(references[item_id], frame)
+
+    records = [GalleryRecord(f"t{i}", "geotiff", "x.tif", lat=46.5, lon=6.6) for i in range(4)]
+    quick = refine_candidates(query, records, [0.9, 0.8, 0.7, 0.6], 0.05, references=Stored(), ids=range(4))
+    ranked = refine_candidates(
+        query, records, [0.9, 0.8, 0.7, 0.6], 0.05, references=Stored(), ids=range(4), order="retrieval"
+    )
+    assert quick.verified and quick.order[0] == 2 and quick.tried == 1  # stopped at the confident one
+    assert ranked.verified and ranked.order[0] == 2 and ranked.tried == 3  # the two before it were tried

@@ -11,6 +11,7 @@ import pytest
 
 from edge.cli.edge import build_parser as edge_parser
 from index.cli.index import build_parser as index_parser
+from locate.cli.features import build_parser as features_parser
 from locate.cli.match import build_parser as match_parser
 from locate.cli.track import build_parser as track_parser
 from model.cli.evaluate import build_parser as eval_parser
@@ -31,6 +32,7 @@ PARSERS = {
     "asa-edge": edge_parser,
     "asa-track": track_parser,
     "asa-match": match_parser,
+    "asa-features": features_parser,
 }
 MODULES = {"index.cli.index": "asa-index", "model.cli.train": "asa-train", "service.cli.serve": "asa-serve"}
 OTHER_TOOLS = {".", "curl", "pip", "python", "python3", "docker", "cp"}
