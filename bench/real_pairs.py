@@ -24,6 +24,15 @@ season's colours, blur and JPEG; each against the window of its own gallery tile
 verifies against) and against the other rasters whole. The matcher is told the heading with 5 deg of
 noise. Reported: verified share, placement error of the image centre in metres, false verifications.
 
+Section `prior`: the same rendered queries placed through the real pipeline. A gallery of all four shared
+GeoTIFFs (100 m tiles every 50 m, `asa-index build`'s code with the committed model, in `--work`) with the
+learned matcher's features stored (`asa-features`); per query, retrieval by the committed model restricted
+to a prior of `PRIOR_RADIUS_M` around a point up to `PRIOR_OFFSET_M` from the truth, then
+`refine_candidates` on up to `PRIOR_VERIFY_MAX` candidates inside it (what `/localize?refine=true` does with
+a prior), in quick-match order and in retrieval order, against the top 5 alone. Reported: placed share (a
+verified position within `PLACED_M` of the truth), error, verifications per query, seconds.
+Goal (issue 29): at least 95% placed with the 500 m prior.
+
 Usage: python bench/real_pairs.py [--section sues|cost|orthos|all] [--matchers sift,aliked,disk]
        [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--own-rank 1]
        [--data ../shared/data]
@@ -53,7 +62,7 @@ from locate.matchers import MATCHERS, matcher_named  # noqa: E402
 from locate.verify import Matcher, Verification, query_features, verify  # noqa: E402
 
 TILE_PX = 512  # the SUES-200 satellite tile's size; the distractors are read at it
-SECTIONS = ("sues", "cost", "orthos")
+SECTIONS = ("sues", "cost", "orthos", "prior")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -66,6 +75,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="orthos: the queries' random seed")
     parser.add_argument(
         "--own-rank", type=int, default=1, choices=range(1, 6), help="cost: the own tile's rank"
+    )
+    parser.add_argument(
+        "--work", type=Path, default=REPO / "data" / "bench-prior", help="prior: where the gallery is built"
     )
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -292,6 +304,117 @@ def ortho_section(matcher: Matcher, queries: list[RenderedQuery], wholes: dict[s
     }
 
 
+PRIOR_RADIUS_M = 500.0
+PRIOR_OFFSET_M = 250.0  # the prior's centre: this far from the truth at most (uniform over the disc)
+PRIOR_VERIFY_MAX = 30  # the service's default (ASA_PRIOR_VERIFY_MAX)
+PLACED_M = 20.0  # a verified position this close to the truth counts as placed
+
+
+def prior_index(data: Path, work: Path, matcher: Matcher) -> Path:
+    """The gallery of the shared GeoTIFFs with `matcher`'s features stored, built once into `work`."""
+    from index.build.options import BuildOptions
+    from index.build.runner import build_index
+    from index.gallery import GalleryIndex
+    from index.sources import GeoTiffOptions, Sources
+    from locate.features import extract_gallery_features
+    from model.checkpoint import DEMO_CHECKPOINT
+
+    out = work / "index"
+    if not (out / "manifest.json").is_file():
+        sources = Sources(
+            geotiffs=sorted((data / "geotiff").glob("*.tif")),
+            geotiff_options=GeoTiffOptions(TILE_M, STRIDE_M),
+        )
+        options = BuildOptions(view="satellite", workers=0, batch_size=8)
+        build_index(out, sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
+    if matcher.name not in GalleryIndex.open(out).local_features:
+        extract_gallery_features(out, matcher, progress=False)
+    return out
+
+
+def prior_section(
+    matcher: Matcher, queries: list[RenderedQuery], data: Path, work: Path, seed: int
+) -> dict[str, Any]:
+    from PIL import Image
+
+    from index.gallery import GalleryIndex, Near
+    from index.torch_describer import TorchDescriber
+    from locate.posterior import DEFAULT_TEMPERATURE
+    from locate.references import References
+    from locate.refine import VERIFY_TOP, refine_candidates
+    from model.checkpoint import DEMO_CHECKPOINT
+    from model.metres import GEOD
+
+    gallery = GalleryIndex.open(prior_index(data, work, matcher))
+    references = References(matcher, gallery.local_features[matcher.name])
+    describer = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    rng = np.random.default_rng(seed)
+    modes = {"quick order": ("quick", PRIOR_VERIFY_MAX), "retrieval order": ("retrieval", PRIOR_VERIFY_MAX),
+             "top 5 only": ("retrieval", VERIFY_TOP)}  # fmt: skip
+    rows = []
+    for q in queries:
+        lon, lat = q.truth_lonlat
+        offset = PRIOR_OFFSET_M * np.sqrt(rng.uniform())
+        centre_lon, centre_lat, _ = GEOD.fwd(lon, lat, rng.uniform(0, 360), offset)
+        descriptor = describer.describe_images([Image.fromarray(q.image)])[0]
+        hits = gallery.search(descriptor, PRIOR_VERIFY_MAX, Near(centre_lat, centre_lon, PRIOR_RADIUS_M))[0]
+        nearest = min(hits, key=lambda h: metres(lat, lon, h.record.lat, h.record.lon))
+        row = {"raster": q.raster, "water": texture(q.image) < MIN_TEXTURE, "candidates": len(hits),
+               "nearest_tile_rank": nearest.rank}  # fmt: skip
+        for mode, (order, top) in modes.items():
+            started = time.perf_counter()
+            result = refine_candidates(
+                q.image, [h.record for h in hits], [h.score for h in hits], DEFAULT_TEMPERATURE, top,
+                heading_deg=q.heading_deg, references=references, ids=[h.id for h in hits], order=order,
+            )  # fmt: skip
+            error = metres(lat, lon, result.lat, result.lon)
+            row[mode] = {"placed": result.verified and error <= PLACED_M, "verified": result.verified,
+                         "error_m": round(error, 2), "tried": result.tried,
+                         "seconds": round(time.perf_counter() - started, 3)}  # fmt: skip
+        rows.append(row)
+    return {"matcher": matcher.name, "radius_m": PRIOR_RADIUS_M, "offset_m": PRIOR_OFFSET_M,
+            "verify_max": PRIOR_VERIFY_MAX, "placed_m": PLACED_M, "gallery_items": len(gallery),
+            "modes": {m: prior_summary([r[m] for r in rows], [r["water"] for r in rows]) for m in modes},
+            "nearest_tile_rank_median": float(np.median([r["nearest_tile_rank"] for r in rows])),
+            "candidates_median": float(np.median([r["candidates"] for r in rows])), "rows": rows}  # fmt: skip
+
+
+def metres(lat0: float, lon0: float, lat1: float, lon1: float) -> float:
+    from model.metres import GEOD
+
+    return float(GEOD.inv(lon0, lat0, lon1, lat1)[2])
+
+
+def prior_summary(results: list[dict[str, Any]], water: list[bool]) -> dict[str, Any]:
+    placed = [r["placed"] for r in results]
+    errors = [r["error_m"] for r in results if r["verified"]]
+    return {
+        "placed": percent(placed),
+        "placed_with_land": percent([p for p, w in zip(placed, water, strict=True) if not w]),
+        "false_verifications": sum(r["verified"] and not r["placed"] for r in results),
+        "median_error_m": round(float(np.median(errors)), 2) if errors else None,
+        "tried_mean": round(float(np.mean([r["tried"] for r in results])), 2),
+        "tried_p95": float(np.percentile([r["tried"] for r in results], 95)),
+        "seconds_median": round(float(np.median([r["seconds"] for r in results])), 3),
+    }
+
+
+def print_prior(result: dict[str, Any]) -> None:
+    print(
+        f"\nPrior search ({result['matcher']}): {result['radius_m']:g} m prior up to "
+        f"{result['offset_m']:g} m off the truth, {result['candidates_median']:g} candidates inside it "
+        f"(median; the tile nearest the truth ranked {result['nearest_tile_rank_median']:g} by the "
+        "committed model), at most "
+        f"{result['verify_max']} verified; placed = verified within {result['placed_m']:g} m"
+    )
+    for mode, m in result["modes"].items():
+        print(
+            f"{mode:>16}: placed {m['placed']}% ({m['placed_with_land']}% with land in view), false "
+            f"{m['false_verifications']}, median error {m['median_error_m']} m, verifications "
+            f"{m['tried_mean']} mean / {m['tried_p95']:g} p95, {m['seconds_median']} s median"
+        )
+
+
 def texture(image: np.ndarray) -> float:
     """The share of pixels that differ from their right-hand neighbour by more than 8 grey levels."""
     grey = image.astype(np.float32).mean(axis=2)
@@ -329,8 +452,8 @@ def print_orthos(result: dict[str, Any]) -> None:
 
 # --- cost: a frame against five cached references ------------------------------------------------------
 
-# (long side px, query keypoints, reference keypoints): the default first
-COST_CONFIGS = ((640, 1024, 2048), (512, 1024, 2048), (640, 512, 2048), (640, 512, 1024), (512, 512, 1024))
+# (query long side px, query keypoints, reference keypoints; references at 640 px): the default first
+COST_CONFIGS = ((448, 1024, 2048), (640, 1024, 2048), (512, 1024, 2048), (448, 512, 2048), (448, 512, 1024))
 COST_CANDIDATES = 5  # the own tile and the first four distractors
 
 
@@ -357,8 +480,14 @@ def cost_section(data: Path, photos: list[str], tiles: list[np.ndarray], own_ran
             matcher, label = SiftMatcher(), "sift"
         else:
             side, query_kp, reference_kp = config
-            matcher = LearnedMatcher("aliked", *weight_files("aliked"), side, query_kp, reference_kp)
-            label = f"aliked {side} px, {query_kp}/{reference_kp} keypoints"
+            matcher = LearnedMatcher(
+                "aliked",
+                *weight_files("aliked"),
+                side,
+                query_keypoints=query_kp,
+                reference_keypoints=reference_kp,
+            )
+            label = f"aliked query at {side} px, {query_kp}/{reference_kp} keypoints"
         started = time.perf_counter()
         references = [matcher.reference(t) for t in candidates]
         reference_s = (time.perf_counter() - started) / len(candidates)
@@ -441,6 +570,13 @@ def main(argv: list[str] | None = None) -> int:
         report["cost"] = cost_section(args.data, args.photos, tiles, args.own_rank)
         write_json(args.json, report)
         print_cost(report["cost"])
+    if args.section in ("prior", "all"):
+        queries, _ = ortho_queries(args.data, args.per_raster, args.seed)
+        report["prior"] = prior_section(
+            matcher_named(args.matchers[0]), queries, args.data, args.work, args.seed
+        )
+        write_json(args.json, report)
+        print_prior(report["prior"])
     if args.section in ("orthos", "all"):
         queries, wholes = ortho_queries(args.data, args.per_raster, args.seed)
         matchers = [ortho_section(matcher_named(m), queries, wholes) for m in args.matchers]

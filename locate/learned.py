@@ -1,7 +1,8 @@
 """The learned matchers of `locate.verify`: ALIKED or DISK keypoints matched by LightGlue (kornia's networks,
 weights read from local files; nothing is downloaded).
 
-A feature extraction resizes the image so its long side is at most `MAX_SIDE` pixels, turns it clockwise
+A feature extraction resizes the image so its long side is at most `QUERY_SIDE` pixels (a query, extracted
+per request) or `REFERENCE_SIDE` (a reference, extracted offline or once per candidate), turns it clockwise
 by the rotation asked for (on a canvas cut to that long side), and keeps the strongest `QUERY_KEYPOINTS`
 keypoints (`REFERENCE_KEYPOINTS` for a reference); their positions are mapped back to the image's own
 pixels for the homography, and kept as seen for LightGlue, whose positional encoding wants the frame it
@@ -22,11 +23,17 @@ import torch
 from index.errors import IndexConfigError
 from locate.verify import LocalFeatures, mutual_nearest
 
-MAX_SIDE = 640  # pixels: the long side features are extracted at
+# Pixels: the long side features are extracted at. A query's extraction is paid per frame (ALIKED on 2
+# cores: 0.80 s at 640, 0.45 s at 448) and the SUES-200 own-tile inliers hold at 448 (docs/real-imagery.md).
+QUERY_SIDE = 448
+REFERENCE_SIDE = 640
 QUERY_KEYPOINTS = 1024  # LightGlue's cost grows with both sides' counts; the reference's count helps more
 REFERENCE_KEYPOINTS = 2048  # (SUES-200, 150 m photos: 14-21 inliers at 1024 / 1024, 36-68 at 1024 / 2048)
 # Putative matches below this LightGlue score are dropped (LightGlue's own default).
 FILTER_THRESHOLD = 0.1
+# LightGlue's point pruning: a keypoint is dropped once it is this confidently unmatchable (0.99 by default);
+# 0.95 cuts a SUES-200 pair from 0.9 to 0.7 s and keeps its inliers within ~10% (docs/real-imagery.md).
+WIDTH_CONFIDENCE = 0.95
 # RANSAC inliers a verification needs: the true SUES-200 pairs that verify give 55-144 with ALIKED, no
 # distractor of 320 pairs more than 15 (docs/real-imagery.md).
 MIN_INLIERS = 25
@@ -49,13 +56,14 @@ class LearnedMatcher:
         name: str,
         extractor_file: Path,
         glue_file: Path,
-        max_side: int = MAX_SIDE,
+        query_side: int = QUERY_SIDE,
+        reference_side: int = REFERENCE_SIDE,
         query_keypoints: int = QUERY_KEYPOINTS,
         reference_keypoints: int = REFERENCE_KEYPOINTS,
     ) -> None:
         if name not in ("aliked", "disk"):
             raise ValueError(f"no learned matcher {name!r}")
-        self.name, self.max_side = name, max_side
+        self.name, self.query_side, self.reference_side = name, query_side, reference_side
         self.query_keypoints, self.reference_keypoints = query_keypoints, reference_keypoints
         self.extractor = _extractor(name, extractor_file, max(query_keypoints, reference_keypoints))
         self.extractor_file = extractor_file
@@ -64,22 +72,22 @@ class LearnedMatcher:
     @property
     def reference_settings(self) -> dict[str, object]:
         return {
-            "max_side": self.max_side,
+            "max_side": self.reference_side,
             "keypoints": self.reference_keypoints,
             "weights": self.extractor_file.name,
         }
 
     def features(self, image: np.ndarray, rotation_deg: float = 0.0) -> LocalFeatures:
-        return self._features(image, rotation_deg, self.query_keypoints)
+        return self._features(image, rotation_deg, self.query_side, self.query_keypoints)
 
     def reference(self, image: np.ndarray) -> LocalFeatures:
-        return self._features(image, 0.0, self.reference_keypoints)
+        return self._features(image, 0.0, self.reference_side, self.reference_keypoints)
 
     @torch.inference_mode()
-    def _features(self, image: np.ndarray, rotation_deg: float, budget: int) -> LocalFeatures:
+    def _features(self, image: np.ndarray, rotation_deg: float, side: int, budget: int) -> LocalFeatures:
         image = np.asarray(image)
         height, width = image.shape[:2]
-        frame, to_frame = _turned_frame(image, self.max_side, rotation_deg)
+        frame, to_frame = _turned_frame(image, side, rotation_deg)
         keypoints, descriptors = self._extract(frame, budget)
         back = np.linalg.inv(to_frame)
         points = keypoints @ back[:2, :2].T + back[:2, 2]
@@ -196,7 +204,9 @@ def _extractor(name: str, path: Path, max_keypoints: int) -> torch.nn.Module:
 def _lightglue(path: Path) -> torch.nn.Module:
     from kornia.feature import LightGlue
 
-    glue = LightGlue(features=None, input_dim=128, filter_threshold=FILTER_THRESHOLD)
+    glue = LightGlue(
+        features=None, input_dim=128, filter_threshold=FILTER_THRESHOLD, width_confidence=WIDTH_CONFIDENCE
+    )
     state = torch.load(path, map_location="cpu", weights_only=True)
     # the released checkpoints' key names (kornia's loader renames them too)
     for i in range(glue.conf.n_layers):

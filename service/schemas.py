@@ -83,6 +83,9 @@ class RefinedPosition(BaseModel):
         ge=0, le=1, description="the verification's confidence (0.5 at the matcher's threshold); 0 when none"
     )
     matcher: str = Field(description="the matcher that verified (or tried to): sift, aliked or disk")
+    tried: int = Field(
+        ge=0, description="verifications run (a learned matcher stops at the first confident one)"
+    )
     footprint: Polygon | None = Field(
         description="the verified image's outline on the ground (its corners through the homography)"
     )

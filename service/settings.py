@@ -81,6 +81,10 @@ class ServiceSettings(BaseSettings):
     verify_max_side: int = Field(
         1024, ge=64, le=8192, description="refine and tracks: longest side an upload is verified at (pixels)"
     )
+    prior_verify_max: int = Field(
+        30, ge=1, le=1000,
+        description="refine with a prior (lat, lon, radius_m): candidates inside it verified at most",
+    )  # fmt: skip
     max_tracks: int = Field(100, ge=1, description="live tracks kept at once; beyond: 429")
     track_max_frames: int = Field(1000, ge=1, description="frames a live track keeps (older ones drop)")
     track_ttl_s: float = Field(600.0, gt=0, description="a live track idle this long is deleted (then 410)")

@@ -145,6 +145,22 @@ def test_track_limits_and_idle_expiry(server):
     assert server.post("/tracks", headers=OTHER).status_code == 201  # room again
 
 
+def test_localize_refine_with_a_prior_searches_every_candidate_inside_it(server, flight_world):
+    image, row = frames(flight_world)[2]
+    lat, lon = float(row["centre_lat"]), float(row["centre_lon"])
+    prior = {"lat": lat + 0.0009, "lon": lon, "radius_m": 250}  # centred 100 m off the truth
+    params = {"refine": "true", "top_k": 2, **prior, **pose_params(row)}
+    answer = server.post("/localize", params=params, content=image, headers=KEYS)
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    position = body["position"]
+    assert len(body["features"]) == 2  # the answer lists top_k
+    inside = server.post("/localize", params={"top_k": 100, **prior}, content=image, headers=KEYS).json()
+    assert len(position["reranked"]) == position["tried"] == min(30, len(inside["features"])) > 5
+    assert position["verified"]
+    assert metres(position["ground"]["coordinates"], lat, lon) < 10
+
+
 def test_localize_refine_places_a_frame_and_its_camera(server, flight_world):
     image, row = frames(flight_world)[1]
     answer = server.post(
@@ -153,10 +169,11 @@ def test_localize_refine_places_a_frame_and_its_camera(server, flight_world):
     assert answer.status_code == 200, answer.text
     position = answer.json()["position"]
     assert set(position) == {
-        "ground", "radius_m", "verified", "inliers", "confidence", "matcher", "footprint", "reranked",
-        "camera",
+        "ground", "radius_m", "verified", "inliers", "confidence", "matcher", "tried", "footprint",
+        "reranked", "camera",
     }  # fmt: skip
     assert len(position["reranked"]) == 8 and "refine" in answer.json()["timing_ms"]
+    assert position["tried"] == 5  # SIFT verifies the top five
     assert position["matcher"] == "sift"  # the suite's matcher (ASA_MATCHER, tests/conftest.py)
     if position["verified"]:
         assert (

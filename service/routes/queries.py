@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated
 
 import numpy as np
@@ -21,7 +21,7 @@ from index.gallery import GalleryIndex, Near
 from index.geojson import feature_collection
 from index.geotiff import footprint_of
 from locate.references import References
-from locate.refine import refine_candidates
+from locate.refine import VERIFY_TOP, refine_candidates
 from locate.verify import require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
@@ -145,7 +145,11 @@ async def run_query(
     tensor, pixels, allowed, stages = await prepare(loaded, index, data, near, keep_side)
     for stage, seconds in stages.items():
         query.metrics.stage.labels(stage).observe(seconds)
-    answer = await loaded.batcher.submit(tensor, index, query.top_k, allowed)
+    # with a prior, refine searches the candidates inside it (up to prior_verify_max), not only the top_k
+    searched = (
+        max(query.top_k, settings.prior_verify_max) if query.refine and near is not None else query.top_k
+    )
+    answer = await loaded.batcher.submit(tensor, index, searched, allowed)
     timing_ms = {
         "receive": (received - started) * 1000,
         **{stage: seconds * 1000 for stage, seconds in stages.items()},
@@ -156,16 +160,18 @@ async def run_query(
         refined_at = time.perf_counter()
         loop = asyncio.get_running_loop()
         references = References(loaded.matcher, index.local_features.get(loaded.matcher.name))
+        verify_top = len(answer.hits) if near is not None else VERIFY_TOP
         position = await loop.run_in_executor(
-            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, references
-        )
+            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, references,
+            verify_top,
+        )  # fmt: skip
         timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
     footprint = None
     if query_footprint and signature(data) == "TIFF":  # a georeferenced tile says where it is
         loop = asyncio.get_running_loop()
         footprint = await loop.run_in_executor(loaded.decoder, footprint_of, data)
     timing_ms["total"] = (time.perf_counter() - started) * 1000
-    body = answer_body(loaded, index, answer, timing_ms)
+    body = answer_body(loaded, index, replace(answer, hits=answer.hits[: query.top_k]), timing_ms)
     if near is not None and not answer.hits:
         body["note"] = f"no gallery item lies within {near.radius_m:g} m of ({near.lat:g}, {near.lon:g})"
     if query.refine:
@@ -187,18 +193,24 @@ def require_refinement(loaded: Loaded) -> None:
 
 
 def refined_position(
-    pixels: np.ndarray, answer: Answer, temperature: float, pose: CameraPose, references: References
+    pixels: np.ndarray,
+    answer: Answer,
+    temperature: float,
+    pose: CameraPose,
+    references: References,
+    verify_top: int = VERIFY_TOP,
 ) -> dict | None:
-    """The `position` member of a refined answer: the top candidates verified against their references
-    (stored features where the index has them; the pose's heading, when given, turns the query for a
-    learned matcher)."""
+    """The `position` member of a refined answer: the first `verify_top` candidates verified against their
+    references (stored features where the index has them; the pose's heading, when given, turns the query
+    for a learned matcher), a learned matcher stopping at the first confident one."""
     placed = [h for h in answer.hits if h.record.has_position]
     if not placed:
         return None
     records, scores, ids = [h.record for h in placed], [h.score for h in placed], [h.id for h in placed]
     result = refine_candidates(
-        pixels, records, scores, temperature, heading_deg=pose.heading_deg, references=references, ids=ids
-    )
+        pixels, records, scores, temperature, verify_top, heading_deg=pose.heading_deg,
+        references=references, ids=ids,
+    )  # fmt: skip
     footprint = None
     if result.footprint is not None:
         ring = [list(corner) for corner in result.footprint]
@@ -210,6 +222,7 @@ def refined_position(
         "inliers": result.inliers,
         "confidence": round(result.confidence, 4),
         "matcher": result.matcher,
+        "tried": result.tried,
         "footprint": footprint,
         "reranked": [placed[i].id for i in result.order],
         "camera": pose.camera_point(result.lat, result.lon),
