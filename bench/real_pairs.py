@@ -33,7 +33,13 @@ a prior), in quick-match order and in retrieval order, against the top 5 alone. 
 verified position within `PLACED_M` of the truth), error, verifications per query, seconds.
 Goal (issue 29): at least 95% placed with the 500 m prior.
 
-Usage: python bench/real_pairs.py [--section sues|cost|orthos|all] [--matchers sift,aliked,disk]
+Section `vlad`: retrieval without training. The SUES-200 gallery of the `sues` section (own tile + the
+distractors), each tile's ALIKED reference features aggregated into a VLAD (`locate/vlad`, codebook fitted
+on the gallery's own descriptors); each photo's rank of its own tile by VLAD with the heading known (the
+orientation the `sues` search finds) and unknown (the best of the eight orientations), against the rank the
+committed model gives (`real_check_sues200.py`'s measure: ties count against the true tile).
+
+Usage: python bench/real_pairs.py [--section sues|cost|orthos|prior|vlad|all] [--matchers sift,aliked,disk]
        [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--own-rank 1]
        [--data ../shared/data]
        [--json OUT]
@@ -62,7 +68,7 @@ from locate.matchers import MATCHERS, matcher_named  # noqa: E402
 from locate.verify import Matcher, Verification, query_features, verify  # noqa: E402
 
 TILE_PX = 512  # the SUES-200 satellite tile's size; the distractors are read at it
-SECTIONS = ("sues", "cost", "orthos", "prior")
+SECTIONS = ("sues", "cost", "orthos", "prior", "vlad")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -415,6 +421,59 @@ def print_prior(result: dict[str, Any]) -> None:
         )
 
 
+def vlad_section(data: Path, photos: list[str], tiles: list[np.ndarray]) -> dict[str, Any]:
+    from PIL import Image
+
+    from index.torch_describer import TorchDescriber
+    from locate.vlad import VladCodebook
+    from model.checkpoint import DEMO_CHECKPOINT
+    from model.images import open_rgb
+
+    matcher = matcher_named("aliked")
+    images = {n: np.asarray(open_rgb(data / "sues200" / f"{n}.jpg")) for n in photos}
+    references = [matcher.reference(t) for t in tiles]
+    codebook = VladCodebook.fit(np.concatenate([r.descriptors for r in references]))
+    gallery = codebook.describe_many([r.descriptors for r in references])
+    model = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
+    model_gallery = model.describe_images([Image.fromarray(t) for t in tiles])
+    rows = []
+    for name in photos:
+        searched = query_features(images[name], matcher)  # every orientation
+        heading = verify(searched, references[0], matcher).rotation_deg
+        views = codebook.describe_many([v.descriptors for v in searched.views])
+        known = views[[v.rotation_deg for v in searched.views].index(heading)]
+        unknown = (views @ gallery.T).max(axis=0)
+        model_scores = model_gallery @ model.describe_images([Image.fromarray(images[name])])[0]
+        rows.append(
+            {"photo": name, "heading_deg": heading, "model_rank": rank_of_first(model_scores),
+             "vlad_known_rank": rank_of_first(gallery @ known), "vlad_unknown_rank": rank_of_first(unknown)}
+        )  # fmt: skip
+    keys = ("model_rank", "vlad_known_rank", "vlad_unknown_rank")
+    return {"gallery": len(tiles), "codewords": len(codebook.centroids), "rows": rows,
+            "median": {k: float(np.median([r[k] for r in rows])) for k in keys},
+            "top_5": {k: sum(r[k] <= 5 for r in rows) for k in keys}}  # fmt: skip
+
+
+def rank_of_first(scores: np.ndarray) -> int:
+    """The rank of item 0 (the true tile): 1 + the items scoring at least as high (ties count against)."""
+    return 1 + int((scores[1:] >= scores[0]).sum())
+
+
+def print_vlad(result: dict[str, Any]) -> None:
+    print(
+        f"\nVLAD ({result['codewords']} codewords) vs the committed model: the own tile's rank of "
+        f"{result['gallery']}"
+    )
+    print(f"{'photo':<8}{'model':>7}{'vlad, heading known':>21}{'vlad, unknown':>15}")
+    for r in result["rows"]:
+        print(f"{r['photo']:<8}{r['model_rank']:>7}{r['vlad_known_rank']:>21}{r['vlad_unknown_rank']:>15}")
+    m, t = result["median"], result["top_5"]
+    print(
+        f"{'median':<8}{m['model_rank']:>7g}{m['vlad_known_rank']:>21g}{m['vlad_unknown_rank']:>15g}\n"
+        f"{'top 5':<8}{t['model_rank']:>7}{t['vlad_known_rank']:>21}{t['vlad_unknown_rank']:>15}"
+    )
+
+
 def texture(image: np.ndarray) -> float:
     """The share of pixels that differ from their right-hand neighbour by more than 8 grey levels."""
     grey = image.astype(np.float32).mean(axis=2)
@@ -577,6 +636,11 @@ def main(argv: list[str] | None = None) -> int:
         )
         write_json(args.json, report)
         print_prior(report["prior"])
+    if args.section in ("vlad", "all"):
+        names, tiles = sues_tiles(args.data, args.distractors)
+        report["vlad"] = vlad_section(args.data, args.photos, tiles)
+        write_json(args.json, report)
+        print_vlad(report["vlad"])
     if args.section in ("orthos", "all"):
         queries, wholes = ortho_queries(args.data, args.per_raster, args.seed)
         matchers = [ortho_section(matcher_named(m), queries, wholes) for m in args.matchers]

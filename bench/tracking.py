@@ -14,8 +14,12 @@ flight replayed frame by frame through a live track (`locate.live`, what `/track
 smoothing) too; the cost per frame is split into describing a frame (the model + scoring every gallery
 item), verification, the filters, and a live track's step.
 
+Verification uses the matcher `ASA_MATCHER` names (else the default); with `--stored-features` each gallery
+first gets that matcher's features stored (`asa-features`, kept in DIR), so verification reads them as a
+server or `asa-track` on such an index does.
+
 Usage: python bench/tracking.py --work DIR [--flights 4] [--seed 11] [--frame-size 480] [--json OUT]
-       [--only oblique|nadir|outliers ...] [--limit N]
+       [--only oblique|nadir|outliers ...] [--limit N] [--stored-features]
 (DIR keeps the generated sets and indexes: a second run reuses them. `--only` / `--limit N` (the first N
 flights of each condition) make a short run, e.g. the quiet timing run of docs/benchmarks.md.)
 """
@@ -48,6 +52,7 @@ from locate.flight import (  # noqa: E402
 )
 from locate.grid import MotionModel  # noqa: E402
 from locate.live import LiveTrack  # noqa: E402
+from locate.matchers import matcher_named  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
 from model.images import open_rgb  # noqa: E402
 from model.metres import metre_errors  # noqa: E402
@@ -221,7 +226,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--only", action="append", choices=CONDITIONS)
     parser.add_argument("--limit", type=int, default=0, help="the first N flights per condition (0: all)")
+    parser.add_argument(
+        "--stored-features", action="store_true", help="store the matcher's gallery features first"
+    )
     return parser
+
+
+def store_features(index_dir: Path) -> None:
+    """The matcher's features of the gallery, stored once (a later run finds them)."""
+    from locate.features import extract_gallery_features
+
+    matcher = matcher_named()
+    if matcher.name not in GalleryIndex.open(index_dir).local_features:
+        report = extract_gallery_features(index_dir, matcher, progress=False)
+        print(f"{index_dir}: {report.name} features of {report.items} items in {report.seconds:.0f} s")
 
 
 def run_conditions(args: argparse.Namespace, describer: TorchDescriber, temperature: float) -> dict:
@@ -232,6 +250,9 @@ def run_conditions(args: argparse.Namespace, describer: TorchDescriber, temperat
         name: make_set(roots[name], args.seed, args.flights, args.frame_size, pitch, args.checkpoint)
         for name, pitch in (("oblique", 45.0), ("nadir", 90.0))
     }
+    if args.stored_features:
+        for index in indexes.values():
+            store_features(index)
     conditions: dict[str, dict] = {c: {} for c in CONDITIONS if c in wanted}
     for condition in ("oblique", "nadir"):
         if condition not in wanted:
@@ -260,10 +281,13 @@ def main() -> int:
     conditions = run_conditions(args, describer, temperature)
     results = {
         "setup": vars(args) | {"work": str(args.work), "checkpoint": str(args.checkpoint)},
+        "matcher": matcher_named().name,
         "temperature": temperature,
         "conditions": conditions,
         "pooled": {c: pooled(list(rows.values())) for c, rows in conditions.items()},
     }
+    if args.json:  # first: the tables are views of this record
+        args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
     print(markdown(results))
     for condition, rows in conditions.items():
         costs = {
@@ -271,8 +295,6 @@ def main() -> int:
             for k in rows["flight-01"]["ms_per_frame"]
         }
         print(condition, "ms per frame:", {k: round(v, 1) for k, v in costs.items()})
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
     return 0
 
 

@@ -27,7 +27,7 @@ from locate.verify import LocalFeatures, mutual_nearest
 # cores: 0.80 s at 640, 0.45 s at 448) and the SUES-200 own-tile inliers hold at 448 (docs/real-imagery.md).
 QUERY_SIDE = 448
 REFERENCE_SIDE = 640
-QUERY_KEYPOINTS = 1024  # LightGlue's cost grows with both sides' counts; the reference's count helps more
+QUERY_KEYPOINTS = 512  # LightGlue's cost grows with both sides' counts; the reference's count helps more
 REFERENCE_KEYPOINTS = 2048  # (SUES-200, 150 m photos: 14-21 inliers at 1024 / 1024, 36-68 at 1024 / 2048)
 # Putative matches below this LightGlue score are dropped (LightGlue's own default).
 FILTER_THRESHOLD = 0.1
