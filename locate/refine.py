@@ -82,14 +82,15 @@ def refine_candidates(
     references: References | None = None,
     ids: Sequence[int] | None = None,
     order: Order = "quick",
+    stop_early: bool | None = None,
 ) -> Refinement:
     """Verify the first `verify_top` of the retrieved candidates (positioned ones) against their references
     with `matcher` (default: `references`'s, else `locate.matchers.matcher_named()`). A matcher with an
     `ordered_search` (the learned ones) verifies them in the order of their quick matches (`order="quick"`)
     or in rank order (`"retrieval"`) and stops at the first confident verification
-    (`locate.verify.verify_in_order`); SIFT verifies them all. `references` with the candidates' gallery `ids`
-    reads stored features; `heading_deg` (clockwise from north), when known, spares a learned matcher its
-    rotation search."""
+    (`locate.verify.verify_in_order`); SIFT verifies them all unless `stop_early`. `references` with the
+    candidates' gallery `ids` reads stored features; `heading_deg` (clockwise from north), when known, spares
+    a learned matcher its rotation search."""
     if not records or len(records) != len(scores):
         raise ValueError("need as many candidates as scores, at least one")
     if ids is not None and len(ids) != len(records):
@@ -107,11 +108,13 @@ def refine_candidates(
     if found:
         features = query_features(query, matcher, heading_deg)  # once, for every candidate
         ranked = list(found)
-        results = verify_in_order(features, [found[i].features for i in ranked], matcher, order == "quick")
-        for k, result in results.items():
+        for k, result in verify_in_order(
+            features, [found[i].features for i in ranked], matcher, order == "quick", stop_early,
+            lambda k, result: fix_of(result, features, found[ranked[k]].frame) is not None,
+        ).items():  # fmt: skip
+            tried += 1
             if (fix := fix_of(result, features, found[ranked[k]].frame)) is not None:
                 fixes[ranked[k]] = fix
-        tried = len(results)
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     ranking = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:
@@ -140,7 +143,12 @@ class GalleryVerifier:
     its track puts it). Counts attempts and time spent."""
 
     def __init__(self, states: GalleryStates, matcher: Matcher | None = None) -> None:
-        self.records, self.ids, self.latlon = states.records, states.ids, states.latlon
+        self.records, self.ids, self.latlon, self.plane = (
+            states.records,
+            states.ids,
+            states.latlon,
+            states.plane,
+        )
         self.matcher = matcher or matcher_named()
         self.references = References(self.matcher, states.local_features.get(self.matcher.name))
         self.attempts = 0  # verifications around a position, and how many placed the query
@@ -152,22 +160,43 @@ class GalleryVerifier:
         return query_features(image, self.matcher, heading_deg)
 
     def candidates(
-        self, image: np.ndarray | QueryFeatures, order: Sequence[int], scores: np.ndarray, temperature: float
+        self,
+        image: np.ndarray | QueryFeatures,
+        order: Sequence[int],
+        scores: np.ndarray,
+        temperature: float,
+        search: bool = False,
     ) -> Refinement:
-        """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores."""
+        """`refine_candidates` over the items at positions `order` of `ids` (ranked) and their scores; with
+        `search`, all of them in that order up to the first confident verification (a prior's search)."""
         started = time.perf_counter()
         ids = [int(self.ids[i]) for i in order]
         records = [self.records[i] for i in ids]
         result = refine_candidates(
-            image,
-            records,
-            [float(scores[i]) for i in order],
-            temperature,
-            references=self.references,
-            ids=ids,
-        )
+            image, records, [float(scores[i]) for i in order], temperature,
+            len(ids) if search else VERIFY_TOP, references=self.references, ids=ids,
+            order="retrieval" if search else "quick", stop_early=True if search else None,
+        )  # fmt: skip
         self.seconds += time.perf_counter() - started
         return result
+
+    def inside(
+        self,
+        image: np.ndarray | QueryFeatures,
+        point: np.ndarray,
+        radius_m: float,
+        scores: np.ndarray,
+        temperature: float,
+        budget: int,
+    ) -> Refinement | None:
+        """A prior's search: the `budget` best-scoring items within `radius_m` of `point` (east, north in
+        the states' plane), verified in score order to the first confident one; None when none lies there."""
+        distance = np.linalg.norm(self.plane.states - np.asarray(point, np.float64), axis=1)
+        within = np.flatnonzero(distance <= radius_m)
+        if not len(within) or budget < 1:
+            return None
+        ranked = within[np.argsort(-scores[within], kind="stable")][:budget]
+        return self.candidates(image, ranked, scores, temperature, search=True)
 
     def around(self, image: np.ndarray | QueryFeatures, lat: float, lon: float) -> VerifiedFix | None:
         """The query verified against the gallery's pixels within `VERIFY_HALF_M` of (lat, lon) (with

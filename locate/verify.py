@@ -22,7 +22,7 @@ that it is missing. This module is torch-free.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -311,16 +311,24 @@ def candidate_order(query: QueryFeatures, references: Sequence[LocalFeatures], m
 
 
 def verify_in_order(
-    query: QueryFeatures, references: Sequence[LocalFeatures], matcher: Matcher, quick_order: bool = True
+    query: QueryFeatures,
+    references: Sequence[LocalFeatures],
+    matcher: Matcher,
+    quick_order: bool = True,
+    stop_early: bool | None = None,
+    usable: Callable[[int, Verification], bool] | None = None,
 ) -> dict[int, Verification]:
-    """The verifications of a query against several references, by index: for an `ordered_search` matcher
-    in `candidate_order` (`quick_order`) or as given, up to the first that succeeds with at least
-    `STOP_CONFIDENCE`; for the others, all of them."""
+    """The verifications of a query against several references, by index, in `candidate_order`
+    (`quick_order`) or as given, up to the first that succeeds with at least `STOP_CONFIDENCE` (and that
+    `usable` accepts: e.g. the query's centre on the reference) when `stop_early` (default: for an
+    `ordered_search` matcher; others verify them all, to re-rank)."""
+    stop_early = matcher.ordered_search if stop_early is None else stop_early
     order = candidate_order(query, references, matcher) if quick_order else range(len(references))
     results = {}
     for k in order:
         results[k] = result = verify(query, references[k], matcher)
-        if matcher.ordered_search and result.succeeded and result.confidence >= STOP_CONFIDENCE:
+        confident = result.succeeded and result.confidence >= STOP_CONFIDENCE
+        if stop_early and confident and (usable is None or usable(k, result)):
             break
     return results
 

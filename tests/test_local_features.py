@@ -234,3 +234,25 @@ def test_a_flight_verifier_uses_the_stored_window_of_the_item_nearest_a_position
     found = verifier.around(query, lat + 0.0002, lon - 0.0002)  # ~25 m off: the window still holds it
     assert found is not None
     assert (found.lat, found.lon) == pytest.approx((lat, lon), abs=3e-6)
+
+
+def test_a_prior_search_goes_through_the_items_inside_the_prior_to_one_that_scores_last(geotiff_index, ground):
+    from locate.refine import GalleryVerifier
+    from locate.states import GalleryStates
+
+    states = GalleryStates.of(GalleryIndex.open(geotiff_index))
+    verifier = GalleryVerifier(states, sift())
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    shift = np.array([430.0, 370.0]) - np.array([[c, -s], [s, c]]) @ np.array([127.5, 127.5])
+    query = cut(ground, similarity(30.0, 1.0, *shift))
+    truth = states.plane.states[np.argmin([abs(states.records[int(i)].window.col_off - 400)
+                                           + abs(states.records[int(i)].window.row_off - 200)
+                                           for i in states.ids])]  # fmt: skip
+    point = truth + np.array([60.0, -40.0])  # the prior's centre, 72 m off the query's tile
+    scores = -np.linalg.norm(states.plane.states - point, axis=1)  # ranks the tile nearest the point first
+    scores[np.argmin(np.linalg.norm(states.plane.states - truth, axis=1))] = -1e6  # and the true one last
+    found = verifier.inside(query, point, 120.0, scores, 0.05, budget=8)
+    within = np.flatnonzero(np.linalg.norm(states.plane.states - point, axis=1) <= 120.0)
+    assert found is not None and found.verified and found.tried > 1  # past the best-scored ones
+    assert len(found.order) == min(8, len(within)) and found.tried <= len(found.order)
+    assert verifier.inside(query, point + 5000, 120.0, scores, 0.05, budget=8) is None  # nothing there
