@@ -7,10 +7,11 @@ Estimates per frame of the image-centre ground point, each named for what it is:
   candidates puts the frame's centre, else the top-1 item's centre;
 - `fused`: the forward-backward smoothed grid filter over every positioned gallery item (`locate.grid`).
   With verification, the frames their own candidates placed, and then each other frame verified against
-  the orthophoto around its fused estimate, are fixes; they enter the grid filter as sharp evidence
-  (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a constant-velocity Kalman
-  smoother (`locate.kalman`) through the fixes and the grid filter's positions of the other frames gives
-  the final track in metres.
+  the orthophoto around its fused estimate (else, when that estimate is sure, against the best-scoring
+  items inside it: `locate.refine.GalleryVerifier.inside`), are fixes; they enter the grid filter as sharp
+  evidence (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a constant-velocity
+  Kalman smoother (`locate.kalman`) through the fixes and the grid filter's positions of the other frames
+  gives the final track in metres.
 Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it), else from
 the frames' EXIF capture times (all of them, never going back), else from the file order at
 `frame_interval_s`.
@@ -37,7 +38,7 @@ from locate.grid import Fix, MotionModel, point_evidence, smooth
 from locate.kalman import grid_fix_sigma, kalman_track
 from locate.plane import Plane
 from locate.posterior import PositionEstimate, calibrate_temperature, posterior, weighted_position
-from locate.refine import VERIFIED_SIGMA_M, GalleryVerifier, VerifiedFix
+from locate.refine import SURE_RADIUS_M, VERIFIED_SIGMA_M, GalleryVerifier, Refinement, VerifiedFix
 from locate.states import STATE_SIGMA_M, GalleryStates
 from locate.verify import Matcher, QueryFeatures
 from model.errors import PosesError
@@ -190,6 +191,11 @@ class FrameVerifier(GalleryVerifier):
     def frame_around(self, t: int, lat: float, lon: float) -> VerifiedFix | None:
         return self.around(self.frame_features(t), lat, lon)
 
+    def frame_inside(self, t: int, fix: Fix, scores: np.ndarray, temperature: float) -> Refinement | None:
+        return self.inside(
+            self.frame_features(t), np.array([fix.east, fix.north]), fix.radius_m, scores, temperature
+        )
+
     def each(self, frames: Sequence[int], desc: str) -> Iterable[int]:
         """The frames of one verification pass, with its progress bar when asked for."""
         from tqdm import tqdm
@@ -231,7 +237,8 @@ def track_flight(
     out |= _estimates("verified", refined)
     out["verified_placed"] = np.array([r.verified for r in refined])
     out["reranked_top1"] = np.array([top[r.order[0]] for r, top in zip(refined, order, strict=True)])
-    return out | _verified_track(plane, refined, fixes, verifier, smoothed, motion.outlier_p, times_s)
+    search = partial(verifier.frame_inside, scores=scores, temperature=temperature)
+    return out | _verified_track(plane, refined, fixes, verifier, smoothed, motion.outlier_p, times_s, search)
 
 
 def _posteriors(latlon, scores, order, temperature: float) -> list[PositionEstimate]:
@@ -250,10 +257,13 @@ def _estimates(name: str, estimates: Sequence) -> dict[str, np.ndarray]:
     }
 
 
-def _verified_track(plane: Plane, refined, fixes, verifier, smoothed, outlier_p: float, times_s) -> dict:
+def _verified_track(
+    plane: Plane, refined, fixes, verifier, smoothed, outlier_p: float, times_s, search
+) -> dict:
     """The fused track with verification in the loop: the frames their own candidates placed, then each
-    other frame verified around its fused estimate, as sharp evidence for the grid filter (`VERIFY_ROUNDS`
-    times), and the Kalman smoother through them (`fused`, `fused_radius_m`, `fused_verified`)."""
+    other frame verified around its fused estimate, else inside it when the estimate is sure enough
+    (`search`: a prior's search), as sharp evidence for the grid filter (`VERIFY_ROUNDS` times), and the
+    Kalman smoother through them (`fused`, `fused_radius_m`, `fused_verified`)."""
     verified = {t: plane.point(r.lat, r.lon) for t, r in enumerate(refined) if r.verified}
     for round_ in range(VERIFY_ROUNDS):
         estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
@@ -261,6 +271,8 @@ def _verified_track(plane: Plane, refined, fixes, verifier, smoothed, outlier_p:
         for t in verifier.each(unplaced, f"verify around the track {round_ + 1}/{VERIFY_ROUNDS}"):
             if (found := verifier.frame_around(t, *estimates[t])) is not None:
                 verified[t] = plane.point(found.lat, found.lon)
+            elif fixes[t].radius_m <= SURE_RADIUS_M and (inside := search(t, fixes[t])) and inside.verified:
+                verified[t] = plane.point(inside.lat, inside.lon)
         evidence = [
             point_evidence(plane.states, verified[t], STATE_SIGMA_M, outlier_p) if t in verified else None
             for t in range(len(fixes))

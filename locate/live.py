@@ -5,9 +5,9 @@ each frame verified where the filter expects it (`locate.refine`), and a forward
 Per frame:
 1. scores of the frame's descriptor against every positioned gallery item (`locate.states.GalleryStates`,
    loaded once per gallery and shared by its tracks);
-2. verification: around the filter's prediction when it is sure enough (`PREDICTION_RADIUS_M`), then the
-   best-scoring items inside the prediction (`PRIOR_CANDIDATES`), else the frame's own top candidates; a
-   verified fix becomes sharp evidence for the grid filter;
+2. verification: around the filter's prediction when it is sure enough (`locate.refine.SURE_RADIUS_M`),
+   then the best-scoring items inside it (`locate.refine.PRIOR_CANDIDATES`), else the frame's own top
+   candidates; a verified fix becomes sharp evidence for the grid filter;
 3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
    the grid filter's position with its own; a fix far from the prediction is gated out).
 Memory per track: one belief over the gallery's items and a bounded history.
@@ -23,16 +23,11 @@ import numpy as np
 from index.errors import FlightRecordError
 from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
 from locate.kalman import KalmanFilter, grid_fix_sigma
-from locate.refine import VERIFIED_SIGMA_M, VERIFY_HALF_M, GalleryVerifier
+from locate.refine import SURE_RADIUS_M, VERIFIED_SIGMA_M, GalleryVerifier
 from locate.states import STATE_SIGMA_M, GalleryStates
 from locate.verify import Matcher
 
-PREDICTION_RADIUS_M = 300.0  # verify around the prediction only when it is this sure; else the candidates
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
-# When the frame does not verify around a sure prediction: the best-scoring items inside the prediction's
-# disc (at least `locate.refine.VERIFY_HALF_M` across) verified to the first confident one, before the
-# frame's own top candidates (the prediction is the prior: docs/tracking.md).
-PRIOR_CANDIDATES = 6
 
 
 @dataclass(frozen=True)
@@ -127,22 +122,15 @@ class LiveTrack:
         image = self.verifier.features(image, heading_deg)  # once, for both attempts
         if self.kalman.x is not None and dt is not None:
             ahead, radius = self.kalman.predict(dt)
-            if radius > PREDICTION_RADIUS_M:
+            if radius > SURE_RADIUS_M:
                 grid = self.filter.predict(dt, move)
                 ahead, radius = np.array([grid.east, grid.north]), grid.radius_m
-            if radius <= PREDICTION_RADIUS_M:
+            if radius <= SURE_RADIUS_M:
                 lat, lon = plane.to_latlon(ahead[None])[0]
                 found = self.verifier.around(image, float(lat), float(lon))
                 if found is not None:
                     return plane.point(found.lat, found.lon)
-                inside = self.verifier.inside(
-                    image,
-                    ahead,
-                    max(radius, VERIFY_HALF_M),
-                    scores,
-                    self.filter.temperature,
-                    PRIOR_CANDIDATES,
-                )
+                inside = self.verifier.inside(image, ahead, radius, scores, self.filter.temperature)
                 if inside is not None and inside.verified:
                     return plane.point(inside.lat, inside.lon)
         refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.filter.temperature)

@@ -27,6 +27,11 @@ from locate.verify import Matcher, QueryFeatures, Verification, query_features, 
 VERIFIED_SIGMA_M = 4.0  # per-axis spread of a verified fix (measured: median 0.5 m, 95% within ~6 m)
 VERIFY_TOP = 5  # candidates verified per query
 Order = Literal["quick", "retrieval"]  # the order an ordered search verifies candidates in
+# A track's prediction or estimate this sure (95% radius) is verified around, then searched inside: the
+# `PRIOR_CANDIDATES` best-scoring items of its disc (at least `VERIFY_HALF_M` in radius) verified to the
+# first confident one.
+SURE_RADIUS_M = 300.0
+PRIOR_CANDIDATES = 6
 VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
 
 
@@ -187,12 +192,13 @@ class GalleryVerifier:
         radius_m: float,
         scores: np.ndarray,
         temperature: float,
-        budget: int,
+        budget: int = PRIOR_CANDIDATES,
     ) -> Refinement | None:
-        """A prior's search: the `budget` best-scoring items within `radius_m` of `point` (east, north in
-        the states' plane), verified in score order to the first confident one; None when none lies there."""
+        """A prior's search: the `budget` best-scoring items within `radius_m` (at least `VERIFY_HALF_M`)
+        of `point` (east, north in the states' plane), verified in score order to the first confident one;
+        None when none lies there."""
         distance = np.linalg.norm(self.plane.states - np.asarray(point, np.float64), axis=1)
-        within = np.flatnonzero(distance <= radius_m)
+        within = np.flatnonzero(distance <= max(radius_m, VERIFY_HALF_M))
         if not len(within) or budget < 1:
             return None
         ranked = within[np.argsort(-scores[within], kind="stable")][:budget]
