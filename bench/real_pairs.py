@@ -24,8 +24,8 @@ season's colours, blur and JPEG; each against the window of its own gallery tile
 verifies against) and against the other rasters whole. The matcher is told the heading with 5 deg of
 noise. Reported: verified share, placement error of the image centre in metres, false verifications.
 
-Section `prior`: the same rendered queries placed through the real pipeline. A gallery of all four shared
-GeoTIFFs (100 m tiles every 50 m, `asa-index build`'s code with the committed model, in `--work`) with the
+Section `prior`: the same rendered queries placed through the real pipeline. A gallery of the three
+rasters (100 m tiles every 50 m, `asa-index build`'s code with the committed model, in `--work`) with the
 learned matcher's features stored (`asa-features`); per query, retrieval by the committed model restricted
 to a prior of `PRIOR_RADIUS_M` around a point up to `PRIOR_OFFSET_M` from the truth, then
 `refine_candidates` on up to `PRIOR_VERIFY_MAX` candidates inside it (what `/localize?refine=true` does with
@@ -512,7 +512,7 @@ def print_orthos(result: dict[str, Any]) -> None:
 # --- cost: a frame against five cached references ------------------------------------------------------
 
 # (query long side px, query keypoints, reference keypoints; references at 640 px): the default first
-COST_CONFIGS = ((448, 1024, 2048), (640, 1024, 2048), (512, 1024, 2048), (448, 512, 2048), (448, 512, 1024))
+COST_CONFIGS = ((448, 512, 2048), (448, 1024, 2048), (512, 1024, 2048), (640, 1024, 2048), (448, 512, 1024))
 COST_CANDIDATES = 5  # the own tile and the first four distractors
 
 

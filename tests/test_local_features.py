@@ -140,6 +140,10 @@ def test_asa_features_stores_what_the_matcher_extracts_and_resumes_after_a_stop(
     assert stored.size == (expected.width, expected.height)
     assert main([str(index_copy), "--matcher", "sift", "--no-progress"]) == 0
     assert "sift features of 16 items (16 with a reference)" in capsys.readouterr().out
+    from index.cli.index import main as index_main
+
+    assert index_main(["info", str(index_copy)]) == 0
+    assert f"features   sift: {store.entry.keypoints} keypoints, 128-d" in capsys.readouterr().out
 
 
 def test_verification_with_stored_features_reads_no_pixels_and_places_the_query_as_before(
@@ -236,7 +240,7 @@ def test_a_flight_verifier_uses_the_stored_window_of_the_item_nearest_a_position
     assert (found.lat, found.lon) == pytest.approx((lat, lon), abs=3e-6)
 
 
-def test_a_prior_search_goes_through_the_items_inside_the_prior_to_one_that_scores_last(geotiff_index, ground):
+def test_a_prior_search_goes_through_the_items_inside_it_to_one_that_scores_last(geotiff_index, ground):
     from locate.refine import GalleryVerifier
     from locate.states import GalleryStates
 
