@@ -37,7 +37,9 @@ Section `vlad`: retrieval without training. The SUES-200 gallery of the `sues` s
 distractors), each tile's ALIKED reference features aggregated into a VLAD (`locate/vlad`, codebook fitted
 on the gallery's own descriptors); each photo's rank of its own tile by VLAD with the heading known (the
 orientation the `sues` search finds) and unknown (the best of the eight orientations), against the rank the
-committed model gives (`real_check_sues200.py`'s measure: ties count against the true tile).
+committed model gives (`real_check_sues200.py`'s measure: ties count against the true tile); and its
+control, the SUES-200 tile's rank for the unrelated real drone photos (a VLAD that merely preferred that
+tile's imagery would rank it high for them too).
 
 Usage: python bench/real_pairs.py [--section sues|cost|orthos|prior|vlad|all] [--matchers sift,aliked,disk]
        [--distractors 40] [--photos 150-0,...] [--per-raster 20] [--seed 0] [--own-rank 1]
@@ -328,7 +330,7 @@ def prior_index(data: Path, work: Path, matcher: Matcher) -> Path:
     out = work / "index"
     if not (out / "manifest.json").is_file():
         sources = Sources(
-            geotiffs=sorted((data / "geotiff").glob("*.tif")),
+            geotiffs=[data / "geotiff" / name for name in ORTHO_RASTERS],
             geotiff_options=GeoTiffOptions(TILE_M, STRIDE_M),
         )
         options = BuildOptions(view="satellite", workers=0, batch_size=8)
@@ -449,9 +451,25 @@ def vlad_section(data: Path, photos: list[str], tiles: list[np.ndarray]) -> dict
              "vlad_known_rank": rank_of_first(gallery @ known), "vlad_unknown_rank": rank_of_first(unknown)}
         )  # fmt: skip
     keys = ("model_rank", "vlad_known_rank", "vlad_unknown_rank")
-    return {"gallery": len(tiles), "codewords": len(codebook.centroids), "rows": rows,
+    control = {}  # unrelated real photos: the SUES-200 tile's rank must not be high for them too
+    for path in control_photos(data):
+        searched = query_features(np.asarray(open_rgb(path)), matcher)
+        views = codebook.describe_many([v.descriptors for v in searched.views])
+        control[str(path.relative_to(data))] = rank_of_first((views @ gallery.T).max(axis=0))
+    return {"gallery": len(tiles), "codewords": len(codebook.centroids), "rows": rows, "control": control,
+            "control_median": float(np.median(list(control.values()))) if control else None,
             "median": {k: float(np.median([r[k] for r in rows])) for k in keys},
             "top_5": {k: sum(r[k] <= 5 for r in rows) for k in keys}}  # fmt: skip
+
+
+def control_photos(data: Path) -> list[Path]:
+    """The real drone photos of other places (`real_check_sues200.py`'s control)."""
+    from real_check_sues200 import CONTROL_FOLDERS
+
+    from model.images import is_image_name
+
+    folders = [data / f for f in CONTROL_FOLDERS if (data / f).is_dir()]
+    return sorted(p for folder in folders for p in folder.iterdir() if is_image_name(p.name))
 
 
 def rank_of_first(scores: np.ndarray) -> int:
@@ -472,6 +490,9 @@ def print_vlad(result: dict[str, Any]) -> None:
         f"{'median':<8}{m['model_rank']:>7g}{m['vlad_known_rank']:>21g}{m['vlad_unknown_rank']:>15g}\n"
         f"{'top 5':<8}{t['model_rank']:>7}{t['vlad_known_rank']:>21}{t['vlad_unknown_rank']:>15}"
     )
+    if result["control"]:
+        ranks = ", ".join(f"{Path(k).name} {v}" for k, v in result["control"].items())
+        print(f"control (unrelated photos, the SUES-200 tile's VLAD rank, heading unknown): {ranks}")
 
 
 def texture(image: np.ndarray) -> float:
