@@ -34,7 +34,7 @@ verified position within `PLACED_M` of the truth), error, verifications per quer
 Goal (issue 29): at least 95% placed with the 500 m prior.
 
 Section `vlad`: retrieval without training. The SUES-200 gallery of the `sues` section (own tile + the
-distractors), each tile's ALIKED reference features aggregated into a VLAD (`locate/vlad`, codebook fitted
+distractors), each tile's ALIKED reference features aggregated into a VLAD (`index/vlad`, codebook fitted
 on the gallery's own descriptors); each photo's rank of its own tile by VLAD with the heading known (the
 orientation the `sues` search finds) and unknown (the best of the eight orientations), against the rank the
 committed model gives (`real_check_sues200.py`'s measure: ties count against the true tile); and its
@@ -427,7 +427,7 @@ def vlad_section(data: Path, photos: list[str], tiles: list[np.ndarray]) -> dict
     from PIL import Image
 
     from index.torch_describer import TorchDescriber
-    from locate.vlad import VladCodebook
+    from index.vlad import VladCodebook
     from model.checkpoint import DEMO_CHECKPOINT
     from model.images import open_rgb
 

@@ -9,7 +9,9 @@ under `features/<name>-<stamp>/` of the index directory, all `.npy` (memory-mapp
   them (its resized frame);
 - `descriptors` float16 [n, d];
 - `sizes` int32 [count, 4]: the reference's width and height, and the frame's; all 0 for an item without a
-  reference (nothing to verify against).
+  reference (nothing to verify against);
+- optionally `vlad_codebook` float32 [k, d] and `vlad` float16 [count, k * d]: each item's VLAD of its
+  descriptors (`index.vlad`; zeros without a reference), a retrieval of its own.
 The manifest's `local_features` names each set with the settings that made it (`FeatureSet`).
 
 Writing is resumable: parts of `PART_ITEMS` items go to `features/.<name>.work/` (each written to a
@@ -25,7 +27,7 @@ import json
 import os
 import shutil
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +52,7 @@ class FeatureSet(BaseModel):
     dim: int  # descriptor length
     count: int  # items (the index's count)
     keypoints: int  # in all
+    vlad_dim: int = 0  # the items' VLAD length (0: none stored)
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,17 @@ class LocalFeatureStore:
             arrays["frame_points"],
         )
         self.descriptors, self.sizes = arrays["descriptors"], arrays["sizes"]
+        self.vlad = self.vlad_codebook = None
+        if entry.vlad_dim:
+            try:
+                self.vlad = np.load(directory / "vlad.npy", mmap_mode="r")
+                self.vlad_codebook = np.load(directory / "vlad_codebook.npy")
+            except (OSError, ValueError) as exc:
+                raise IndexFormatError(f"{directory}: unreadable VLAD vectors ({exc})") from exc
+            if self.vlad.shape != (entry.count, entry.vlad_dim) or self.vlad_codebook.size != entry.vlad_dim:
+                raise IndexFormatError(
+                    f"{directory}: VLAD vectors do not match the manifest's {entry.name!r}"
+                )
         if (
             len(self.offsets) != entry.count + 1
             or len(self.sizes) != entry.count
@@ -161,19 +175,21 @@ class FeatureWriter:
         os.replace(temporary, path)
 
     def finish(self) -> FeatureSet:
-        """Join the parts into the set's arrays; returns the manifest entry (the caller writes the manifest:
-        `index.store.add_feature_set`)."""
+        """Join the parts into the set's arrays; returns the manifest entry (the caller writes the manifest,
+        `index.store.add_feature_set`, then `discard`s the parts)."""
         parts = self.parts()
         if parts < self.total_parts:
             raise IndexFormatError(f"{self.work}: {parts} of {self.total_parts} parts written")
         files = [np.load(self.work / f"part-{k:06d}.npz") for k in range(parts)]
         try:
-            entry = write_feature_set(self.index_dir, self.name, self.settings, files)
+            return write_feature_set(self.index_dir, self.name, self.settings, files)
         finally:
             for file in files:
                 file.close()
+
+    def discard(self) -> None:
+        """Delete the parts (once the set they made is named in the manifest)."""
         shutil.rmtree(self.work, ignore_errors=True)
-        return entry
 
 
 def write_feature_set(
@@ -214,6 +230,26 @@ def write_feature_set(
     return FeatureSet(
         name=name, directory=directory, settings=settings, dim=dim, count=len(sizes), keypoints=total
     )
+
+
+def write_vlad(
+    index_dir: Path, entry: FeatureSet, codebook: np.ndarray, vectors: Iterable[np.ndarray]
+) -> FeatureSet:
+    """Store the items' VLADs (one [k * d] vector per item, in item order, written as they come) and their
+    codebook [k, d] beside a set; returns its entry naming them."""
+    directory = index_dir / entry.directory
+    np.save(directory / "vlad_codebook.npy", np.asarray(codebook, np.float32))
+    out = np.lib.format.open_memmap(
+        directory / "vlad.npy", mode="w+", dtype=np.float16, shape=(entry.count, codebook.size)
+    )
+    written = 0
+    for written, vector in enumerate(vectors, 1):
+        out[written - 1] = vector
+    out.flush()
+    del out
+    if written != entry.count:
+        raise ValueError(f"{written} VLADs for {entry.count} items")
+    return entry.model_copy(update={"vlad_dim": int(codebook.size)})
 
 
 def store_chunk(store: LocalFeatureStore) -> dict[str, np.ndarray]:

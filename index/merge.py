@@ -20,6 +20,7 @@ from index.gallery import GalleryIndex
 from index.local_features import FeatureSet, store_chunk, write_feature_set
 from index.publish import check_replaceable, publish_index
 from index.store import TRAINED_FILE, Manifest
+from index.vlad import store_gallery_vlads
 from model.config import ModelConfig
 
 # Manifest fields that must agree for shards to be one index.
@@ -85,15 +86,16 @@ def dropped_feature_sets(shards: list[GalleryIndex]) -> list[str]:
 
 
 def _join_feature_sets(shards: list[GalleryIndex], staging: Path) -> list[FeatureSet]:
-    return [
-        write_feature_set(
-            staging,
-            name,
-            shards[0].local_features[name].entry.settings,
-            [store_chunk(s.local_features[name]) for s in shards],
+    """The common sets joined; their VLADs recomputed with one codebook fitted on the whole (the shards'
+    codebooks differ)."""
+    joined = []
+    for name in common_feature_sets(shards):
+        stores = [s.local_features[name] for s in shards]
+        entry = write_feature_set(staging, name, stores[0].entry.settings, [store_chunk(s) for s in stores])
+        joined.append(
+            store_gallery_vlads(staging, entry) if all(s.vlad is not None for s in stores) else entry
         )
-        for name in common_feature_sets(shards)
-    ]
+    return joined
 
 
 def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:

@@ -1,6 +1,7 @@
 """`asa-features`'s work: a matcher's features of every gallery item's reference (`locate.references`),
 extracted once and stored in the index directory (`index.local_features`), so that verification reads
-them instead of reading pixels and extracting per candidate.
+them instead of reading pixels and extracting per candidate; and each item's VLAD of them (`index.vlad`),
+a retrieval that needs no training.
 
 Resumable: the work is saved every `index.local_features.PART_ITEMS` items, and a run that was stopped
 picks up after the last saved part when the index and the matcher's settings are the same.
@@ -18,6 +19,7 @@ from index.gallery import GalleryIndex
 from index.local_features import PART_ITEMS, FeatureWriter, ItemFeatures, LocalFeatureStore
 from index.records import GalleryRecord
 from index.store import add_feature_set
+from index.vlad import store_gallery_vlads
 from locate.references import item_features, reference_of, stored_settings
 from locate.verify import Matcher
 
@@ -56,10 +58,11 @@ def extract_gallery_features(
             writer.write_part(part, [_features_of(records[i], matcher) for i in ids])
             bar.update(len(ids))
         bar.close()
-        entry = writer.finish()
+        entry = store_gallery_vlads(index_dir, writer.finish())
     finally:
         gallery.close()
     add_feature_set(index_dir, entry)
+    writer.discard()
     store = LocalFeatureStore(index_dir / entry.directory, entry)
     size = sum(f.stat().st_size for f in store.directory.iterdir())
     with_reference = int((store.sizes[:, 0] > 0).sum())

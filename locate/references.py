@@ -118,9 +118,10 @@ class References:
         return None if patch is None else Reference(self.matcher.reference(patch.image), patch.frame)
 
     def _local(self, found: ItemFeatures) -> LocalFeatures:
+        """Stored rows as the matcher's features: writable float32 copies, not views of the mapped files."""
         return LocalFeatures(
-            found.points, found.descriptors.astype(np.float32), *found.size, self.matcher.name, 0.0,
-            found.frame_points, found.frame_size,
+            np.array(found.points, np.float32), found.descriptors.astype(np.float32), *found.size,
+            self.matcher.name, 0.0, np.array(found.frame_points, np.float32), found.frame_size,
         )  # fmt: skip
 
 

@@ -81,6 +81,7 @@ def test_a_stopped_run_resumes_after_its_last_part_and_the_set_reads_back_as_wri
     for part in range(writer.total_parts):
         writer.write_part(part, [items[i] for i in writer.part_ids(part)])
     add_feature_set(index_copy, writer.finish())
+    writer.discard()
     store = GalleryIndex.open(index_copy).local_features["toy"]
     for i, item in enumerate(items):
         got = store.get(i)
@@ -102,6 +103,7 @@ def test_writing_a_set_again_replaces_it_and_deletes_the_old_files(index_copy):
         writer = FeatureWriter(index_copy, "toy", {"k": 1}, count)
         writer.write_part(0, [random_item(rng, 5) for _ in range(count)])
         directories.append(add_feature_set(index_copy, writer.finish()).local_features[0].directory)
+        writer.discard()
     assert directories[0] != directories[1]
     assert not (index_copy / directories[0]).exists() and (index_copy / directories[1]).is_dir()
     manifest = json.loads((index_copy / MANIFEST_FILE).read_text())
@@ -241,7 +243,7 @@ def test_a_flight_verifier_uses_the_stored_window_of_the_item_nearest_a_position
 
 
 def test_a_prior_search_goes_through_the_items_inside_it_to_one_that_scores_last(geotiff_index, ground):
-    from locate.refine import GalleryVerifier
+    from locate.refine import VERIFY_HALF_M, GalleryVerifier
     from locate.states import GalleryStates
 
     states = GalleryStates.of(GalleryIndex.open(geotiff_index))
@@ -256,7 +258,31 @@ def test_a_prior_search_goes_through_the_items_inside_it_to_one_that_scores_last
     scores = -np.linalg.norm(states.plane.states - point, axis=1)  # ranks the tile nearest the point first
     scores[np.argmin(np.linalg.norm(states.plane.states - truth, axis=1))] = -1e6  # and the true one last
     found = verifier.inside(query, point, 120.0, scores, 0.05, budget=8)
-    within = np.flatnonzero(np.linalg.norm(states.plane.states - point, axis=1) <= 120.0)
+    reach = max(120.0, VERIFY_HALF_M)  # a prior is searched at least this far
+    within = np.flatnonzero(np.linalg.norm(states.plane.states - point, axis=1) <= reach)
     assert found is not None and found.verified and found.tried > 1  # past the best-scored ones
     assert len(found.order) == min(8, len(within)) and found.tried <= len(found.order)
     assert verifier.inside(query, point + 5000, 120.0, scores, 0.05, budget=8) is None  # nothing there
+
+
+def test_stored_vlads_rank_the_tile_a_query_shows_near_the_top(index_copy, ground):
+    from index.vlad import VladCodebook, search_vlad
+    from locate.features import extract_gallery_features
+    from locate.verify import query_features
+
+    extract_gallery_features(index_copy, sift(), progress=False)
+    gallery = GalleryIndex.open(index_copy)
+    store = gallery.local_features["sift"]
+    assert store.vlad.shape == (16, 64 * 128) and store.entry.vlad_dim == 64 * 128
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(store.vlad, np.float32), axis=1), 1.0, atol=2e-3)
+    query = cut(ground, similarity(0.0, 1.0, 400.0, 200.0), size=200)  # tile (400, 200)'s 200 px, whole
+    features = query_features(query, sift())
+    codebook = VladCodebook(np.asarray(store.vlad_codebook))
+    ids, scores = search_vlad(store, codebook.describe(features.views[0].descriptors), k=3)
+    records = gallery.table.records([int(i) for i in ids])
+    assert (records[int(ids[0])].window.col_off, records[int(ids[0])].window.row_off) == (400, 200)
+    assert scores[0] >= scores[1] >= scores[2]
+    allowed = [i for i in range(16) if i != int(ids[0])]
+    assert (
+        int(ids[0]) not in search_vlad(store, codebook.describe(features.views[0].descriptors), 3, allowed)[0]
+    )

@@ -1,4 +1,4 @@
-"""locate.vlad: the VLAD of local descriptors equals its definition, is a unit vector, and ranks an image's
+"""index.vlad: the VLAD of local descriptors equals its definition, is a unit vector, and ranks an image's
 own gallery entry first when their descriptors come from the same place."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from locate.vlad import VladCodebook
+from index.vlad import VladCodebook
 
 
 def unit(x: np.ndarray) -> np.ndarray:
