@@ -16,6 +16,7 @@ and extracted now. With stored features, the reference around a position is the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,8 +26,9 @@ from rasterio.transform import Affine
 from index.geotiff import GroundFrame, GroundPatch, ground_window, read_ground
 from index.local_features import ItemFeatures, LocalFeatureStore
 from index.records import GalleryRecord
+from index.vlad import VladCodebook, search_vlad
 from locate.plane import local_plane
-from locate.verify import LocalFeatures, Matcher
+from locate.verify import LocalFeatures, Matcher, QueryFeatures
 from model.images import open_rgb
 
 MARGIN = 0.5  # share of a tile's side added on each side of a GeoTIFF candidate's window
@@ -95,6 +97,23 @@ class References:
     @property
     def stored(self) -> bool:
         return self.store is not None
+
+    @property
+    def has_vlad(self) -> bool:
+        """Whether the stored set carries the items' VLADs (`vlad_candidates` can rank the gallery)."""
+        return self.store is not None and self.store.vlad is not None
+
+    def vlad_candidates(
+        self, query: QueryFeatures, k: int, allowed: Sequence[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The `k` gallery ids (best first) whose stored VLAD is closest to the query's at any orientation
+        it was extracted at (`index.vlad.search_vlad`), and their cosines; only `allowed` ids when given."""
+        if not self.has_vlad:
+            raise ValueError("no stored VLAD vectors for this matcher (run asa-features)")
+        codebook = VladCodebook(np.asarray(self.store.vlad_codebook))
+        return search_vlad(
+            self.store, codebook.describe_many([v.descriptors for v in query.views]), k, allowed
+        )
 
     def of(self, record: GalleryRecord, item_id: int | None = None) -> Reference | None:
         """The item's reference (`reference_of`); `item_id` (its gallery id) finds stored features."""

@@ -210,6 +210,7 @@ def load_everything(settings: ServiceSettings, metrics: ServiceMetrics) -> Loade
     live = live_gallery(served["satellite"].index)
     loaded = Loaded(describer, served, batcher, decoder, limits, live, load_matcher(settings.matcher))
     log_references(served["satellite"].index, loaded.matcher)
+    check_candidates(settings, served["satellite"].index, loaded.matcher)
     for view, one in served.items():
         metrics.show_index(view, one.version.name, len(one.index))
     for name in GAUGED_SETTINGS:
@@ -240,6 +241,21 @@ def log_references(satellite: GalleryIndex, matcher: Matcher | None) -> None:
         log.info("verification reads the index's stored %s features", matcher.name)
     elif references.mismatch:
         log.warning("stored features unused (%s): run asa-features again", references.mismatch)
+
+
+def check_candidates(settings: ServiceSettings, satellite: GalleryIndex, matcher: Matcher | None) -> None:
+    """`ASA_CANDIDATES=vlad` needs a matcher and the satellite index's stored VLADs for it (StartupError)."""
+    if settings.candidates != "vlad":
+        return
+    if matcher is None:
+        raise StartupError("candidates vlad: no matcher loaded (install the [match] extra)")
+    references = References(matcher, satellite.local_features.get(matcher.name))
+    if not references.has_vlad:
+        why = f" ({references.mismatch})" if references.mismatch else ""
+        raise StartupError(
+            f"candidates vlad: {satellite.path} has no stored {matcher.name} VLADs{why}: "
+            f"run asa-features {satellite.path} --matcher {matcher.name}"
+        )
 
 
 def live_gallery(satellite: GalleryIndex) -> GalleryStates | None:

@@ -27,6 +27,7 @@ from locate.states import GalleryStates
 from service.lifecycle import (
     Loaded,
     StartupError,
+    check_candidates,
     current_version,
     index_paths,
     live_gallery,
@@ -76,6 +77,11 @@ def open_changed(loaded: Loaded, settings: ServiceSettings) -> dict[str, ServedI
             opened = open_if_changed(loaded, view, path, settings.index_mmap)
             if opened is not None:
                 fresh[view] = opened
+                if view == "satellite":
+                    try:
+                        check_candidates(settings, opened.index, loaded.matcher)
+                    except StartupError as exc:
+                        raise refused(loaded, view, path, str(exc)) from None
     except BaseException:
         for served in fresh.values():  # no query has used them yet: closed at once
             served.index.close()

@@ -78,6 +78,11 @@ class ServiceSettings(BaseSettings):
         description="refine and tracks: the local-feature matcher (default: aliked where the [match] extra "
         "and its weights are installed, else sift)",
     )
+    candidates: Literal["model", "vlad"] = Field(
+        "model",
+        description="refine: the candidates verified: the model's retrieval, or the gallery's stored VLAD of "
+        "the matcher's features (asa-features; for real imagery the model was not trained on)",
+    )
     verify_max_side: int = Field(
         1024, ge=64, le=8192, description="refine and tracks: longest side an upload is verified at (pixels)"
     )

@@ -331,3 +331,22 @@ def test_features_stored_under_a_running_server_are_used_after_a_reload(region, 
     assert after["matcher"] == "sift" and after["verified"] == before["verified"]
     assert abs(after["inliers"] - before["inliers"]) <= 3  # float16 descriptors
     assert after["reranked"][:1] == before["reranked"][:1]
+
+
+def test_vlad_candidates_need_stored_vlads_and_then_refine_with_them(region, served):
+    pytest.importorskip("cv2", reason="OpenCV (the [refine] extra) is not installed")
+    from locate.features import extract_gallery_features
+    from locate.matchers import matcher_named
+    from service.lifecycle import StartupError
+
+    app = create_app(settings(served, candidates="vlad"))
+    with pytest.raises(StartupError, match=r"no stored sift VLADs.*run asa-features"), TestClient(app):
+        pass
+    extract_gallery_features(served / "satellite", matcher_named("sift"), progress=False)
+    photo = drone_photo(region, PHOTO).read_bytes()
+    with TestClient(create_app(settings(served, candidates="vlad"))) as client:
+        answer = client.post("/localize?refine=true&top_k=2", content=photo)
+    assert answer.status_code == 200, answer.text
+    position = answer.json()["position"]
+    assert len(answer.json()["features"]) == 2 and len(position["reranked"]) == 5  # VLAD's top five
+    assert position["matcher"] == "sift" and position["tried"] == 5

@@ -21,8 +21,8 @@ from index.gallery import GalleryIndex, Near
 from index.geojson import feature_collection
 from index.geotiff import footprint_of
 from locate.references import References
-from locate.refine import VERIFY_TOP, refine_candidates
-from locate.verify import require_opencv
+from locate.refine import VERIFY_TOP, Refinement, refine_candidates
+from locate.verify import query_features, require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
@@ -161,10 +161,16 @@ async def run_query(
         loop = asyncio.get_running_loop()
         references = References(loaded.matcher, index.local_features.get(loaded.matcher.name))
         verify_top = len(answer.hits) if near is not None else VERIFY_TOP
-        position = await loop.run_in_executor(
-            loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose, references,
-            verify_top,
-        )  # fmt: skip
+        if settings.candidates == "vlad":
+            position = await loop.run_in_executor(
+                loaded.decoder, vlad_position, pixels, index, settings.temperature, query.pose, references,
+                verify_top, allowed,
+            )  # fmt: skip
+        else:
+            position = await loop.run_in_executor(
+                loaded.decoder, refined_position, pixels, answer, settings.temperature, query.pose,
+                references, verify_top,
+            )  # fmt: skip
         timing_ms["refine"] = (time.perf_counter() - refined_at) * 1000
     footprint = None
     if query_footprint and signature(data) == "TIFF":  # a georeferenced tile says where it is
@@ -211,6 +217,35 @@ def refined_position(
         pixels, records, scores, temperature, verify_top, heading_deg=pose.heading_deg,
         references=references, ids=ids,
     )  # fmt: skip
+    return position_body(result, ids, pose)
+
+
+def vlad_position(
+    pixels: np.ndarray,
+    index: GalleryIndex,
+    temperature: float,
+    pose: CameraPose,
+    references: References,
+    verify_top: int,
+    allowed: list[int] | None,
+) -> dict | None:
+    """`refined_position` with the candidates the stored VLADs rank first (inside the prior, if any)
+    instead of the model's hits (`ASA_CANDIDATES=vlad`)."""
+    features = query_features(pixels, references.matcher, pose.heading_deg)
+    ids, scores = references.vlad_candidates(features, verify_top, allowed)
+    records = index.table.records([int(i) for i in ids])
+    placed = [(int(i), float(v)) for i, v in zip(ids, scores, strict=True) if records[int(i)].has_position]
+    if not placed:
+        return None
+    result = refine_candidates(
+        features, [records[i] for i, _ in placed], [v for _, v in placed], temperature, verify_top,
+        references=references, ids=[i for i, _ in placed],
+    )  # fmt: skip
+    return position_body(result, [i for i, _ in placed], pose)
+
+
+def position_body(result: Refinement, ids: list[int], pose: CameraPose) -> dict:
+    """The `position` member: a refinement of the candidates with gallery `ids`."""
     footprint = None
     if result.footprint is not None:
         ring = [list(corner) for corner in result.footprint]
@@ -224,7 +259,7 @@ def refined_position(
         "matcher": result.matcher,
         "tried": result.tried,
         "footprint": footprint,
-        "reranked": [placed[i].id for i in result.order],
+        "reranked": [ids[i] for i in result.order],
         "camera": pose.camera_point(result.lat, result.lon),
     }
 
