@@ -29,7 +29,8 @@ rasters (100 m tiles every 50 m, `asa-index build`'s code with the committed mod
 learned matcher's features stored (`asa-features`); per query, retrieval by the committed model restricted
 to a prior of `PRIOR_RADIUS_M` around a point up to `PRIOR_OFFSET_M` from the truth, then
 `refine_candidates` on up to `PRIOR_VERIFY_MAX` candidates inside it (what `/localize?refine=true` does with
-a prior), in quick-match order and in retrieval order, against the top 5 alone. Reported: placed share (a
+a prior), in quick-match order, in retrieval order and in the order of their stored VLADs, against the top 5
+alone. Reported: placed share (a
 verified position within `PLACED_M` of the truth), error, verifications per query, seconds.
 Goal (issue 29): at least 95% placed with the 500 m prior.
 
@@ -335,7 +336,8 @@ def prior_index(data: Path, work: Path, matcher: Matcher) -> Path:
         )
         options = BuildOptions(view="satellite", workers=0, batch_size=8)
         build_index(out, sources, DEMO_CHECKPOINT, options, device="cpu", progress=False)
-    if matcher.name not in GalleryIndex.open(out).local_features:
+    stored = GalleryIndex.open(out).local_features.get(matcher.name)
+    if stored is None or stored.vlad is None:
         extract_gallery_features(out, matcher, progress=False)
     return out
 
@@ -358,7 +360,7 @@ def prior_section(
     describer = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
     rng = np.random.default_rng(seed)
     modes = {"quick order": ("quick", PRIOR_VERIFY_MAX), "retrieval order": ("retrieval", PRIOR_VERIFY_MAX),
-             "top 5 only": ("retrieval", VERIFY_TOP)}  # fmt: skip
+             "vlad order": ("vlad", PRIOR_VERIFY_MAX), "top 5 only": ("retrieval", VERIFY_TOP)}  # fmt: skip
     rows = []
     for q in queries:
         lon, lat = q.truth_lonlat
@@ -369,16 +371,25 @@ def prior_section(
         nearest = min(hits, key=lambda h: metres(lat, lon, h.record.lat, h.record.lon))
         row = {"raster": q.raster, "water": texture(q.image) < MIN_TEXTURE, "candidates": len(hits),
                "nearest_tile_rank": nearest.rank}  # fmt: skip
+        started = time.perf_counter()
+        features = query_features(q.image, matcher, q.heading_deg)  # once, for every mode
+        extract_s = time.perf_counter() - started
         for mode, (order, top) in modes.items():
             started = time.perf_counter()
+            ranked = hits
+            if order == "vlad":  # the prior's hits in the order of their stored VLADs
+                ids, _ = references.vlad_candidates(features, len(hits), [h.id for h in hits])
+                by_id = {h.id: h for h in hits}
+                ranked, order = [by_id[int(i)] for i in ids], "retrieval"
             result = refine_candidates(
-                q.image, [h.record for h in hits], [h.score for h in hits], DEFAULT_TEMPERATURE, top,
-                heading_deg=q.heading_deg, references=references, ids=[h.id for h in hits], order=order,
+                features, [h.record for h in ranked], [h.score for h in ranked], DEFAULT_TEMPERATURE, top,
+                references=references, ids=[h.id for h in ranked], order=order,
             )  # fmt: skip
             error = metres(lat, lon, result.lat, result.lon)
+            seconds = extract_s + time.perf_counter() - started
             row[mode] = {"placed": result.verified and error <= PLACED_M, "verified": result.verified,
                          "error_m": round(error, 2), "tried": result.tried,
-                         "seconds": round(time.perf_counter() - started, 3)}  # fmt: skip
+                         "seconds": round(seconds, 3)}  # fmt: skip
         rows.append(row)
     return {"matcher": matcher.name, "radius_m": PRIOR_RADIUS_M, "offset_m": PRIOR_OFFSET_M,
             "verify_max": PRIOR_VERIFY_MAX, "placed_m": PLACED_M, "gallery_items": len(gallery),
