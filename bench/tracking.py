@@ -67,7 +67,8 @@ STRANGER_M = 300.0
 def make_set(root: Path, seed: int, flights: int, frame_size: int, pitch: float, checkpoint: Path) -> Path:
     """An asa-synth set with flights and its world GeoTIFF, then its 140 m / 35 m gallery index built with
     `checkpoint`."""
-    if not (root / "synth.json").is_file():
+    made = root / "flights"
+    if not (root / "synth.json").is_file() or len(list(made.iterdir()) if made.is_dir() else []) < flights:
         args = ["--out", str(root), "--seed", str(seed), "--train-locations", "0", "--test-locations", "4"]
         args += ["--distractors", "0", "--views", "1", "--size", "160", "--flights", str(flights)]
         args += ["--flight-size", str(frame_size), "--pitch-deg", f"{pitch:g}", "--quiet", "--overwrite"]

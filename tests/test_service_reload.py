@@ -346,7 +346,11 @@ def test_vlad_candidates_need_stored_vlads_and_then_refine_with_them(region, ser
     photo = drone_photo(region, PHOTO).read_bytes()
     with TestClient(create_app(settings(served, candidates="vlad"))) as client:
         answer = client.post("/localize?refine=true&top_k=2", content=photo)
+        republish(served / "satellite", region / "satellite")  # a new build without stored features
+        refused = client.post("/admin/reload")
+        assert client.post("/localize?refine=true&top_k=2", content=photo).status_code == 200  # still served
     assert answer.status_code == 200, answer.text
     position = answer.json()["position"]
     assert len(answer.json()["features"]) == 2 and len(position["reranked"]) == 5  # VLAD's top five
     assert position["matcher"] == "sift" and position["tried"] == 5
+    assert "no stored sift VLADs" in assert_problem(refused, 409)["detail"]
