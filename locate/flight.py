@@ -192,9 +192,9 @@ class FrameVerifier(GalleryVerifier):
         return self.around(self.frame_features(t), lat, lon)
 
     def frame_inside(self, t: int, fix: Fix, scores: np.ndarray, temperature: float) -> Refinement | None:
-        return self.inside(
-            self.frame_features(t), np.array([fix.east, fix.north]), fix.radius_m, scores, temperature
-        )
+        """Frame t searched inside its fused estimate `fix`; `scores`: every frame's [frames, states]."""
+        point = np.array([fix.east, fix.north])
+        return self.inside(self.frame_features(t), point, fix.radius_m, scores[t], temperature)
 
     def each(self, frames: Sequence[int], desc: str) -> Iterable[int]:
         """The frames of one verification pass, with its progress bar when asked for."""
