@@ -8,10 +8,10 @@ Estimates per frame of the image-centre ground point, each named for what it is:
 - `fused`: the forward-backward smoothed grid filter over every positioned gallery item (`locate.grid`).
   With verification, the frames their own candidates placed, and then each other frame verified against
   the orthophoto around its fused estimate (else, when that estimate is sure, against the best-scoring
-  items inside it: `locate.refine.GalleryVerifier.inside`), are fixes; they enter the grid filter as sharp
-  evidence (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a constant-velocity
-  Kalman smoother (`locate.kalman`) through the fixes and the grid filter's positions of the other frames
-  gives the final track in metres.
+  items inside it; off by default, `locate.refine.PRIOR_CANDIDATES`), are fixes; they enter the grid
+  filter as sharp evidence (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a
+  constant-velocity Kalman smoother (`locate.kalman`) through the fixes and the grid filter's positions of
+  the other frames gives the final track in metres.
 Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it), else from
 the frames' EXIF capture times (all of them, never going back), else from the file order at
 `frame_interval_s`.

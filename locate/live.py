@@ -6,7 +6,7 @@ Per frame:
 1. scores of the frame's descriptor against every positioned gallery item (`locate.states.GalleryStates`,
    loaded once per gallery and shared by its tracks);
 2. verification: around the filter's prediction when it is sure enough (`locate.refine.SURE_RADIUS_M`),
-   then the best-scoring items inside it (`locate.refine.PRIOR_CANDIDATES`), else the frame's own top
+   then the best-scoring items inside it (`locate.refine.PRIOR_CANDIDATES`, off), else the frame's own top
    candidates; a verified fix becomes sharp evidence for the grid filter;
 3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
    the grid filter's position with its own; a fix far from the prediction is gated out).

@@ -29,9 +29,11 @@ VERIFY_TOP = 5  # candidates verified per query
 Order = Literal["quick", "retrieval"]  # the order an ordered search verifies candidates in
 # A track's prediction or estimate this sure (95% radius) is verified around, then searched inside: the
 # `PRIOR_CANDIDATES` best-scoring items of its disc (at least `VERIFY_HALF_M` in radius) verified to the
-# first confident one.
+# first confident one. Off (0): measured with 6 on a generated flight (docs/real-imagery.md), a live track
+# whose prediction had drifted verified a look-alike inside it and stayed there (50 % of frames within 5 m,
+# against 91 % without the search); the recorded pass was unchanged.
 SURE_RADIUS_M = 300.0
-PRIOR_CANDIDATES = 6
+PRIOR_CANDIDATES = 0
 VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
 
 
