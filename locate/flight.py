@@ -10,8 +10,8 @@ Estimates per frame of the image-centre ground point, each named for what it is:
   the orthophoto around its fused estimate (else, when that estimate is sure, against the best-scoring
   items inside it; off by default, `locate.refine.PRIOR_CANDIDATES`), are fixes; they enter the grid
   filter as sharp evidence (`VERIFY_ROUNDS` times, so a corrected track lets more frames verify), and a
-  constant-velocity Kalman smoother (`locate.kalman`) through the fixes and the grid filter's positions of
-  the other frames gives the final track in metres.
+  constant-velocity Kalman smoother (`locate.kalman`) through the fixes the grid filter agrees with and
+  its positions of the other frames gives the final track in metres.
 Frame times come from the folder's `poses.csv` (`time_s`, as `asa-synth --flights` writes it), else from
 the frames' EXIF capture times (all of them, never going back), else from the file order at
 `frame_interval_s`.
@@ -278,11 +278,24 @@ def _verified_track(
             for t in range(len(fixes))
         ]
         fixes = smoothed(evidence)
+    verified = _agreeing(fixes, verified, plane.spacing_m)
     track = _continuous(fixes, verified, times_s, plane.spacing_m)
     return {
         "fused": plane.to_latlon(track.positions),
         "fused_radius_m": track.radii_m,
         "fused_verified": np.array([t in verified and bool(track.used[t]) for t in range(len(fixes))]),
+    }
+
+
+def _agreeing(fixes: list[Fix], verified: dict[int, np.ndarray], spacing_m: float) -> dict[int, np.ndarray]:
+    """The verified fixes the grid smoother agrees with: within its 95% radius (at least one gallery
+    stride) of its fix. The grid weighs every frame's evidence, before and after, with an outlier share; a
+    false verification it outvoted would otherwise start the Kalman track (a flight's first frame, placed on
+    a look-alike 675 m away, pulled its next frames with it: docs/real-imagery.md)."""
+    return {
+        t: point
+        for t, point in verified.items()
+        if np.hypot(*(point - (fixes[t].east, fixes[t].north))) <= max(fixes[t].radius_m, spacing_m)
     }
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -110,10 +111,13 @@ class References:
         it was extracted at (`index.vlad.search_vlad`), and their cosines; only `allowed` ids when given."""
         if not self.has_vlad:
             raise ValueError("no stored VLAD vectors for this matcher (run asa-features)")
-        codebook = VladCodebook(np.asarray(self.store.vlad_codebook))
         return search_vlad(
-            self.store, codebook.describe_many([v.descriptors for v in query.views]), k, allowed
+            self.store, self._codebook.describe_many([v.descriptors for v in query.views]), k, allowed
         )
+
+    @cached_property
+    def _codebook(self) -> VladCodebook:
+        return VladCodebook(np.asarray(self.store.vlad_codebook, np.float32))
 
     def of(self, record: GalleryRecord, item_id: int | None = None) -> Reference | None:
         """The item's reference (`reference_of`); `item_id` (its gallery id) finds stored features."""

@@ -115,13 +115,19 @@ def refine_candidates(
     if found:
         features = query_features(query, matcher, heading_deg)  # once, for every candidate
         ranked = list(found)
-        for k, result in verify_in_order(
+        placed: dict[int, VerifiedFix | None] = {}  # by position in `ranked`: each result's fix, once
+
+        def fix_at(k: int, result: Verification) -> VerifiedFix | None:
+            if k not in placed:
+                placed[k] = fix_of(result, features, found[ranked[k]].frame)
+            return placed[k]
+
+        results = verify_in_order(
             features, [found[i].features for i in ranked], matcher, order == "quick", stop_early,
-            lambda k, result: fix_of(result, features, found[ranked[k]].frame) is not None,
-        ).items():  # fmt: skip
-            tried += 1
-            if (fix := fix_of(result, features, found[ranked[k]].frame)) is not None:
-                fixes[ranked[k]] = fix
+            lambda k, result: fix_at(k, result) is not None,
+        )  # fmt: skip
+        tried = len(results)
+        fixes = {ranked[k]: fix for k, result in results.items() if (fix := fix_at(k, result)) is not None}
     verified = sorted(fixes, key=lambda i: (-fixes[i].inliers, i))
     ranking = (*verified, *(i for i in range(len(records)) if i not in fixes))
     if verified:

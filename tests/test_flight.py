@@ -16,6 +16,7 @@ from locate.cli.track import main as track_main
 from locate.flight import read_frames, track_flight
 from locate.grid import MotionModel
 from locate.posterior import DEFAULT_TEMPERATURE
+from locate.refine import Refinement
 from model.errors import PosesError
 from model.metres import metre_errors
 from tests.support import REPO
@@ -90,6 +91,47 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
     assert set(report["metrics"]) == {"top_tile", "posterior", "fused"} and not report["refine"]
     assert all(row["count"] == 4 for row in report["metrics"].values())
     assert {"lat", "lon", "radius_m"} <= set(report["frames"][0]["fused"])
+
+
+class ScriptedVerifier:
+    """Places each frame where `placed` says (verified), and nothing around or inside a track."""
+
+    def __init__(self, placed: np.ndarray) -> None:
+        self.placed = placed
+
+    def frame_candidates(self, t, order, scores, temperature) -> Refinement:
+        lat, lon = self.placed[t]
+        return Refinement(float(lat), float(lon), 10.0, True, 50, tuple(range(len(order))), "scripted")
+
+    def frame_around(self, t, lat, lon):
+        return None
+
+    def frame_inside(self, t, fix, scores, temperature):
+        return None
+
+    def each(self, frames, desc):
+        return frames
+
+
+def test_a_false_verification_the_grid_outvotes_does_not_start_the_track():
+    rng = np.random.default_rng(5)
+    grid = np.arange(-700, 701, 35.0)
+    east, north = (v.ravel() for v in np.meshgrid(grid, grid))
+    latlon = np.array([moved(LAT0, LON0, e, n) for e, n in zip(east, north, strict=True)])
+    path = np.array([[-300.0 + 30 * t, 0.0] for t in range(12)])
+    scores = []
+    for pe, pn in path:
+        d = np.hypot(east - pe, north - pn)
+        scores.append(0.6 + 0.25 * np.exp(-((d / 60) ** 2)) + rng.normal(0, 0.03, len(d)))
+    truth = np.array([moved(LAT0, LON0, e, n) for e, n in path])
+    placed = truth.copy()
+    placed[0] = moved(LAT0, LON0, 350.0, 450.0)  # the first frame verified on a look-alike ~760 m away
+    estimates = track_flight(
+        latlon, np.array(scores), np.arange(12) * 3.0, 0.02, MotionModel(15.0), 10, ScriptedVerifier(placed)
+    )
+    errors = metre_errors(estimates["fused"], truth)
+    assert errors["p95_m"] < 20, errors  # the look-alike pulled the first frames to it when it was trusted
+    assert not estimates["fused_verified"][0] and estimates["fused_verified"][1:].all()
 
 
 def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
