@@ -23,7 +23,10 @@ import numpy as np
 from locate.posterior import R95
 
 GATE_SIGMA = 4.0  # a fix farther than this many predicted standard deviations is an outlier
-REINIT_AFTER = 3  # gated fixes among the last REINIT_WINDOW after which the filter restarts from the latest
+# Gated fixes among the last REINIT_WINDOW after which the filter restarts from the latest; a young track
+# restarts sooner: once its gated fixes are as many as those it was built on (a lone first fix yields to
+# the next that disagrees with it: one false first verification costs one frame, not three).
+REINIT_AFTER = 3
 REINIT_WINDOW = 5
 START_SPEED_SIGMA = 15.0  # m/s: the unknown velocity of a (re)started track
 H = np.eye(2, 4)  # a fix observes the position
@@ -69,6 +72,7 @@ class KalmanFilter:
         self.p: np.ndarray | None = None
         self.time_s: float | None = None
         self.recent: deque[bool] = deque(maxlen=REINIT_WINDOW)  # whether each of the last fixes was gated
+        self.support = 0  # fixes folded in since the (re)start, the start's included
 
     def predict(self, dt_s: float) -> tuple[np.ndarray, float]:
         """Where the track is expected `dt_s` after its last fix, and the 95% radius there."""
@@ -97,10 +101,11 @@ class KalmanFilter:
         gated = bool(innovation @ np.linalg.solve(s, innovation) > GATE_SIGMA**2)
         self.recent.append(gated)
         if gated:
-            if sum(self.recent) >= REINIT_AFTER:
+            if sum(self.recent) >= min(REINIT_AFTER, self.support):
                 self._start(time_s, fix, sigma_m)
                 return replace(prior, used=True)
             return prior
+        self.support += 1
         gain = self.p @ H.T @ np.linalg.inv(s)
         self.x, self.p = self.x + gain @ innovation, (np.eye(4) - gain @ H) @ self.p
         return replace(prior, used=True)
@@ -110,6 +115,7 @@ class KalmanFilter:
         self.p = np.diag([sigma_m**2, sigma_m**2, START_SPEED_SIGMA**2, START_SPEED_SIGMA**2])
         self.time_s = time_s
         self.recent.clear()
+        self.support = 1
 
     @property
     def position(self) -> np.ndarray:

@@ -68,18 +68,30 @@ def test_bad_inputs_are_refused():
         kalman_track(np.arange(3.0), np.zeros((2, 2)), np.ones(3))
 
 
-def test_a_wrong_start_is_abandoned_when_fixes_keep_disagreeing_with_it():
-    from locate.kalman import REINIT_AFTER, KalmanFilter
+def test_a_wrong_start_yields_to_the_first_fix_that_disagrees_with_it():
+    from locate.kalman import KalmanFilter
 
     path = turning_path(12)
     kf = KalmanFilter()
     assert kf.step(0.0, path[0] + (500.0, 0.0), 3.0).used  # a precise but wrong first fix
     used = [kf.step(t * DT, path[t], 3.0).used for t in range(1, 12)]
-    assert not any(used[: REINIT_AFTER - 1])  # the first disagreeing fixes are gated out ...
-    assert all(used[2 * REINIT_AFTER :])  # ... and within a few frames the track follows them
+    assert all(used)  # the lone fix it stood on weighs no more than the next: the track restarts there
     assert np.linalg.norm(kf.position - path[-1]) < 5.0
     ahead, radius = kf.predict(DT)
     assert radius > kf.radius_m and np.linalg.norm(ahead - (2 * path[-1] - path[-2])) < 10.0
+
+
+def test_a_track_built_on_several_fixes_needs_several_disagreeing_ones_to_restart():
+    from locate.kalman import REINIT_AFTER, KalmanFilter
+
+    path = turning_path(12)
+    kf = KalmanFilter()
+    used = [kf.step(t * DT, path[t], 3.0).used for t in range(4)]
+    used += [kf.step(t * DT, path[t] + (500.0, 0.0), 3.0).used for t in range(4, 12)]
+    assert all(used[:4]) and not any(used[4 : 3 + REINIT_AFTER])  # gated until REINIT_AFTER disagree ...
+    assert (
+        used[3 + REINIT_AFTER] and np.linalg.norm(kf.position - path[-1] - (500.0, 0.0)) < 5.0
+    )  # ... then on
 
 
 def test_a_track_on_a_minority_of_stray_fixes_goes_back_to_the_majority():
