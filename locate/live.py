@@ -6,8 +6,8 @@ Per frame:
 1. scores of the frame's descriptor against every positioned gallery item (`locate.states.GalleryStates`,
    loaded once per gallery and shared by its tracks);
 2. verification: around the filter's prediction when it is sure enough (`locate.refine.SURE_RADIUS_M`),
-   then the best-scoring items inside it (`locate.refine.PRIOR_CANDIDATES`, off), else the frame's own top
-   candidates; a verified fix becomes sharp evidence for the grid filter;
+   else the frame's own top candidates, then the best-scoring items inside that prediction
+   (`locate.refine.PRIOR_CANDIDATES`, off); a verified fix becomes sharp evidence for the grid filter;
 3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
    the grid filter's position with its own; a fix far from the prediction is gated out).
 Memory per track: one belief over the gallery's items and a bounded history.
@@ -116,10 +116,11 @@ class LiveTrack:
 
     def _verify(self, image: np.ndarray, heading_deg: float | None, scores, order, dt: float | None, move):
         """The frame's verified position in the plane, or None: looked for around the Kalman filter's
-        prediction, else the grid filter's, when either is sure enough, then inside it; else among the top
-        candidates."""
+        prediction, else the grid filter's, when either is sure enough; else among the top candidates; else
+        inside that prediction."""
         plane = self.gallery.plane
-        image = self.verifier.features(image, heading_deg)  # once, for both attempts
+        image = self.verifier.features(image, heading_deg)  # once, for every attempt
+        prior = None  # a sure prediction (point, 95% radius) the frame did not verify around
         if self.kalman.x is not None and dt is not None:
             ahead, radius = self.kalman.predict(dt)
             if radius > SURE_RADIUS_M:
@@ -130,10 +131,12 @@ class LiveTrack:
                 found = self.verifier.around(image, float(lat), float(lon))
                 if found is not None:
                     return plane.point(found.lat, found.lon)
-                inside = self.verifier.inside(image, ahead, radius, scores, self.filter.temperature)
-                if inside is not None and inside.verified:
-                    return plane.point(inside.lat, inside.lon)
+                prior = (ahead, radius)
         refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.filter.temperature)
-        if not refined.verified:
-            return None
-        return plane.point(refined.lat, refined.lon)
+        if refined.verified:
+            return plane.point(refined.lat, refined.lon)
+        if prior is not None:  # after the own candidates: a drifted prediction holds look-alikes
+            inside = self.verifier.inside(image, *prior, scores, self.filter.temperature)
+            if inside is not None and inside.verified:
+                return plane.point(inside.lat, inside.lon)
+        return None
