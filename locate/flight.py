@@ -278,7 +278,7 @@ def _verified_track(
             for t in range(len(fixes))
         ]
         fixes = smoothed(evidence)
-    verified = _agreeing(fixes, verified, plane.spacing_m)
+        verified = _agreeing(fixes, verified, plane.spacing_m)  # the others are tried again around the track
     track = _continuous(fixes, verified, times_s, plane.spacing_m)
     return {
         "fused": plane.to_latlon(track.positions),

@@ -16,7 +16,7 @@ from locate.cli.track import main as track_main
 from locate.flight import read_frames, track_flight
 from locate.grid import MotionModel
 from locate.posterior import DEFAULT_TEMPERATURE
-from locate.refine import Refinement
+from locate.refine import Refinement, VerifiedFix
 from model.errors import PosesError
 from model.metres import metre_errors
 from tests.support import REPO
@@ -96,15 +96,17 @@ def test_asa_track_end_to_end_on_a_synthetic_flight(tmp_path):
 class ScriptedVerifier:
     """Places each frame where `placed` says (verified), and nothing around or inside a track."""
 
-    def __init__(self, placed: np.ndarray) -> None:
-        self.placed = placed
+    def __init__(self, placed: np.ndarray, around: np.ndarray | None = None) -> None:
+        self.placed, self.truth = placed, around  # with `around`: a frame verifies around its true place
 
     def frame_candidates(self, t, order, scores, temperature) -> Refinement:
         lat, lon = self.placed[t]
         return Refinement(float(lat), float(lon), 10.0, True, 50, tuple(range(len(order))), "scripted")
 
     def frame_around(self, t, lat, lon):
-        return None
+        if self.truth is None or metre_errors(np.array([[lat, lon]]), self.truth[t : t + 1])["mean_m"] > 30:
+            return None
+        return VerifiedFix(float(self.truth[t, 0]), float(self.truth[t, 1]), 50, 1.0, ())
 
     def frame_inside(self, t, fix, scores, temperature):
         return None
@@ -132,6 +134,12 @@ def test_a_false_verification_the_grid_outvotes_does_not_start_the_track():
     errors = metre_errors(estimates["fused"], truth)
     assert errors["p95_m"] < 20, errors  # the look-alike pulled the first frames to it when it was trusted
     assert not estimates["fused_verified"][0] and estimates["fused_verified"][1:].all()
+    retried = track_flight(
+        latlon, np.array(scores), np.arange(12) * 3.0, 0.02, MotionModel(15.0), 10,
+        ScriptedVerifier(placed, around=truth),
+    )  # fmt: skip
+    assert retried["fused_verified"].all()  # dropped, the first frame was verified again around the track
+    assert metre_errors(retried["fused"][:1], truth[:1])["mean_m"] < 1.0
 
 
 def test_asa_track_refuses_bad_requests_in_one_line(tmp_path, capsys):
