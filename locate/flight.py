@@ -265,9 +265,10 @@ def _verified_track(
     (`search`: a prior's search), as sharp evidence for the grid filter (`VERIFY_ROUNDS` times), and the
     Kalman smoother through them (`fused`, `fused_radius_m`, `fused_verified`)."""
     verified = {t: plane.point(r.lat, r.lon) for t, r in enumerate(refined) if r.verified}
+    outvoted: set[int] = set()  # verified frames the grid filter disagrees with: tried again around the track
     for round_ in range(VERIFY_ROUNDS):
         estimates = plane.to_latlon(np.array([(f.east, f.north) for f in fixes]))
-        unplaced = [t for t in range(len(fixes)) if t not in verified]
+        unplaced = [t for t in range(len(fixes)) if t not in verified or t in outvoted]
         for t in verifier.each(unplaced, f"verify around the track {round_ + 1}/{VERIFY_ROUNDS}"):
             if (found := verifier.frame_around(t, *estimates[t])) is not None:
                 verified[t] = plane.point(found.lat, found.lon)
@@ -278,7 +279,8 @@ def _verified_track(
             for t in range(len(fixes))
         ]
         fixes = smoothed(evidence)
-        verified = _agreeing(fixes, verified, plane.spacing_m)  # the others are tried again around the track
+        outvoted = set(verified) - set(_agreeing(fixes, verified, plane.spacing_m))
+    verified = _agreeing(fixes, verified, plane.spacing_m)
     track = _continuous(fixes, verified, times_s, plane.spacing_m)
     return {
         "fused": plane.to_latlon(track.positions),
