@@ -29,9 +29,9 @@ VERIFY_TOP = 5  # candidates verified per query
 Order = Literal["quick", "retrieval"]  # the order an ordered search verifies candidates in
 # A track's prediction or estimate this sure (95% radius) is verified around, then searched inside: the
 # `PRIOR_CANDIDATES` best-scoring items of its disc (at least `VERIFY_HALF_M` in radius) verified to the
-# first confident one. Off (0): measured with 6 on a generated flight (docs/real-imagery.md), a live track
-# whose prediction had drifted verified a look-alike inside it and stayed there (50 % of frames within 5 m,
-# against 91 % without the search); the recorded pass was unchanged.
+# first confident one. Off (0): measured with 6 on the generated flights (docs/real-imagery.md), it changed
+# no recorded track and no clean live one, but on the flight with strangers' frames the live track verified
+# look-alikes inside its prediction (p95 338 m against 23 m without the search).
 SURE_RADIUS_M = 300.0
 PRIOR_CANDIDATES = 0
 VERIFY_HALF_M = 150.0  # half side of the orthophoto square a frame is verified against, around a position
