@@ -7,6 +7,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import FastAPI
 
+from service.contract import install_contract
 from service.lifecycle import lifespan
 from service.metrics import ServiceMetrics
 from service.middleware import install_middleware
@@ -36,6 +37,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     for module in (queries, tracks, explain, gallery, operations, admin, page):
         app.include_router(module.router)
     app.mount("/static", page.static_files(), name="static")
+    install_contract(app)
     return app
 
 

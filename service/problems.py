@@ -11,9 +11,11 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 log = logging.getLogger("asa.service")
 PROBLEM_TYPE = "application/problem+json"
+HTTP_METHODS = ("DELETE", "GET", "HEAD", "PATCH", "POST", "PUT")
 
 
 class Problem(Exception):
@@ -87,7 +89,22 @@ async def on_http(request: Request, exc: StarletteHTTPException) -> JSONResponse
     """Starlette's own errors (unknown route, wrong method) as problems too."""
     status = exc.status_code
     headers = getattr(exc, "headers", None)
+    if status == 405:  # Starlette names the methods of the first route on the path only
+        headers = {**(headers or {}), "Allow": ", ".join(allowed_methods(request))}
     return problem_response(request, status, reason_phrase(status), str(exc.detail), headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route answers on the request's path (routes asked through Starlette's matching:
+    included routers are not plain route lists)."""
+    return [
+        method
+        for method in HTTP_METHODS
+        if any(
+            route.matches({**request.scope, "method": method})[0] == Match.FULL
+            for route in request.app.routes
+        )
+    ]
 
 
 async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:

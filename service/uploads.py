@@ -8,6 +8,7 @@ from typing import Any
 from fastapi import Request
 from starlette.requests import ClientDisconnect
 
+from service.contract import problems
 from service.images import MEDIA_TYPES
 from service.problems import Problem
 
@@ -23,6 +24,9 @@ IMAGE_BODY = {  # openapi_extra of the upload endpoints: the body is read by ima
         },
     }
 }
+
+
+UPLOAD_PROBLEMS = problems(400, 413, 415)  # not an image, too large, an unsupported type
 
 
 async def read_capped_body(request: Request, limit: int) -> bytes:

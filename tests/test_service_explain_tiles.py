@@ -75,6 +75,8 @@ def test_tiles_in_a_box_list_the_footprints_a_map_view_needs(client):
         client.get("/tiles", params={"bbox": f"{east},{south},{west},{north}"}), 422
     )  # west > east
     assert_problem(client.get("/tiles", params={"bbox": "1,2,3"}), 422)
+    for not_numbers in ("-4,57,.,2", "1.2.3,0,1,1"):  # once a 500: the pattern let them through to float()
+        assert_problem(client.get("/tiles", params={"bbox": not_numbers}), 422)
 
 
 def test_navigate_with_a_georeferenced_tile_gives_its_footprint(client, region, tmp_path):

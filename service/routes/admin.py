@@ -5,11 +5,12 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 
 from service.auth import API_KEY_REQUIRED
+from service.contract import problems
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
 from service.reload import reload_indexes
 from service.schemas import ReloadAnswer
 
-router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[API_KEY_REQUIRED])
+router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
 REFUSAL = {
     "description": "a new build failed a check; the old one is still served",
     "content": {"application/problem+json": {}},

@@ -17,23 +17,24 @@ from PIL import Image
 from index.torch_describer import TorchDescriber
 from model.explain import as_json, explain, panels
 from service.auth import API_KEY_REQUIRED
+from service.contract import problems
 from service.dependencies import LoadedDep, SettingsDep
 from service.problems import Problem
 from service.routes.queries import prepare
-from service.uploads import IMAGE_BODY, image_bytes
+from service.uploads import IMAGE_BODY, UPLOAD_PROBLEMS, image_bytes
 
 PANEL_SIDE = 512  # longest side of each panel of the PNG
 Part = Annotated[str, Query(pattern=r"^(all|[0-9]{1,2})$", description="all, or one part: 0..K-1")]
 Format = Annotated[Literal["png", "json"], Query(description="png: overlays; json: the raw grids")]
 
-router = APIRouter(tags=["explain"], dependencies=[API_KEY_REQUIRED])
+router = APIRouter(tags=["explain"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
 
 
 @router.post(
     "/explain",
     summary="What the model looks at: ASA part heat-maps of an image (PNG or JSON)",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}, "application/json": {}}}},
+    responses={200: {"content": {"image/png": {}, "application/json": {}}}} | UPLOAD_PROBLEMS | problems(501),
     openapi_extra=IMAGE_BODY,
 )
 async def explain_image(

@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse
 
 from index.gallery import GalleryIndex
 from service.auth import API_KEY_REQUIRED
+from service.contract import problems
 from service.dependencies import LoadedDep, SettingsDep
 from service.lifecycle import Loaded
 from service.problems import Problem
@@ -23,9 +24,9 @@ Size = Annotated[
     int | None, Query(ge=16, le=4096, description="longest side in pixels (capped by thumbnail_max)")
 ]
 ItemId = Annotated[int, PathParam(ge=0, lt=2**63, description="gallery item id (the FAISS id)")]
-JPEG = {"response_class": Response, "responses": {200: {"content": {"image/jpeg": {}}}}}
+JPEG = {"response_class": Response, "responses": {200: {"content": {"image/jpeg": {}}}} | problems(404)}
 
-router = APIRouter(tags=["gallery"], dependencies=[API_KEY_REQUIRED])
+router = APIRouter(tags=["gallery"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
 
 
 @router.get("/tiles/{item}", summary="A satellite gallery tile as JPEG", **JPEG)
@@ -55,10 +56,11 @@ async def gallery_image(loaded: Loaded, index: GalleryIndex | None, item: int, s
 
 
 MAX_LISTED = 500
+DEGREES = r"-?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)"  # a decimal number: what float() reads, no exponent
 BBox = Annotated[
     str,
     Query(
-        pattern=r"^-?[0-9.]+,-?[0-9.]+,-?[0-9.]+,-?[0-9.]+$",
+        pattern=rf"^{DEGREES},{DEGREES},{DEGREES},{DEGREES}$",
         description="west,south,east,north in degrees (RFC 7946 order)",
     ),
 ]

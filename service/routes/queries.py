@@ -25,6 +25,7 @@ from locate.refine import VERIFY_TOP, Refinement, refine_candidates
 from locate.verify import query_features, require_opencv
 from service.auth import API_KEY_REQUIRED
 from service.batching import Answer
+from service.contract import problems
 from service.dependencies import LoadedDep, MetricsDep, SettingsDep
 from service.images import decode_upload, decode_upload_pair, signature
 from service.lifecycle import Loaded
@@ -33,7 +34,7 @@ from service.params import Altitude, CameraPose, Heading, Pitch
 from service.problems import Problem
 from service.schemas import FeatureCollection
 from service.settings import ServiceSettings
-from service.uploads import IMAGE_BODY, image_bytes
+from service.uploads import IMAGE_BODY, UPLOAD_PROBLEMS, image_bytes
 
 MAX_TOP_K = 100
 TopK = Annotated[int, Query(ge=1, le=MAX_TOP_K, description="results to return")]
@@ -53,11 +54,12 @@ class GeoJSONResponse(JSONResponse):
     media_type = "application/geo+json"
 
 
-router = APIRouter(tags=["queries"], dependencies=[API_KEY_REQUIRED])
+router = APIRouter(tags=["queries"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
 QUERY_ROUTE = {  # the answer is built as a dict and sent as is; the model documents it
     "response_model": FeatureCollection,
     "response_class": GeoJSONResponse,
     "openapi_extra": IMAGE_BODY,
+    "responses": UPLOAD_PROBLEMS | problems(404, 501),  # 404: no drone index; 501: refine without a matcher
 }
 
 

@@ -20,6 +20,7 @@ from fastapi import Path as PathParam
 from index.errors import FlightRecordError
 from locate.live import LiveFix, LiveTrack
 from service.auth import API_KEY_REQUIRED, CallerDep
+from service.contract import problems
 from service.dependencies import LoadedDep, SettingsDep
 from service.lifecycle import Loaded
 from service.nmea import NmeaFix, sentences
@@ -27,9 +28,10 @@ from service.params import Altitude, CameraPose, Heading, Pitch
 from service.problems import Problem
 from service.routes.queries import GeoJSONResponse, prepare, require_refinement
 from service.tracks import TrackStore
-from service.uploads import IMAGE_BODY, image_bytes
+from service.uploads import IMAGE_BODY, UPLOAD_PROBLEMS, image_bytes
 
-router = APIRouter(tags=["tracks"], dependencies=[API_KEY_REQUIRED])
+router = APIRouter(tags=["tracks"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
+TRACK_PROBLEMS = problems(404, 410)  # no such track (or another caller's); closed or idle too long
 TrackId = Annotated[str, PathParam(min_length=1, max_length=64, description="the id POST /tracks gave")]
 FrameTime = Annotated[
     float | None,
@@ -54,7 +56,7 @@ def store(request: Request) -> TrackStore:
     return request.app.state.tracks
 
 
-@router.post("/tracks", status_code=201, summary="Open a live track")
+@router.post("/tracks", status_code=201, summary="Open a live track", responses=problems(429, 501))
 async def open_track(request: Request, loaded: LoadedDep, caller: CallerDep) -> dict:
     entry = store(request).create(caller, datetime.now(UTC))
     return {"id": entry.id, "created": entry.created.isoformat(), "frames": 0, "links": _links(entry.id)}
@@ -65,6 +67,7 @@ async def open_track(request: Request, loaded: LoadedDep, caller: CallerDep) -> 
     summary="Fold a frame into a live track: the filtered position (GeoJSON Point Feature)",
     response_class=GeoJSONResponse,
     openapi_extra=IMAGE_BODY,
+    responses=UPLOAD_PROBLEMS | TRACK_PROBLEMS,
 )
 async def add_frame(
     request: Request,
@@ -103,7 +106,10 @@ async def add_frame(
 
 
 @router.get(
-    "/tracks/{track_id}", summary="A live track's trajectory (GeoJSON)", response_class=GeoJSONResponse
+    "/tracks/{track_id}",
+    summary="A live track's trajectory (GeoJSON)",
+    response_class=GeoJSONResponse,
+    responses=TRACK_PROBLEMS,
 )
 async def get_track(
     request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId
@@ -127,7 +133,7 @@ async def get_track(
     "/tracks/{track_id}/nmea",
     summary="The latest fix as NMEA 0183 GGA and RMC sentences",
     response_class=Response,
-    responses={200: {"content": {"text/plain": {}}}},
+    responses={200: {"content": {"text/plain": {}}}} | TRACK_PROBLEMS | problems(409),
 )
 async def get_nmea(request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId) -> Response:
     entry = store(request).get(track_id, caller)
@@ -139,7 +145,7 @@ async def get_nmea(request: Request, loaded: LoadedDep, caller: CallerDep, track
     return Response(sentences(latest, previous), media_type="text/plain")
 
 
-@router.delete("/tracks/{track_id}", status_code=204, summary="Close a live track")
+@router.delete("/tracks/{track_id}", status_code=204, summary="Close a live track", responses=TRACK_PROBLEMS)
 async def delete_track(request: Request, loaded: LoadedDep, caller: CallerDep, track_id: TrackId) -> Response:
     store(request).delete(track_id, caller)
     return Response(status_code=204)
