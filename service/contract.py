@@ -36,8 +36,8 @@ KEY_PROBLEMS = (401, 403)  # what a protected operation answers without a valid 
 
 
 def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """A route's `responses` for the problem statuses it can answer."""
-    return {status: _problem_response(status) for status in statuses}
+    """A route's `responses` for the problem statuses it can answer (`contract` gives them their content)."""
+    return {status: {"description": reason_phrase(status)} for status in statuses}
 
 
 def install_contract(app: FastAPI) -> None:
@@ -63,7 +63,7 @@ def contract(schema: dict[str, Any], keys_configured: bool) -> dict[str, Any]:
             if "security" in operation:
                 if keys_configured:
                     for status in KEY_PROBLEMS:
-                        responses.setdefault(str(status), _problem_response(status))
+                        responses.setdefault(str(status), {"description": reason_phrase(status)})
                 else:
                     del operation["security"]
             for status, response in responses.items():
@@ -74,7 +74,3 @@ def contract(schema: dict[str, Any], keys_configured: bool) -> dict[str, Any]:
     for unused in ("HTTPValidationError", "ValidationError"):  # FastAPI's 422 body, replaced above
         schemas.pop(unused, None)
     return schema
-
-
-def _problem_response(status: int) -> dict[str, Any]:
-    return {"description": reason_phrase(status), "content": {PROBLEM_TYPE: {"schema": PROBLEM_REF}}}

@@ -11,10 +11,7 @@ from service.reload import reload_indexes
 from service.schemas import ReloadAnswer
 
 router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[API_KEY_REQUIRED], responses=problems(503))
-REFUSAL = {
-    "description": "a new build failed a check; the old one is still served",
-    "content": {"application/problem+json": {}},
-}
+REFUSAL = {"description": "a new build failed a check; the old one is still served"}  # problem details
 
 
 @router.post(
