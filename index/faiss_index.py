@@ -16,12 +16,19 @@ import numpy as np
 
 from index.errors import IndexConfigError
 from index.store import Recall
+from index.vectors import VectorStore, exact_neighbours
 
 RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
+RECALL_DEPTH = 11  # exact neighbours kept per recall query: its own entry and ten others
 RECALL_TARGET = 0.95  # recall@10 the build tunes nprobe / efSearch to reach
 TRAIN_PER_LIST = 256  # FAISS's own k-means cap (max_points_per_centroid): it subsamples anything beyond
 MIN_TRAIN = 10_000  # for PQ / SQ code books and tiny IVF
 HNSW_DEFAULT_EF = 64
+HNSW_QUANTIZER_FROM = 2**14  # inverted lists from which the coarse quantizer is an HNSW graph
+REDUCED_DIM = 256  # PCA output of the compressed indexes
+MAX_PQ_BYTES = 64  # code size of the compressed indexes: re-ranking makes larger codes buy little
+MAX_TRAIN_BYTES = 4 * 2**30  # a training sample larger than this is cut (float32 in memory during a build)
+RERANK_DEPTH = 128  # candidates a compressed index's search re-ranks by exact distance
 IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
 
@@ -55,20 +62,30 @@ def bytes_per_vector(factory: str, dim: int) -> float:
     return 4 * dim + 8  # IVF...,Flat
 
 
-def pq_subquantizers(dim: int, bytes_available: float) -> int:
-    """The largest PQ M (bytes per code) that divides dim and fits in bytes_available (at least 8)."""
+def pq_subquantizers(dim: int, bytes_available: float, largest: int = 192) -> int:
+    """The largest PQ M (bytes per code, at most `largest`) that divides dim and fits in bytes_available."""
     for m in (192, 128, 96, 64, 48, 32, 24, 16, 12, 8):
-        if dim % m == 0 and m + 8 <= bytes_available:
+        if m <= largest and dim % m == 0 and m + 8 <= bytes_available:
             return m
     raise IndexConfigError(f"no PQ code size fits {bytes_available:.1f} bytes per vector for dimension {dim}")
+
+
+def ivf_lists(count: int) -> str:
+    """The IVF part for N vectors: 4·sqrt(N) lists, found through an HNSW32 graph from 2^14 lists on (a
+    flat quantizer there costs more per query, and per added vector, than the lists it selects)."""
+    nlist = nlist_for(count)
+    return f"IVF{nlist}_HNSW32" if nlist >= HNSW_QUANTIZER_FROM else f"IVF{nlist}"
 
 
 def auto_factory(count: int, dim: int, memory_budget: int) -> str:
     """Index type by gallery size and memory budget, after FAISS's guidelines (notes §6).
 
-    Up to 1e5 vectors: exact Flat. 1e5..1e6: IVF(4√N) with Flat, SQ8 or PQ by budget (the notes allow
-    HNSW32 too; bench_search measured IVF faster at equal recall at 100k and 1M, and HNSW32 at 1M short of
-    recall@10 0.95 at any efSearch). 1e6..1e7: IVF65536_HNSW32 with Flat, SQ8 or PQ. Beyond: OPQ + IVF + PQ.
+    Up to 1e5 vectors: exact Flat. Beyond, IVF(4√N) with Flat lists while the full vectors fit the budget
+    (bench_search measured IVF faster than HNSW32 at equal recall at 100k and 1M, and HNSW32 at 1M short
+    of recall@10 0.95 at any efSearch). When they do not fit: a PCA rotation to 256 dimensions, IVF and
+    PQ codes of at most 64 bytes, re-ranked exactly from the float16 vector store on disk (`index.vectors`):
+    the codes only have to bring the true neighbours into the top candidates, and k-means on 256-d
+    projections trains six times faster than on 1536-d (bench_scale).
     """
     per_vector = memory_budget / max(count, 1)
 
@@ -77,19 +94,21 @@ def auto_factory(count: int, dim: int, memory_budget: int) -> str:
 
     if count <= 100_000 and fits("Flat"):
         return "Flat"
-    if count <= 1_000_000:
-        ivf = f"IVF{nlist_for(count)}"
-        for factory in (f"{ivf},Flat", f"{ivf},SQ8"):
-            if fits(factory):
-                return factory
-        return f"{ivf},PQ{pq_subquantizers(dim, per_vector)}"
-    if count <= 10_000_000:
-        for factory in ("IVF65536_HNSW32,Flat", "IVF65536_HNSW32,SQ8"):
-            if fits(factory):
-                return factory
-        return f"IVF65536_HNSW32,PQ{pq_subquantizers(dim, per_vector)}"
-    m = pq_subquantizers(dim, min(per_vector, 64 + 8))
-    return f"OPQ{m},IVF262144_HNSW32,PQ{m}"
+    lists = ivf_lists(count)
+    if fits(f"{lists},Flat"):
+        return f"{lists},Flat"
+    reduced = min(dim, REDUCED_DIM)
+    m = pq_subquantizers(reduced, per_vector, largest=MAX_PQ_BYTES)
+    return f"PCAR{reduced},{lists},PQ{m}" if reduced < dim else f"{lists},PQ{m}"
+
+
+_EXACT_FACTORY = re.compile(r"(IDMap2?,)?((IVF\d+(_HNSW\d+)?|HNSW\d+)(,Flat)?|Flat)")
+
+
+def keeps_exact_vectors(factory: str) -> bool:
+    """Whether the index stores the vectors as given (Flat, IVF-Flat, HNSW-Flat); other types (PQ, SQ, a
+    transform) keep lossy codes and get the float16 vector store to re-rank and reconstruct from."""
+    return _EXACT_FACTORY.fullmatch(factory.replace(" ", "")) is not None
 
 
 def new_index(factory: str, dim: int) -> faiss.Index:
@@ -114,10 +133,12 @@ def training_size(index: faiss.Index) -> int:
     FAISS asks for 30..256 per list, "more is better"; the top of that range matters when the gallery's
     neighbourhoods are small. Clusters of 20 descriptors at 100k x 1536-d (bench_search data) reach recall@10
     0.83 at nprobe 1 trained on 16k vectors, 0.98 on 40k and 1.00 on all 100k: a cluster with few training
-    members is split between lists by k-means.
+    members is split between lists by k-means. The sample is cut at MAX_TRAIN_BYTES (699k vectors at
+    1536-d: 43 per list at 10M vectors), which the build makes up for by tuning nprobe higher.
     """
     ivf = _ivf(index)
-    return ivf_training_size(ivf.nlist) if ivf is not None else MIN_TRAIN
+    wanted = ivf_training_size(ivf.nlist) if ivf is not None else MIN_TRAIN
+    return min(wanted, max(MIN_TRAIN, MAX_TRAIN_BYTES // (4 * index.d)))
 
 
 def ivf_training_size(nlist: int) -> int:
@@ -231,6 +252,33 @@ def train_index(factory: str, vectors: np.ndarray, seed: int = 0, sample_size: i
     return Trained(index, len(sample))
 
 
+def search_index(
+    index: faiss.Index,
+    queries: np.ndarray,
+    k: int,
+    params: dict[str, int],
+    store: VectorStore | None = None,
+    selector: faiss.IDSelector | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """FAISS search with per-call parameters; with a vector store and params["rerank"] = R, the index's
+    top max(k, R) candidates re-ranked by exact distance (what a compressed index answers)."""
+    depth = params.get("rerank", 0)
+    if depth and store is None:
+        raise IndexConfigError("search parameter rerank needs the index's vector store (compressed indexes)")
+    if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
+        raise IndexConfigError(f"search parameter rerank must be a non-negative integer, got {depth!r}")
+    call = search_parameters(index, {key: v for key, v in params.items() if key != "rerank"}, selector)
+    if not depth:
+        return index.search(queries, k, params=call)
+    _, candidates = index.search(queries, min(max(k, depth), index.ntotal), params=call)
+    return store.rerank(queries, candidates, k)
+
+
+def default_params(index: faiss.Index, store: VectorStore | None) -> dict[str, int]:
+    """Search parameters before tuning: re-ranking whenever there is a vector store."""
+    return {**default_search_params(index), **({"rerank": RERANK_DEPTH} if store is not None else {})}
+
+
 @dataclass(frozen=True)
 class RecallSample:
     """Gallery items used as queries and their exact neighbours, computed once per build."""
@@ -241,47 +289,62 @@ class RecallSample:
 
     @classmethod
     def draw(cls, vectors: np.ndarray, queries: int = RECALL_QUERIES, seed: int = 0) -> RecallSample:
-        rng = np.random.default_rng(seed)
-        chosen = np.sort(rng.choice(len(vectors), min(queries, len(vectors)), replace=False))
+        """From vectors in memory (a streamed build uses `recall_positions` and `exact_neighbours`)."""
+        chosen = recall_positions(len(vectors), queries, seed)
         q = np.ascontiguousarray(vectors[chosen], dtype=np.float32)
-        exact = faiss.IndexFlatL2(vectors.shape[1])
-        exact.add(np.ascontiguousarray(vectors, dtype=np.float32))
-        return cls(chosen, q, exact.search(q, min(11, len(vectors)))[1])
+        rows = np.ascontiguousarray(vectors, dtype=np.float32)
+        return cls(chosen, q, exact_neighbours([(0, rows)], q, min(RECALL_DEPTH, len(vectors))))
 
 
-def measure_recall(index: faiss.Index, sample: RecallSample, params: dict[str, int]) -> Recall:
-    """Recall@1 and @10 of `index` (with `params`) against exact search over the same vectors.
+def recall_positions(count: int, queries: int = RECALL_QUERIES, seed: int = 0) -> np.ndarray:
+    """The gallery positions used as recall queries (sorted, seeded)."""
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(count, min(queries, count), replace=False))
+
+
+def measure_recall(
+    index: faiss.Index, sample: RecallSample, params: dict[str, int], store: VectorStore | None = None
+) -> Recall:
+    """Recall@1 and @10 of `index` (with `params`, re-ranked from `store` if they say so) against exact
+    search over the same vectors.
 
     Queries are gallery items chosen at random; each query's own entry is removed from both result lists,
     so the measure asks "are the nearest *other* items found", not the trivial self-match.
     """
     k = sample.truth.shape[1]
-    _, found = index.search(sample.queries, k, params=search_parameters(index, params))
+    _, found = search_index(index, sample.queries, k, params, store)
     hits1, hits10 = 0.0, 0.0
     for own, t, f in zip(sample.chosen, sample.truth, found, strict=True):
-        t, f = [i for i in t if i != own][:10], [i for i in f if i != own][:10]
+        t, f = [i for i in t if i != own][:10], [i for i in f if i != own and i >= 0][:10]
         if not t:
             continue
         hits1 += float(bool(f) and f[0] == t[0])
         hits10 += len(set(t) & set(f)) / len(t)
     n = len(sample.chosen)
-    method = "gallery items as queries, self excluded"
+    method = "gallery items as queries, self excluded" + (", re-ranked" if params.get("rerank") else "")
     return Recall(at_1=hits1 / n, at_10=hits10 / n, queries=n, method=method)
 
 
 def tune_search_params(
-    index: faiss.Index, vectors: np.ndarray, target: float = RECALL_TARGET
+    index: faiss.Index,
+    sample: RecallSample,
+    target: float = RECALL_TARGET,
+    store: VectorStore | None = None,
 ) -> tuple[dict[str, int], Recall | None]:
-    """The smallest nprobe / efSearch whose measured recall@10 reaches `target` (exact indexes: none)."""
+    """The smallest nprobe / efSearch whose measured recall@10 reaches `target` (exact indexes: none);
+    with a vector store, at RERANK_DEPTH re-ranked candidates."""
+    base = {"rerank": RERANK_DEPTH} if store is not None else {}
     if _ivf(index) is not None:
         key, values = "nprobe", [v for v in IVF_NPROBES if v <= _ivf(index).nlist] or [1]
     elif _hnsw(index) is not None:
         key, values = "efSearch", list(HNSW_EFS)
+    elif store is not None:
+        return base, measure_recall(index, sample, base, store)
     else:
         return {}, None
-    sample, recall = RecallSample.draw(vectors), None
+    recall = None
     for value in values:
-        recall = measure_recall(index, sample, {key: value})
+        recall = measure_recall(index, sample, {key: value, **base}, store)
         if recall.at_10 >= target:
-            return {key: value}, recall
-    return {key: values[-1]}, recall
+            return {key: value, **base}, recall
+    return {key: values[-1], **base}, recall

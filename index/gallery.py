@@ -9,10 +9,11 @@ import faiss
 import numpy as np
 
 from index.errors import IndexConfigError, IndexFormatError
-from index.faiss_index import enable_reconstruction, search_parameters, widest_search_params
+from index.faiss_index import enable_reconstruction, search_index, widest_search_params
 from index.local_features import LocalFeatureStore, open_feature_sets
 from index.records import GalleryRecord
 from index.store import FAISS_FILE, SQLITE_FILE, GalleryTable, Manifest, read_manifest
+from index.vectors import VECTORS_FILE, VectorStore
 
 NEAR_EXACT_LIMIT = 20_000  # allowed ids compared exactly (20k x 1536-d floats = 123 MB at most)
 
@@ -53,8 +54,10 @@ class GalleryIndex:
         index: faiss.Index,
         table: GalleryTable,
         local_features: dict[str, LocalFeatureStore] | None = None,
+        store: VectorStore | None = None,
     ) -> None:
         self.path, self.manifest, self.index, self.table = path, manifest, index, table
+        self.store = store  # full descriptors of a compressed index (`index.vectors`)
         self.local_features = local_features or {}  # by matcher name (`index.local_features`)
 
     @classmethod
@@ -75,13 +78,15 @@ class GalleryIndex:
             raise IndexFormatError(f"{path}: missing {SQLITE_FILE}")
         table = GalleryTable(path / SQLITE_FILE)
         try:
-            _check_consistent(path, manifest, index, table, checkpoint_sha256)
+            store = _open_store(path, manifest)
+            _check_consistent(path, manifest, index, table, checkpoint_sha256, store)
             local_features = open_feature_sets(path, manifest.local_features)
         except IndexFormatError:
             table.close()
             raise
-        enable_reconstruction(index)
-        return cls(path, manifest, index, table, local_features)
+        if store is None:
+            enable_reconstruction(index)  # a direct map: 8 bytes a vector, not needed beside a store
+        return cls(path, manifest, index, table, local_features, store)
 
     @property
     def dim(self) -> int:
@@ -117,8 +122,15 @@ class GalleryIndex:
     ) -> tuple[np.ndarray, np.ndarray]:
         if k == 0:
             return np.zeros((len(queries), 0), np.float32), np.zeros((len(queries), 0), np.int64)
-        call_params = search_parameters(self.index, {**self.manifest.search_params, **params})
-        return self.index.search(queries, k, params=call_params)
+        return search_index(self.index, queries, k, {**self.manifest.search_params, **params}, self.store)
+
+    def vectors(self, ids: np.ndarray) -> np.ndarray:
+        """float32 descriptors of gallery ids: exact from the index or, for a compressed one, from its
+        vector store (float16)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if self.store is not None:
+            return self.store.rows(ids)
+        return np.ascontiguousarray(self.index.reconstruct_batch(ids), dtype=np.float32)
 
     def search_near(self, queries: np.ndarray, k: int, allowed: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Search only the `allowed` ids. Up to NEAR_EXACT_LIMIT of them are compared exactly with their
@@ -129,15 +141,19 @@ class GalleryIndex:
         if k == 0:
             return self._search_all(queries, 0, {})
         if len(allowed_ids) <= NEAR_EXACT_LIMIT:
-            stored = self.index.reconstruct_batch(allowed_ids)
+            stored = self.vectors(allowed_ids)
             distances = (
                 (queries**2).sum(1, keepdims=True) - 2 * queries @ stored.T + (stored**2).sum(1)[None]
             ).clip(min=0)
             order = np.argsort(distances, axis=1, kind="stable")[:, :k]
             return np.take_along_axis(distances, order, axis=1), allowed_ids[order]
         selector = faiss.IDSelectorBatch(allowed_ids)
-        params = search_parameters(self.index, widest_search_params(self.index, k), selector)
-        return self.index.search(queries, k, params=params)
+        params = {**widest_search_params(self.index, k), **self._rerank_params()}
+        return search_index(self.index, queries, k, params, self.store, selector)
+
+    def _rerank_params(self) -> dict[str, int]:
+        depth = self.manifest.search_params.get("rerank")
+        return {"rerank": depth} if depth else {}
 
     def hits(self, distances: np.ndarray, ids: np.ndarray) -> list[list[SearchHit]]:
         """FAISS-style results ([B, k] distances and ids, -1 = none) as ranked hits with their records."""
@@ -165,10 +181,27 @@ def _read_faiss(path: Path, mmap: bool) -> faiss.Index:
         raise IndexFormatError(f"{path}: not a readable FAISS index") from exc
 
 
+def _open_store(path: Path, manifest: Manifest) -> VectorStore | None:
+    if not manifest.vector_store:
+        return None
+    if not (path / VECTORS_FILE).is_file():
+        raise IndexFormatError(f"{path}: missing {VECTORS_FILE} (the manifest names a vector store)")
+    return VectorStore(path / VECTORS_FILE)
+
+
 def _check_consistent(
-    path: Path, manifest: Manifest, index: faiss.Index, table: GalleryTable, checkpoint_sha256: str | None
+    path: Path,
+    manifest: Manifest,
+    index: faiss.Index,
+    table: GalleryTable,
+    checkpoint_sha256: str | None,
+    store: VectorStore | None,
 ) -> None:
     problems = []
+    if store is not None and (len(store), store.dim) != (manifest.count, manifest.dim):
+        problems.append(
+            f"{VECTORS_FILE} holds {len(store)} x {store.dim}, manifest has {manifest.count} x {manifest.dim}"
+        )
     if index.d != manifest.dim:
         problems.append(f"FAISS dimension {index.d} != manifest dim {manifest.dim}")
     if index.ntotal != manifest.count:

@@ -24,12 +24,13 @@ Rules:
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import threading
 import warnings
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,9 @@ _CACHE_SIZE = 8  # open datasets per process and thread
 MAX_WHOLE_SIDE = 8192  # `read_whole`: a tile, not an orthomosaic
 
 
+GEOLOCATE_CHUNK = 65_536  # tiles whose corners are transformed to WGS-84 in one call
+
+
 def plan_tiles(
     path: str | os.PathLike[str],
     tile_size_m: float,
@@ -61,9 +65,19 @@ def plan_tiles(
     max_nodata: float = 0.5,
 ) -> list[GalleryRecord]:
     """Gallery records for the tiles of one raster at each scale (see the module doc for the rules)."""
+    return list(iter_tiles(path, tile_size_m, stride_m, scales, max_nodata))
+
+
+def iter_tiles(
+    path: str | os.PathLike[str],
+    tile_size_m: float,
+    stride_m: float,
+    scales: Sequence[float] = (1.0,),
+    max_nodata: float = 0.5,
+) -> Iterator[GalleryRecord]:
+    """`plan_tiles` produced a chunk at a time: a raster of millions of tiles is never held as records."""
     _check_params(path, tile_size_m, stride_m, scales, max_nodata)
     path = Path(path).resolve()
-    records: list[GalleryRecord] = []
     with _open(path) as src:
         unit = _check_raster(src, path)
         t = src.transform  # ground metres per column and per row step:
@@ -73,18 +87,18 @@ def plan_tiles(
         mask = _planning_mask(src)
         for scale in scales:
             windows = _grid(src, path, tile_size_m * scale, stride_m * scale, col_m, row_m, scale)
-            kept = list(_keep_valid(windows, mask, src.width, src.height, max_nodata))
-            places = _geolocate(src.transform, [w for w, _ in kept], to_wgs84, path)
-            for (window, nodata), (lon, lat, ring) in zip(kept, places, strict=True):
-                extra = {
-                    "crs": crs_name,
-                    "scale": scale,
-                    "tile_size_m": tile_size_m * scale,
-                    "gsd_m": (col_m + row_m) / 2,
-                    "nodata": nodata,
-                }
-                records.append(
-                    GalleryRecord(
+            valid = _keep_valid(windows, mask, src.width, src.height, max_nodata)
+            while kept := list(itertools.islice(valid, GEOLOCATE_CHUNK)):
+                places = _geolocate(src.transform, [w for w, _ in kept], to_wgs84, path)
+                for (window, nodata), (lon, lat, ring) in zip(kept, places, strict=True):
+                    extra = {
+                        "crs": crs_name,
+                        "scale": scale,
+                        "tile_size_m": tile_size_m * scale,
+                        "gsd_m": (col_m + row_m) / 2,
+                        "nodata": nodata,
+                    }
+                    yield GalleryRecord(
                         name=f"{path.stem}@s{scale:g}/r{window.row_off}c{window.col_off}",
                         source="geotiff",
                         path=str(path),
@@ -94,8 +108,6 @@ def plan_tiles(
                         footprint={"type": "Polygon", "coordinates": [ring]},
                         extra=extra,
                     )
-                )
-    return records
 
 
 def read_tile(path: str | os.PathLike[str], window: Window, size: int | None = None) -> Image.Image:
@@ -281,7 +293,7 @@ def _grid(src: Any, path: Path, tile_m: float, stride_m: float, col_m: float, ro
         )
     cols = _offsets(src.width - width, col_step)
     rows = _offsets(src.height - height, row_step)
-    return [Window(c, r, width, height) for r in rows for c in cols]
+    return (Window(c, r, width, height) for r in rows for c in cols)  # lazily: millions of tiles
 
 
 def _round(x: float) -> int:
@@ -309,7 +321,9 @@ def _planning_mask(src: Any) -> np.ndarray | None:
     return src.dataset_mask(out_shape=shape, resampling=Resampling.nearest) > 0
 
 
-def _keep_valid(windows: list[Window], mask: np.ndarray | None, width: int, height: int, max_nodata: float):
+def _keep_valid(
+    windows: Iterable[Window], mask: np.ndarray | None, width: int, height: int, max_nodata: float
+):
     """(window, nodata share) for the windows whose nodata share is at most `max_nodata`."""
     for w in windows:
         if mask is None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from functools import partial
 from pathlib import Path
 
 import faiss
@@ -18,13 +17,24 @@ from pydantic import ValidationError
 from index.errors import IndexFormatError
 from index.gallery import GalleryIndex
 from index.local_features import FeatureSet, store_chunk, write_feature_set
-from index.publish import check_replaceable, publish_index
-from index.store import TRAINED_FILE, Manifest
+from index.publish import check_replaceable, staged_directory, write_index
+from index.store import SQLITE_FILE, TRAINED_FILE, Manifest, write_gallery
+from index.vectors import STORE_DTYPE, VECTORS_FILE, VectorWriter
 from index.vlad import store_gallery_vlads
 from model.config import ModelConfig
 
 # Manifest fields that must agree for shards to be one index.
-MUST_MATCH = ("view", "checkpoint_sha256", "model", "flip", "dim", "metric", "factory", "trained_sha256")
+MUST_MATCH = (
+    "view",
+    "checkpoint_sha256",
+    "model",
+    "flip",
+    "dim",
+    "metric",
+    "factory",
+    "trained_sha256",
+    "vector_store",
+)
 
 
 def check_compatible(shards: list[GalleryIndex]) -> None:
@@ -98,6 +108,15 @@ def _join_feature_sets(shards: list[GalleryIndex], staging: Path) -> list[Featur
     return joined
 
 
+def _join_vector_stores(shards: list[GalleryIndex], path: Path) -> None:
+    """The shards' vector stores one after the other (their ids are renumbered the same way)."""
+    writer = VectorWriter(path, sum(len(s) for s in shards), shards[0].dim)
+    for shard in shards:
+        for _, rows in shard.store.chunks():
+            writer.append(rows.astype(STORE_DTYPE))
+    writer.close()
+
+
 def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
     if len(shard_paths) < 2:
         raise IndexFormatError("merge needs at least two index directories")
@@ -126,10 +145,12 @@ def merge_indexes(out: str | Path, shard_paths: list[str | Path]) -> Manifest:
         )
         trained_file = shards[0].path / TRAINED_FILE  # the shards share it: check_compatible
         trained = trained_file.read_bytes() if trained_file.is_file() else None
-        records = (r for s in shards for r in s.table.all_records())
-        return publish_index(
-            out, merged, records, manifest, started, trained, partial(_join_feature_sets, shards)
-        )
+        with staged_directory(out) as staging:
+            write_gallery(staging / SQLITE_FILE, (r for s in shards for r in s.table.all_records()))
+            if first.vector_store:
+                _join_vector_stores(shards, staging / VECTORS_FILE)
+            manifest = manifest.model_copy(update={"local_features": _join_feature_sets(shards, staging)})
+            return write_index(staging, merged, manifest, started, trained)
     finally:
         for shard in shards:
             shard.close()

@@ -100,6 +100,17 @@ def staged_directory(target: Path) -> Iterator[Path]:
         raise
 
 
+def write_index(
+    staging: Path, index: faiss.Index, manifest: Manifest, started: float, trained: bytes | None = None
+) -> Manifest:
+    """The FAISS index, the trained quantizer if any, and the manifest last, into a staging directory that
+    already holds the gallery table (and the vector store, if any); returns the stamped manifest."""
+    faiss.write_index(index, str(staging / FAISS_FILE))
+    if trained is not None:
+        (staging / TRAINED_FILE).write_bytes(trained)
+    return write_manifest(staging, manifest, started)
+
+
 def publish_index(
     out: Path,
     index: faiss.Index,
@@ -109,14 +120,11 @@ def publish_index(
     trained: bytes | None = None,
     local_features: Callable[[Path], list[FeatureSet]] | None = None,
 ) -> Manifest:
-    """Write a whole index (FAISS file, trained quantizer if any, gallery table, the manifest last) and
+    """Write a whole index (gallery table, FAISS file, trained quantizer if any, the manifest last) and
     publish it as `out`; returns the manifest stamped with the build time since `started`.
     `local_features` writes feature sets into the staging directory and returns their manifest entries."""
     with staged_directory(out) as staging:
-        faiss.write_index(index, str(staging / FAISS_FILE))
-        if trained is not None:
-            (staging / TRAINED_FILE).write_bytes(trained)
         write_gallery(staging / SQLITE_FILE, records)
         if local_features is not None:
             manifest = manifest.model_copy(update={"local_features": local_features(staging)})
-        return write_manifest(staging, manifest, started)
+        return write_index(staging, index, manifest, started, trained)

@@ -4,9 +4,10 @@ one function that loads an item's pixels at the model's input size (the build)."
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 from PIL import Image
 
@@ -92,6 +93,14 @@ class GeoTiffOptions:
     max_nodata: float = 0.5
 
 
+class RecordSource(Protocol):
+    """What a build indexes: its records in order, and a line per source for the manifest."""
+
+    def iter_records(self) -> Iterator[GalleryRecord]: ...
+
+    def describe(self) -> list[str]: ...
+
+
 @dataclass
 class Sources:
     """What `asa-index build` was asked to index, in order: image folders, GeoTIFFs, flight folders."""
@@ -108,10 +117,11 @@ class Sources:
             + [f"flights:{path}" for path in self.flights]
         )
 
-    def records(self) -> list[GalleryRecord]:
-        out: list[GalleryRecord] = []
+    def iter_records(self) -> Iterator[GalleryRecord]:
+        """The records of every source in order, produced as they are read (a raster's tiles by the
+        chunk), so that a build never holds them all."""
         for folder, table in self.images:
-            out += image_folder_records(folder, table)
+            yield from image_folder_records(folder, table)
         if self.geotiffs:
             if self.geotiff_options is None:
                 raise SourceError("GeoTIFF sources need --tile-size-m (and --stride-m)")
@@ -119,15 +129,12 @@ class Sources:
 
             o = self.geotiff_options
             for path in self.geotiffs:
-                out += plan_tiles(path, o.tile_size_m, o.stride_m, o.scales, o.max_nodata)
+                yield from plan_tiles(path, o.tile_size_m, o.stride_m, o.scales, o.max_nodata)
         if self.flights:
             from index.flights import read_flight
 
             for folder in self.flights:
-                out += read_flight(folder)
-        if not out:
-            raise SourceError("the sources hold no gallery items")
-        return out
+                yield from read_flight(folder)
 
 
 def load_item_image(record: GalleryRecord, size: int | None = None) -> Image.Image:

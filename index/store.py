@@ -63,6 +63,7 @@ class Manifest(BaseModel):
     trained_sha256: str | None = None
     train_vectors: int | None = None  # gallery vectors the trained types learnt their quantizer from
     recall: Recall | None = None
+    vector_store: bool = False  # `index.vectors`: float16 descriptors to re-rank with (compressed types)
     built_at: str
     build_seconds: float
     sources: list[str]
@@ -194,6 +195,7 @@ def write_gallery(path: Path, records: Iterable[GalleryRecord], first_id: int = 
     """Create `gallery.sqlite` with rows first_id, first_id + 1, ...; returns the number of rows."""
     connection = sqlite3.connect(path)
     try:
+        connection.execute("PRAGMA journal_mode=OFF")  # a new file: a failed write leaves it unpublished
         connection.executescript(_SCHEMA)
         count = append_gallery(connection, records, first_id)
         connection.commit()
@@ -202,7 +204,11 @@ def write_gallery(path: Path, records: Iterable[GalleryRecord], first_id: int = 
     return count
 
 
-def append_gallery(connection: sqlite3.Connection, records: Iterable[GalleryRecord], first_id: int) -> int:
+def append_gallery(
+    connection: sqlite3.Connection, records: Iterable[GalleryRecord], first_id: int, chunk: int = 10_000
+) -> int:
+    """Insert `records` as rows first_id, first_id + 1, ... in chunks (a gallery of millions is streamed,
+    never held); returns the number of rows."""
     count = 0
     rows, boxes = [], []
     for count, record in enumerate(records, start=1):
@@ -211,9 +217,16 @@ def append_gallery(connection: sqlite3.Connection, records: Iterable[GalleryReco
         box = _bbox(record)
         if box is not None:
             boxes.append((row_id, *box))
+        if len(rows) == chunk:
+            _insert(connection, rows, boxes)
+            rows, boxes = [], []
+    _insert(connection, rows, boxes)
+    return count
+
+
+def _insert(connection: sqlite3.Connection, rows: list[tuple], boxes: list[tuple]) -> None:
     connection.executemany(f"INSERT INTO items VALUES ({', '.join('?' * len(_COLUMNS))})", rows)
     connection.executemany("INSERT INTO items_rtree VALUES (?, ?, ?, ?, ?)", boxes)
-    return count
 
 
 def record_from_row(row: sqlite3.Row | Sequence) -> tuple[int, GalleryRecord]:

@@ -42,7 +42,7 @@ class GalleryStates:
         if not len(ids):
             raise IndexConfigError("no gallery item has a position: nothing to track over")
         latlon = np.array([[records[i].lat, records[i].lon] for i in ids])
-        vectors = np.ascontiguousarray(index.index.reconstruct_batch(ids), dtype=np.float32)
+        vectors = index.vectors(ids)
         return cls(ids, latlon, vectors, {int(i): records[int(i)] for i in ids}, index.local_features)
 
     def __len__(self) -> int:

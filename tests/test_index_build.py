@@ -20,6 +20,7 @@ from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.plan import plan_hash, work_directory
+from index.build.spool import spool_records
 from index.build.runner import build_index
 from index.cli.index import main as index_main
 from index.gallery import GalleryIndex
@@ -56,7 +57,7 @@ def test_rebuild_replaces_and_failed_build_keeps_old(synth, satellite_index, tmp
     def fail(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(publish_module, "write_gallery", fail)
+    monkeypatch.setattr(publish_module, "write_manifest", fail)  # the last file of a new index
     with pytest.raises(RuntimeError, match="disk full"):
         build(out, gallery_sources(synth, "drone"), view="drone")
     old = GalleryIndex.open(out)
@@ -64,7 +65,7 @@ def test_rebuild_replaces_and_failed_build_keeps_old(synth, satellite_index, tmp
     monkeypatch.undo()
     build(out, gallery_sources(synth, "drone"), view="drone")
     assert GalleryIndex.open(out).manifest.view == "drone"
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging or work dirs left
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging, work or spool left
 
 
 def cli_build(out: Path, gallery: Path, geotags: Path, *extra: str) -> list[str]:
@@ -136,7 +137,8 @@ RESUME_OPTIONS = BuildOptions(view="drone", workers=0, batch_size=2, partition_s
 def plant_finished_partition(out: Path, sources: Sources) -> None:
     """A "finished" partition 0 (vectors all 7.0, recognisable) in the work folder of building `out`."""
     describer = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
-    work = work_directory(out.resolve(), plan_hash(sources.records(), describer, RESUME_OPTIONS))
+    _, digest = spool_records(sources.iter_records(), out.parent / "spooled.sqlite")
+    work = work_directory(out.resolve(), plan_hash(digest, describer, RESUME_OPTIONS))
     work.mkdir(parents=True)
     marker = np.full((4, 1536), 7.0, dtype=np.float32)
     np.savez(work / "part-000000.npz", vectors=marker, positions=np.arange(4), ok=np.ones(4, bool))
@@ -155,7 +157,7 @@ def test_resume_re_embeds_a_file_rewritten_under_its_old_name(synth, tmp_path):
     shutil.copytree(synth, copy)
     sources = gallery_sources(copy, "drone")
     plant_finished_partition(tmp_path / "out", sources)  # as if embedded from the old file
-    rewritten = Path(sources.records()[0].path)
+    rewritten = Path(next(sources.iter_records()).path)
     Image.open(rewritten).rotate(90).save(rewritten, format="JPEG")  # same name, new pixels
     os.utime(rewritten, ns=(1, 1))  # a distinct mtime even on a coarse-timestamp filesystem
     build_index(tmp_path / "out", sources, DEMO_CHECKPOINT, RESUME_OPTIONS, device="cpu", progress=False)

@@ -42,11 +42,11 @@ def test_parse_memory():
         (50_000, "4G", "Flat"),
         (500_000, "8G", f"IVF{nlist_for(500_000)},Flat"),
         (500_000, "2.9G", f"IVF{nlist_for(500_000)},Flat"),  # 6.2 KB/vector fits
-        (500_000, "2.8G", f"IVF{nlist_for(500_000)},SQ8"),
-        (500_000, "1G", f"IVF{nlist_for(500_000)},SQ8"),
-        (500_000, "100M", f"IVF{nlist_for(500_000)},PQ192"),
-        (5_000_000, "4G", "IVF65536_HNSW32,PQ192"),  # the largest code that fits
-        (50_000_000, "4G", "OPQ64,IVF262144_HNSW32,PQ64"),
+        (500_000, "2.8G", f"PCAR256,IVF{nlist_for(500_000)},PQ64"),  # re-ranked from the vector store
+        (500_000, "20M", f"PCAR256,IVF{nlist_for(500_000)},PQ32"),  # the largest code that fits
+        (1_000_000, "4G", "PCAR256,IVF4096,PQ64"),
+        (10_000_000, "4G", "PCAR256,IVF16384_HNSW32,PQ64"),  # an HNSW quantizer from 2^14 lists
+        (10_000_000, "80G", "IVF16384_HNSW32,Flat"),
     ],
 )
 def test_auto_factory_by_size_and_budget(count, budget, expected):
@@ -55,7 +55,7 @@ def test_auto_factory_by_size_and_budget(count, budget, expected):
 
 def test_auto_factory_refuses_an_impossible_budget():
     with pytest.raises(IndexConfigError, match="no PQ code size fits"):
-        auto_factory(500_000, 1536, parse_memory("1M"))
+        auto_factory(500_000, 1536, parse_memory("5M"))
 
 
 def test_nlist_rule():
@@ -113,7 +113,7 @@ def test_tuning_reaches_the_recall_target():
     for factory, key in (("IVF32,Flat", "nprobe"), ("HNSW16,Flat", "efSearch")):
         trained = train_index(factory, vectors).index
         trained.add(vectors)
-        params, recall = tune_search_params(trained, vectors, target=0.95)
+        params, recall = tune_search_params(trained, RecallSample.draw(vectors), target=0.95)
         assert set(params) == {key} and recall.at_10 >= 0.95
         again = measure_recall(trained, RecallSample.draw(vectors), params)
         assert again.at_10 == pytest.approx(recall.at_10)

@@ -48,7 +48,7 @@ def test_failed_merge_keeps_the_old_index_and_no_staging(synth, satellite_index,
     def fail(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(publish_module, "write_gallery", fail)
+    monkeypatch.setattr(publish_module, "write_manifest", fail)  # the last file of a new index
     with pytest.raises(OSError, match="disk full"):
         merge_indexes(out, [satellite_index, tmp_path / "shard"])
     assert len(GalleryIndex.open(out)) == len(GalleryIndex.open(satellite_index))

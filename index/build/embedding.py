@@ -1,5 +1,6 @@
 """Embedding a build's partitions: this rank's unfinished ones, each saved to the work folder as soon as it is
-complete (a partition file is complete or absent), then all of them read back in record order on rank 0."""
+complete (a partition file is complete or absent), then read back in record order on rank 0, a partition at
+a time (`PartitionFiles`)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from index.build.plan import BuildRun, Partitions
-from index.errors import SourceError
-from index.records import GalleryRecord
+from index.build.spool import RecordSpool
 from index.sources import load_item_image
 from model.images import DECODE_ERRORS
 from model.runtime import worker_init_for
@@ -26,7 +26,7 @@ Chunk = tuple[np.ndarray, np.ndarray, np.ndarray]  # descriptors, record positio
 class ItemImages(Dataset):
     """(normalised image tensor, record position, ok). An unreadable item yields ok=False, not a crash."""
 
-    def __init__(self, records: list[GalleryRecord], transform: EvalTransform) -> None:
+    def __init__(self, records: RecordSpool, transform: EvalTransform) -> None:
         self.records, self.size, self.transform = records, transform.size, transform  # the model's input
 
     def __len__(self) -> int:
@@ -101,36 +101,43 @@ def embed_partitions(run: BuildRun) -> None:
         bar.update(len(positions))
         done = sum(len(chunk[1]) for chunk in pending[p])
         if done == len(partitions.positions(p)):
-            _save_partition(run.work, p, pending.pop(p))
+            _save_chunks(run, p, pending.pop(p))
     bar.close()
 
 
-def _save_partition(work: Path, p: int, chunks: list[Chunk]) -> None:
-    vectors, positions, ok = (np.concatenate(parts) for parts in zip(*chunks, strict=True))
-    tmp = work / f".part-{p:06d}.{os.getpid()}.npz"
-    np.savez(tmp, vectors=vectors.astype(np.float32), positions=positions, ok=ok)
-    tmp.replace(_partition_file(work, p))  # a partition file is complete or absent
+def save_partition(run: BuildRun, p: int, vectors: np.ndarray, positions: np.ndarray, ok: np.ndarray) -> None:
+    """A partition's descriptors, at the run's partition precision; the file is complete or absent."""
+    tmp = run.work / f".part-{p:06d}.{os.getpid()}.npz"
+    np.savez(tmp, vectors=vectors.astype(run.partition_dtype), positions=positions, ok=ok)
+    tmp.replace(_partition_file(run.work, p))
 
 
-def load_partitions(work: Path, partitions: Partitions) -> tuple[np.ndarray, np.ndarray]:
-    """All descriptors [count, dim] in record order and the ok mask."""
-    vectors, ok = [], []
-    for p in range(len(partitions)):
-        with np.load(_partition_file(work, p)) as data:
-            if not np.array_equal(data["positions"], np.asarray(partitions.positions(p))):
-                raise RuntimeError(f"{_partition_file(work, p)}: positions do not match the plan")
-            vectors.append(data["vectors"])
-            ok.append(data["ok"])
-    return np.concatenate(vectors), np.concatenate(ok).astype(bool)
+def _save_chunks(run: BuildRun, p: int, chunks: list[Chunk]) -> None:
+    save_partition(run, p, *(np.concatenate(parts) for parts in zip(*chunks, strict=True)))
 
 
-def readable_items(run: BuildRun) -> tuple[list[GalleryRecord], np.ndarray]:
-    """The records whose images could be read and their descriptors; the others are reported, left out."""
-    vectors, ok = load_partitions(run.work, run.partitions)
-    skipped = [r.path for r, good in zip(run.records, ok, strict=True) if not good]
-    if skipped:
-        print(f"asa-index: {len(skipped)} unreadable item(s) left out, e.g. {skipped[:3]}", file=sys.stderr)
-    kept = [r for r, good in zip(run.records, ok, strict=True) if good]
-    if not kept:
-        raise SourceError(f"none of the {len(run.records)} gallery items could be read")
-    return kept, vectors[ok]
+class PartitionFiles:
+    """A finished embedding read back, a partition at a time, in record order (rank 0)."""
+
+    def __init__(self, run: BuildRun) -> None:
+        self.work, self.partitions = run.work, run.partitions
+
+    def _open(self, p: int):
+        data = np.load(_partition_file(self.work, p))
+        if not np.array_equal(data["positions"], np.asarray(self.partitions.positions(p))):
+            raise RuntimeError(f"{_partition_file(self.work, p)}: positions do not match the plan")
+        return data
+
+    def ok(self) -> np.ndarray:
+        """[count] bool: which records could be read (only the small `ok` arrays are loaded)."""
+        return np.concatenate([self._open(p)["ok"] for p in range(len(self.partitions))]).astype(bool)
+
+    def kept(self) -> Iterator[tuple[int, np.ndarray]]:
+        """(first kept id, float32 descriptors) of each partition's readable items; kept ids count
+        readable items only, as the published index numbers them."""
+        first = 0
+        for p in range(len(self.partitions)):
+            with self._open(p) as data:
+                rows = np.ascontiguousarray(data["vectors"][data["ok"].astype(bool)], dtype=np.float32)
+            yield first, rows
+            first += len(rows)

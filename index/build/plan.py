@@ -8,17 +8,20 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from index.build.options import BuildOptions
-from index.errors import IndexFormatError
-from index.faiss_index import auto_factory, check_sample_size, new_index
+from index.build.spool import RecordSpool, spool_records
+from index.errors import IndexFormatError, SourceError
+from index.faiss_index import auto_factory, check_sample_size, keeps_exact_vectors, new_index
 from index.publish import check_replaceable
-from index.records import GalleryRecord
-from index.sources import Sources
+from index.sources import RecordSource
 from index.store import TRAINED_FILE, read_manifest
 from index.torch_describer import TorchDescriber
+from index.vectors import STORE_DTYPE
 from model.runtime import Processes
 
 
@@ -41,7 +44,7 @@ class BuildRun:
     """One build as every stage sees it: what is embedded, by which model and process, and where to."""
 
     out: Path  # the index directory to publish
-    records: list[GalleryRecord]
+    records: RecordSpool
     describer: TorchDescriber
     options: BuildOptions  # with "auto" resolved to a factory string
     work: Path  # the embedded partitions, kept until the index is published
@@ -54,10 +57,20 @@ class BuildRun:
     def partitions(self) -> Partitions:
         return Partitions(len(self.records), self.options.partition_size)
 
+    @property
+    def partition_dtype(self) -> type[np.floating]:
+        return partition_dtype(self.options.factory)
+
+
+def partition_dtype(factory: str) -> type[np.floating]:
+    """What partitions hold: float32, or for a compressed index the float16 of its vector store (the
+    codes lose far more, and a 10M-item build's partitions fit the disk at half the size)."""
+    return np.float32 if keeps_exact_vectors(factory) else STORE_DTYPE
+
 
 def plan_build(
     out: Path,
-    sources: Sources,
+    sources: RecordSource,
     checkpoint: str | Path,
     options: BuildOptions,
     processes: Processes,
@@ -65,15 +78,25 @@ def plan_build(
     progress: bool,
     started: float,
 ) -> BuildRun:
-    """The run, with all that can be checked before embedding checked, and its work folder created."""
+    """The run, with all that can be checked before embedding checked, and its work folder created with
+    the records spooled into it."""
     check_replaceable(out)  # before any work: never embed for minutes, then refuse
     describer = TorchDescriber.from_checkpoint(checkpoint, processes.device)
     if options.trained_from is not None:
         check_trained_from(options.trained_from, describer)
-    records = sources.records()
-    options = _resolve_factory(options, len(records), describer.dim)
-    work = work_directory(out, plan_hash(records, describer, options))
-    work.mkdir(parents=True, exist_ok=True)
+    spooling = out.parent / f".{out.name}.records-{os.getpid()}.sqlite"
+    try:
+        count, records_digest = spool_records(sources.iter_records(), spooling)
+        if count == 0:
+            raise SourceError("the sources hold no gallery items")
+        options = _resolve_factory(options, count, describer.dim)
+        work = work_directory(out, plan_hash(records_digest, describer, options))
+        work.mkdir(parents=True, exist_ok=True)
+        spool = work / f"records.{processes.rank}.sqlite"
+        spooling.replace(spool)
+    finally:
+        spooling.unlink(missing_ok=True)
+    records = RecordSpool(spool, count)
     return BuildRun(out, records, describer, options, work, processes, sources.describe(), progress, started)
 
 
@@ -97,34 +120,19 @@ def check_trained_from(source: Path, describer: TorchDescriber) -> None:
         raise IndexFormatError(f"--trained-from {source}: built with another checkpoint or dimension")
 
 
-def plan_hash(records: list[GalleryRecord], describer: TorchDescriber, options: BuildOptions) -> str:
-    """Identifies the work: same records (files unchanged), checkpoint, preprocessing and partitioning ->
-    same partitions. A file rewritten under its old name changes the plan: no stale partition is reused."""
-    digest = hashlib.sha256()
+def plan_hash(records_digest: str, describer: TorchDescriber, options: BuildOptions) -> str:
+    """Identifies the work: same records (`spool_records`' digest), checkpoint, preprocessing, partitioning
+    and partition precision -> same partitions."""
     header = [
         describer.checkpoint_sha256,
         describer.flip,
         describer.config.img_size,
         options.partition_size,
         options.batch_size,
+        np.dtype(partition_dtype(options.factory)).name,
+        records_digest,
     ]
-    digest.update(json.dumps(header).encode())
-    versions: dict[str, list[int] | None] = {}  # a raster's many tiles share one stat
-    for r in records:
-        if r.path not in versions:
-            versions[r.path] = _file_version(r.path)
-        window = asdict(r.window) if r.window else None
-        digest.update(json.dumps([r.path, window, versions[r.path]]).encode())
-    return digest.hexdigest()
-
-
-def _file_version(path: str) -> list[int] | None:
-    """Size and modification time in ns; None for a missing file (its item is then reported unreadable)."""
-    try:
-        stat = os.stat(path)
-    except OSError:
-        return None
-    return [stat.st_size, stat.st_mtime_ns]
+    return hashlib.sha256(json.dumps(header).encode()).hexdigest()
 
 
 def work_directory(out: Path, plan: str) -> Path:

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from index.build.assemble import assemble_index
-from index.build.embedding import embed_partitions, readable_items
+from index.build.embedding import embed_partitions
 from index.build.options import BuildOptions
 from index.build.plan import BuildRun, plan_build
 from index.sources import Sources
@@ -37,10 +37,16 @@ def build_index(
 
 def _embed_and_assemble(run: BuildRun) -> Manifest | None:
     embed_partitions(run)
+    return finish_build(run)
+
+
+def finish_build(run: BuildRun) -> Manifest | None:
+    """Once this rank's partitions are saved: rank 0 assembles and publishes the index, then drops the
+    work folder. Also the entry of builds whose partitions come from elsewhere (bench_scale)."""
     run.processes.barrier()  # every partition saved before rank 0 reads them back
     if not run.processes.is_main:
         return None
-    records, vectors = readable_items(run)
-    manifest = assemble_index(run, records, vectors)
+    manifest = assemble_index(run)
+    run.records.close()
     shutil.rmtree(run.work, ignore_errors=True)
     return manifest

@@ -1,0 +1,346 @@
+"""A gallery of millions on one machine: `asa-index build`'s streaming path at N vectors, then serving it.
+
+Data. Real descriptors of a large generated world are the base: the demo model's descriptors of every 140 m
+tile at a 35 m stride of an `asa-synth --export-world` orthomosaic (`--make-base INDEX`, from an index built
+of it: 13,225 tiles of a 4.2 km city). Item i of the generated gallery is tile i % B of replica i // B:
+
+    x = normalize(b + eps * U_r (V_r^T b))    U_r, V_r: [dim, RANK] Gaussian / sqrt(dim), seeded by replica
+
+a low-rank linear distortion, different per replica. It keeps each replica's neighbourhoods as the real
+tiles have them (overlapping tiles stay near, look-alikes stay alike) while replicas are other places with
+the same kind of content; eps is set so that a tile and its counterpart in another replica are about as far
+apart as a tile and its 10th nearest real neighbour (`calibrate_eps`), i.e. the other replicas are
+look-alikes, not copies. Replicas are laid out side by side on the ground, so positions (and `--near`)
+stay coherent with descriptors. Queries are gallery items moved by isotropic noise of the same size, never
+gallery members.
+
+Build: the records and descriptors go through `index.build` as `asa-index build --auto` runs it (plan, record
+spool, partitions, streamed assembly); only the embedding is replaced by the generator, partition by
+partition, so a killed run resumes. The partitions are deleted after publishing.
+
+Measures, each index opened in a fresh process as the server opens it (memory-mapped): resident set after
+the queries (all of it, and its anonymous part: the rest are clean file pages the kernel can drop), query
+latency p50 / p99 through `GalleryIndex.search` (k = 10, the records read from SQLite as the service
+does) at batch 1 and 16, recall@10 of the fresh queries against exact search over the stored vectors, build
+peak RSS (the build process's high-water mark), build seconds and throughput, index bytes per vector.
+
+Usage:
+  python bench/bench_scale.py --make-base data/scale/world-index --base data/scale/base.npz
+  python bench/bench_scale.py --vectors 1000000 --out data/scale/1m --json bench/results/scale-1m.json
+  python bench/bench_scale.py --vectors 10000000 --out data/scale/10m --compare data/scale/1m \\
+      --json bench/results/scale-10m.json
+Re-running a killed build resumes it; an index already built is only measured (--rebuild to build anew).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from common import machine, proc_memory_mb, report
+
+from index.build.embedding import save_partition, unfinished_partitions
+from index.build.options import BuildOptions
+from index.build.plan import plan_build
+from index.build.runner import finish_build
+from index.gallery import GalleryIndex
+from index.records import GalleryRecord
+from index.store import FAISS_FILE
+from index.vectors import ExactNeighbours
+from model.runtime import start_processes
+
+CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "demo-synth.safetensors"
+RANK = 32  # of each replica's distortion
+M_PER_DEG = 111_320.0
+ORIGIN = (37.0, 32.0)  # lat, lon of the first replica's south-west corner
+TILE_M = 140.0
+K = 10
+
+
+@dataclass(frozen=True)
+class Base:
+    vectors: np.ndarray  # [B, dim] float32 unit descriptors of the real tiles
+    east_north: np.ndarray  # [B, 2] metres from the world's south-west corner
+    extent_m: float  # side of the square the world covers
+    source: str
+
+    @classmethod
+    def load(cls, path: Path) -> Base:
+        with np.load(path) as data:
+            return cls(data["vectors"], data["east_north"], float(data["extent_m"]), str(data["source"]))
+
+
+def make_base(index_dir: Path, out: Path) -> None:
+    """The base from an index of a generated world (its vectors and tile centres)."""
+    index = GalleryIndex.open(index_dir, mmap=False)
+    vectors = index.vectors(np.arange(len(index)))
+    records = index.table.records(list(range(len(index))))
+    latlon = np.array([[records[i].lat, records[i].lon] for i in range(len(index))])
+    lat0 = latlon[:, 0].min()
+    east = (latlon[:, 1] - latlon[:, 1].min()) * M_PER_DEG * math.cos(math.radians(lat0))
+    north = (latlon[:, 0] - lat0) * M_PER_DEG
+    extent = float(max(east.max(), north.max()) + TILE_M)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        out, vectors=vectors, east_north=np.stack([east, north], 1), extent_m=extent, source=str(index_dir)
+    )
+    print(f"base: {len(vectors)} descriptors of {index_dir}, {extent:.0f} m across -> {out}")
+
+
+def distortion(replica: int, dim: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng([seed, replica])
+    u = rng.standard_normal((dim, RANK), dtype=np.float32) / math.sqrt(dim)
+    v = rng.standard_normal((dim, RANK), dtype=np.float32) / math.sqrt(dim)
+    return u, v
+
+
+def distort(base: np.ndarray, replica: int, eps: float, seed: int) -> np.ndarray:
+    if replica == 0:
+        return base.copy()
+    u, v = distortion(replica, base.shape[1], seed)
+    x = base + eps * math.sqrt(base.shape[1] / RANK) * (base @ v) @ u.T
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def calibrate_eps(base: np.ndarray, seed: int) -> float:
+    """eps at which a tile's counterpart in replica 1 is as far as its 10th nearest real neighbour
+    (medians over 500 tiles)."""
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(len(base), min(500, len(base)), replace=False))
+    tenth = np.sqrt(np.median(exact_distances(base, base[chosen], K + 1)[:, K]))
+    lo, hi = 0.0, 4.0
+    for _ in range(30):
+        eps = (lo + hi) / 2
+        moved = distort(base[chosen], 1, eps, seed)
+        gap = np.median(np.linalg.norm(moved - base[chosen], axis=1))
+        lo, hi = (eps, hi) if gap < tenth else (lo, eps)
+    return (lo + hi) / 2
+
+
+def exact_distances(rows: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    d = (queries**2).sum(1, keepdims=True) - 2 * queries @ rows.T + (rows**2).sum(1)[None]
+    return np.sort(np.partition(d, k - 1, axis=1)[:, :k], axis=1).clip(min=0)
+
+
+class GeneratedGallery:
+    """`count` items generated from a base: records (positions on the ground) and descriptors, both a
+    function of the item number, so any partition can be made (or remade) alone."""
+
+    def __init__(self, base: Base, count: int, seed: int = 0) -> None:
+        self.base, self.count, self.seed = base, count, seed
+        self.eps = calibrate_eps(base.vectors, seed)
+        self.replicas = -(-count // len(base.vectors))
+        self.columns = math.ceil(math.sqrt(self.replicas))
+
+    def describe(self) -> list[str]:
+        return [f"generated:{self.count} from {self.base.source} (eps {self.eps:.3f}, seed {self.seed})"]
+
+    def descriptors(self, positions: range) -> np.ndarray:
+        items = np.arange(positions.start, positions.stop)
+        out = np.empty((len(items), self.base.vectors.shape[1]), np.float32)
+        replicas = items // len(self.base.vectors)
+        for r in np.unique(replicas):
+            at = replicas == r
+            out[at] = distort(
+                self.base.vectors[items[at] % len(self.base.vectors)], int(r), self.eps, self.seed
+            )
+        return out
+
+    def iter_records(self) -> Iterator[GalleryRecord]:
+        half = TILE_M / 2
+        lat0, lon0 = ORIGIN
+        per_lon = M_PER_DEG * math.cos(math.radians(lat0))
+        for i in range(self.count):
+            replica, tile = divmod(i, len(self.base.vectors))
+            row, col = divmod(replica, self.columns)
+            east = col * self.base.extent_m + self.base.east_north[tile, 0]
+            north = row * self.base.extent_m + self.base.east_north[tile, 1]
+            lat, lon = lat0 + north / M_PER_DEG, lon0 + east / per_lon
+            dlat, dlon = half / M_PER_DEG, half / per_lon
+            ring = [
+                [lon - dlon, lat - dlat],
+                [lon + dlon, lat - dlat],
+                [lon + dlon, lat + dlat],
+                [lon - dlon, lat + dlat],
+            ]
+            yield GalleryRecord(
+                name=f"r{replica}/t{tile}",
+                source="images",
+                path=f"generated/{replica}",
+                lat=lat,
+                lon=lon,
+                footprint={"type": "Polygon", "coordinates": [ring + ring[:1]]},
+            )
+
+    def queries(self, count: int, seed: int) -> np.ndarray:
+        """Gallery items moved by isotropic noise as large as the replicas' distortion."""
+        rng = np.random.default_rng([self.seed, seed])
+        items = np.sort(rng.choice(self.count, count, replace=False))
+        x = np.concatenate([self.descriptors(range(i, i + 1)) for i in items])
+        gap = float(
+            np.median(
+                np.linalg.norm(
+                    distort(self.base.vectors[:200], 1, self.eps, self.seed) - self.base.vectors[:200], axis=1
+                )
+            )
+        )
+        x += rng.standard_normal(x.shape, dtype=np.float32) * gap / math.sqrt(x.shape[1])
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def build(
+    out: Path, gallery: GeneratedGallery, options: BuildOptions, progress: bool = True
+) -> dict[str, Any]:
+    """The streamed build of `gallery` into `out` (`asa-index build` with the embedding replaced by the
+    generator); its figures."""
+    started = time.perf_counter()
+    processes = start_processes("cpu")
+    run = plan_build(
+        out.resolve(), gallery, CHECKPOINT, options, processes, progress=progress, started=started
+    )
+    planned = time.perf_counter()
+    for p in unfinished_partitions(run):
+        positions = run.partitions.positions(p)
+        ok = np.ones(len(positions), bool)
+        save_partition(run, p, gallery.descriptors(positions), np.arange(positions.start, positions.stop), ok)
+    generated = time.perf_counter()
+    manifest = finish_build(run)
+    assembled = time.perf_counter()
+    return {
+        "factory": manifest.factory,
+        "search_params": manifest.search_params,
+        "build_recall_at_10": manifest.recall.at_10 if manifest.recall else None,
+        "train_vectors": manifest.train_vectors,
+        "plan_s": round(planned - started, 1),
+        "generate_s": round(generated - planned, 1),
+        "assemble_s": round(assembled - generated, 1),
+        "build_throughput_vps": round(gallery.count / (assembled - generated), 1),
+        "build_peak_rss_gb": round(proc_memory_mb("VmHWM") / 1024, 3),
+    }
+
+
+def measure(index_dir: Path, queries: np.ndarray, exact_ids: np.ndarray | None) -> dict[str, Any]:
+    """Serving figures of one index, in this (fresh) process."""
+    index = GalleryIndex.open(index_dir)
+    opened_rss = proc_memory_mb("VmRSS")
+    out: dict[str, Any] = {"vectors": len(index), "open_rss_gb": round(opened_rss / 1024, 3)}
+    index.search(queries[:16], K)  # warm-up
+    for batch in (1, 16):
+        times = []
+        for start in range(0, len(queries) - batch + 1, batch):
+            t = time.perf_counter()
+            index.search(queries[start : start + batch], K)
+            times.append((time.perf_counter() - t) * 1000)
+        out[f"p50_ms_batch{batch}"] = round(float(np.percentile(times, 50)), 3)
+        out[f"p99_ms_batch{batch}"] = round(float(np.percentile(times, 99)), 3)
+    out["serve_rss_gb"] = round(proc_memory_mb("VmRSS") / 1024, 3)
+    out["serve_rss_anon_gb"] = round(proc_memory_mb("RssAnon") / 1024, 3)
+    if exact_ids is not None:
+        found = [[h.id for h in hits] for hits in index.search(queries[: len(exact_ids)], K)]
+        out["recall_at_10"] = round(
+            float(np.mean([len(set(f) & set(t)) / K for f, t in zip(found, exact_ids, strict=True)])), 4
+        )
+    size = (index_dir / FAISS_FILE).stat().st_size
+    out["bytes_per_vector"] = round(size / len(index), 1)
+    out["disk_bytes_per_vector"] = round(
+        sum(f.stat().st_size for f in index_dir.rglob("*") if f.is_file()) / len(index), 1
+    )
+    return out
+
+
+def exact_truth(index_dir: Path, queries: np.ndarray) -> np.ndarray:
+    """Each query's exact top 10 over the index's stored vectors (streamed)."""
+    index = GalleryIndex.open(index_dir)
+    search = ExactNeighbours(queries, K)
+    if index.store is not None:
+        chunks = index.store.chunks()
+    else:
+        chunks = (
+            (s, index.vectors(np.arange(s, min(s + 65536, len(index))))) for s in range(0, len(index), 65536)
+        )
+    for first, rows in chunks:
+        search.add(first, rows)
+    return search.ids
+
+
+def measure_in_subprocess(index_dir: Path, queries_file: Path, truth_file: Path | None) -> dict[str, Any]:
+    command = [
+        sys.executable,
+        __file__,
+        "--measure-only",
+        str(index_dir),
+        "--queries-file",
+        str(queries_file),
+    ]
+    if truth_file is not None:
+        command += ["--truth-file", str(truth_file)]
+    done = subprocess.run(command, check=True, capture_output=True, text=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--vectors", type=int)
+    parser.add_argument("--base", type=Path, default=Path("data/scale/base.npz"))
+    parser.add_argument("--make-base", type=Path, metavar="INDEX")
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--compare", type=Path, action="append", default=[], help="index measured alongside")
+    parser.add_argument("--budget", default="4G", help="--memory-budget of the build (default 4G)")
+    parser.add_argument("--queries", type=int, default=1000)
+    parser.add_argument("--rebuild", action="store_true")
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--measure-only", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--queries-file", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--truth-file", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.make_base:
+        make_base(args.make_base, args.base)
+        return
+    if args.measure_only:
+        truth = np.load(args.truth_file) if args.truth_file else None
+        print(json.dumps(measure(args.measure_only, np.load(args.queries_file), truth)))
+        return
+    from index.faiss_index import parse_memory
+
+    gallery = GeneratedGallery(Base.load(args.base), args.vectors)
+    results: dict[str, Any] = {"machine": machine(), "vectors": args.vectors, "base": gallery.describe()[0]}
+    if args.rebuild or not (args.out / "manifest.json").is_file():
+        options = BuildOptions(view="satellite", factory="auto", memory_budget=parse_memory(args.budget))
+        results["build"] = build(args.out, gallery, options)
+    else:
+        results["build"] = (
+            json.loads((args.out / "build.json").read_text()) if (args.out / "build.json").is_file() else None
+        )
+    if results["build"] is not None:
+        (args.out / "build.json").write_text(json.dumps(results["build"], indent=2))
+    queries = gallery.queries(args.queries, seed=1)
+    scratch = args.out.parent / f".{args.out.name}.queries.npy"
+    np.save(scratch, queries)
+    truth_file = args.out.parent / f".{args.out.name}.truth.npy"
+    np.save(truth_file, exact_truth(args.out, queries[:200]))
+    results["serve"] = measure_in_subprocess(args.out, scratch, truth_file)
+    for other in args.compare:  # same queries, same run
+        results.setdefault("compare", {})[str(other)] = measure_in_subprocess(other, scratch, None)
+    serve = results["serve"]
+    results.update(
+        build_peak_rss_gb=results["build"]["build_peak_rss_gb"] if results["build"] else None,
+        serve_rss_gb=serve["serve_rss_gb"],
+        p50_ms=serve["p50_ms_batch1"],
+        recall_at_10=serve.get("recall_at_10"),
+        bytes_per_vector=serve["bytes_per_vector"],
+    )
+    report(results, args.json)
+    print(json.dumps({k: v for k, v in results.items() if k != "machine"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
