@@ -20,8 +20,8 @@ from PIL import Image
 
 from index.build.options import BuildOptions
 from index.build.plan import plan_hash, work_directory
-from index.build.spool import spool_records
 from index.build.runner import build_index
+from index.build.spool import spool_records
 from index.cli.index import main as index_main
 from index.gallery import GalleryIndex
 from index.sources import Sources
