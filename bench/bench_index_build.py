@@ -28,7 +28,9 @@ from rasterio.transform import from_origin
 from index.build.embedding import embed_partitions
 from index.build.options import BuildOptions
 from index.build.plan import BuildRun
+from index.build.spool import RecordSpool
 from index.geotiff import plan_tiles
+from index.store import write_gallery
 from index.torch_describer import TorchDescriber
 from model.checkpoint import DEMO_CHECKPOINT, file_sha256, save_checkpoint
 from model.config import ModelConfig
@@ -95,7 +97,10 @@ def bench_model(
     def build() -> float:
         with tempfile.TemporaryDirectory(dir=folder) as work:
             out = Path(work) / "index"  # never written: only the embedding stage runs
-            run = BuildRun(out, records, describer, options, Path(work), processes, progress=False)
+            spool = Path(work) / "records.sqlite"
+            write_gallery(spool, records)
+            spooled = RecordSpool(spool, len(records))
+            run = BuildRun(out, spooled, describer, options, Path(work), processes, progress=False)
             start = time.perf_counter()
             embed_partitions(run)
             return len(records) / (time.perf_counter() - start)

@@ -150,3 +150,25 @@ def test_compressed_shards_merge_with_their_stores(scale, tmp_path):
     np.testing.assert_allclose(index.vectors(np.arange(3500)), expected, atol=1e-3)
     hit = index.search(expected[2100], 1)[0][0]
     assert hit.id == 2100 and hit.record.name == "r0/t100"  # b item 100, after the 2000 of a
+
+
+def test_a_resumed_build_reuses_the_quantizer_it_trained(scale, tmp_path, monkeypatch):
+    import index.build.assemble as assemble
+
+    gallery = generated(scale, 3000, seed=8)
+
+    def disk_full(*args, **kwargs):
+        raise OSError("disk full")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(assemble, "write_index", disk_full)  # fails after training and filling
+        with pytest.raises(OSError, match="disk full"):
+            scale.build(tmp_path / "index", gallery, COMPRESSED, progress=False)
+    assert len(list(tmp_path.glob(".index.work-*/trained-*.faiss"))) == 1
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(assemble, "train_index", no_training)
+    scale.build(tmp_path / "index", gallery, COMPRESSED, progress=False)
+    assert GalleryIndex.open(tmp_path / "index").manifest.train_vectors == 3000

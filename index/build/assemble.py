@@ -6,7 +6,7 @@ never with the gallery: the partitions are read twice (sample, then fill), each 
 from __future__ import annotations
 
 import hashlib
-import shutil
+import os
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -94,27 +94,31 @@ def _report_unreadable(run: BuildRun, ok: np.ndarray) -> int:
 def _trained(
     run: BuildRun, files: PartitionFiles, kept: int, recall_at: np.ndarray
 ) -> tuple[TrainedIndex, np.ndarray]:
-    """The trained empty index and the recall queries' descriptors, drawn in one pass over the partitions."""
+    """The trained empty index and the recall queries' descriptors, drawn in one pass over the partitions.
+    A quantizer trained by an earlier, interrupted run of the same plan is reused from the work folder."""
     options = run.options
+    train_at, saved = np.zeros(0, np.int64), None
     if options.trained_from is not None:
         index = faiss.read_index(str(options.trained_from / TRAINED_FILE))
         train_vectors = read_manifest(options.trained_from).train_vectors
-        train_at = np.zeros(0, np.int64)
     else:
         index = new_index(options.factory, run.describer.dim)
         train_at = _training_positions(index, kept, options.train_size)
-        train_vectors = None
+        train_vectors = len(train_at) or None
+        saved = run.work / f"trained-{options.factory.replace(',', '_')}-{len(train_at)}-of-{kept}.faiss"
+        if saved.is_file():
+            index, train_at = faiss.read_index(str(saved)), np.zeros(0, np.int64)
     train_rows, recall_queries = _gather(run, files, kept, [train_at, recall_at])
     if len(train_at):
-        result = train_index(options.factory, train_rows)
-        index, train_vectors = result.index, result.sample_size
+        index = train_index(options.factory, train_rows).index
+        faiss.write_index(index, str(saved.with_suffix(".tmp")))
+        saved.with_suffix(".tmp").replace(saved)  # complete or absent, as a partition
     del train_rows
     if train_vectors is None and options.trained_from is None:
         return TrainedIndex(index, None, None), recall_queries
     serialized = faiss.serialize_index(index)
-    return TrainedIndex(
-        faiss.deserialize_index(serialized), serialized.tobytes(), train_vectors
-    ), recall_queries
+    trained = TrainedIndex(faiss.deserialize_index(serialized), serialized.tobytes(), train_vectors)
+    return trained, recall_queries
 
 
 def _training_positions(index: faiss.Index, kept: int, train_size: int | None) -> np.ndarray:
@@ -166,9 +170,11 @@ def _fill(
 
 
 def _write_gallery(run: BuildRun, ok: np.ndarray, kept: int, path: Path) -> None:
-    """The spooled records are the gallery table when all are readable; else the readable ones, renumbered."""
+    """The spooled records become the gallery table when all are readable (moved: every run spools
+    afresh); else the readable ones are copied, renumbered."""
     if kept == len(ok):
-        shutil.copyfile(run.records.path, path)
+        run.records.close()
+        os.replace(run.records.path, path)
     else:
         copy_kept(run.records, ok, path)
 
