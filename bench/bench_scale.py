@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 from common import machine, proc_memory_mb, report
+from tqdm import tqdm
 
 from index.build.embedding import save_partition, unfinished_partitions
 from index.build.options import BuildOptions
@@ -208,7 +209,7 @@ def build(
         out.resolve(), gallery, CHECKPOINT, options, processes, progress=progress, started=started
     )
     planned = time.perf_counter()
-    for p in unfinished_partitions(run):
+    for p in tqdm(unfinished_partitions(run), desc="generate", unit="part", disable=not progress):
         positions = run.partitions.positions(p)
         ok = np.ones(len(positions), bool)
         save_partition(run, p, gallery.descriptors(positions), np.arange(positions.start, positions.stop), ok)

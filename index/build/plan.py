@@ -86,7 +86,7 @@ def plan_build(
         check_trained_from(options.trained_from, describer)
     spooling = out.parent / f".{out.name}.records-{os.getpid()}.sqlite"
     try:
-        count, records_digest = spool_records(sources.iter_records(), spooling)
+        count, records_digest = spool_records(sources.iter_records(), spooling, progress)
         if count == 0:
             raise SourceError("the sources hold no gallery items")
         options = _resolve_factory(options, count, describer.dim)

@@ -7,7 +7,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Iterator
+import sys
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -53,16 +54,21 @@ class RecordSpool:
         self._table = None
 
 
-def spool_records(records: Iterable[GalleryRecord], path: Path) -> tuple[int, str]:
+def spool_records(records: Iterable[GalleryRecord], path: Path, progress: bool = False) -> tuple[int, str]:
     """Write `records` to a new gallery table at `path`; returns their count and a digest of what
     identifies them for a resumed build (path, window, file size and mtime of each)."""
+    from tqdm import tqdm
+
     digest = hashlib.sha256()
     path.unlink(missing_ok=True)
-    count = write_gallery(path, _digested(records, digest))
+    with tqdm(unit="rec", desc="records", disable=not progress, file=sys.stderr, dynamic_ncols=True) as bar:
+        count = write_gallery(path, _digested(records, digest, bar.update))
     return count, digest.hexdigest()
 
 
-def _digested(records: Iterable[GalleryRecord], digest) -> Iterator[GalleryRecord]:
+def _digested(
+    records: Iterable[GalleryRecord], digest: hashlib._Hash, counted: Callable[[int], object]
+) -> Iterator[GalleryRecord]:
     """The records, each fed to `digest` as it passes. A file rewritten under its old name changes the
     digest: no stale partition is reused."""
     last_path, version = None, None  # a raster's many tiles share one stat
@@ -71,6 +77,7 @@ def _digested(records: Iterable[GalleryRecord], digest) -> Iterator[GalleryRecor
             last_path, version = r.path, _file_version(r.path)
         window = asdict(r.window) if r.window else None
         digest.update(json.dumps([r.path, window, version]).encode())
+        counted(1)
         yield r
 
 
