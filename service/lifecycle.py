@@ -305,8 +305,21 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         len(loaded.satellite),
         f", {len(loaded.drone)} (drone)" if loaded.drone else "",
     )
+    watcher = start_watching(app, loaded, settings)
     try:
         yield
     finally:
         metrics.ready.set(0)
+        if watcher is not None:
+            watcher.cancel()
         await release(loaded)
+
+
+def start_watching(app: FastAPI, loaded: Loaded, settings: ServiceSettings) -> asyncio.Task | None:
+    """The task that swaps in new builds found on disk (`reload.watch_indexes`), if watching is on."""
+    if not settings.watch_interval_s:
+        return None
+    from service.reload import watch_indexes  # reload builds on this module
+
+    log.info("watching the index directories every %g s for new builds", settings.watch_interval_s)
+    return asyncio.create_task(watch_indexes(loaded, settings, app.state.metrics, app.state.tracks))

@@ -14,6 +14,10 @@ are reopened, checked as at start-up, warmed up and swapped in, all or nothing.
 - Refused: a failed check swaps nothing and closes what it opened; 409 problem that says which view and why.
 - One at a time (`Loaded.reload_lock`): a second reload waits, then finds the builds the first swapped in.
   A reload runs to its end even if its client goes away, so nothing it opened is left open.
+- Watched (`watch_indexes`, on by default under `--workers N`): each worker process looks at the index
+  directories every few seconds and runs the same reload when one holds a new build, so a rebuild (or one
+  POST /admin/reload, which reaches one worker) swaps every worker. A refused build is logged once and
+  not retried until the directory changes again.
 """
 
 from __future__ import annotations
@@ -66,6 +70,45 @@ async def _reload(
             raise
         previous = swap(loaded, fresh, live, metrics, tracks)
         return answer(loaded, previous)
+
+
+async def watch_indexes(
+    loaded: Loaded, settings: ServiceSettings, metrics: ServiceMetrics, tracks: TrackStore
+) -> None:
+    """Reload whenever an index directory holds a build this process does not serve (until cancelled)."""
+    refused_versions: set[tuple[str, object]] = set()
+    while True:
+        await asyncio.sleep(settings.watch_interval_s)
+        on_disk = await asyncio.to_thread(versions_on_disk, settings)
+        new = {
+            (view, version)
+            for view, version in on_disk.items()
+            if version != loaded.served[view].version and (view, version) not in refused_versions
+        }
+        if not new:
+            continue
+        try:
+            answer = await reload_indexes(loaded, settings, metrics, tracks)
+            log.info("a new build on disk: reloaded %s", ", ".join(answer.reloaded) or "nothing")
+        except Problem as problem:  # refused (409), or the queue was full (503): a refusal is not retried
+            log.warning("a new build on disk was not swapped in: %s", problem.detail)
+            if problem.status == 409:
+                refused_versions |= new
+        except Exception:
+            log.exception("reloading a new build on disk failed")
+            refused_versions |= new
+
+
+def versions_on_disk(settings: ServiceSettings) -> dict[str, object]:
+    """The version each index directory holds now; a directory without a readable manifest is left out
+    (a reload would refuse it; the next look may find it complete)."""
+    found = {}
+    for view, path in index_paths(settings):
+        try:
+            found[view] = current_version(view, path)
+        except StartupError:
+            continue
+    return found
 
 
 def open_changed(loaded: Loaded, settings: ServiceSettings) -> dict[str, ServedIndex]:

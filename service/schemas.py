@@ -135,6 +135,9 @@ class Readiness(BaseModel):
     satellite_vectors: int
     drone_vectors: int | None = Field(description="null without a drone index")
     indexes: dict[str, IndexVersionInfo] = Field(description="by view: the index builds in use")
+    worker: int = Field(
+        description="the server process that answered (its pid): each of --workers N answers for itself"
+    )
 
 
 class ReloadedIndex(IndexVersionInfo):

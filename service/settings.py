@@ -17,6 +17,7 @@ from locate.posterior import DEFAULT_TEMPERATURE
 from model.checkpoint import DEMO_CHECKPOINT
 
 ENV_PREFIX = "ASA_"
+WATCH_WITH_WORKERS_S = 2.0  # how often each of several workers looks for a new build (reload everywhere)
 
 
 class ServiceSettings(BaseSettings):
@@ -37,6 +38,12 @@ class ServiceSettings(BaseSettings):
     host: str = Field("127.0.0.1", description="interface to listen on")
     port: int = Field(8000, ge=0, le=65535, description="TCP port")
     workers: int = Field(1, ge=1, description="uvicorn worker processes (each loads the model)")
+    watch_indexes_s: float | None = Field(
+        None,
+        ge=0,
+        description="look at the index directories every so many seconds and reload a new build (0: only "
+        "on POST /admin/reload; default: 2 with several workers, so that every worker swaps, else 0)",
+    )
     device: str = Field(
         "cpu",
         description="torch device for inference: cpu, cuda, cuda:1 ..., auto (cuda when a GPU is visible)",
@@ -94,6 +101,13 @@ class ServiceSettings(BaseSettings):
     track_max_frames: int = Field(1000, ge=1, description="frames a live track keeps (older ones drop)")
     track_ttl_s: float = Field(600.0, gt=0, description="a live track idle this long is deleted (then 410)")
     track_max_speed_m_s: float = Field(30.0, gt=0, description="live tracks: the motion model's top speed")
+
+    @property
+    def watch_interval_s(self) -> float:
+        """`watch_indexes_s` resolved: 0 means not watched."""
+        if self.watch_indexes_s is not None:
+            return self.watch_indexes_s
+        return WATCH_WITH_WORKERS_S if self.workers > 1 else 0.0
 
     @model_validator(mode="after")
     def _paths_exist(self) -> ServiceSettings:

@@ -354,3 +354,37 @@ def test_vlad_candidates_need_stored_vlads_and_then_refine_with_them(region, ser
     assert len(answer.json()["features"]) == 2 and len(position["reranked"]) == 5  # VLAD's top five
     assert position["matcher"] == "sift" and position["tried"] == 5
     assert "no stored sift VLADs" in assert_problem(refused, 409)["detail"]
+
+
+# --- several workers --------------------------------------------------------------------------------------
+
+
+def readiness_by_worker(url: str, tries: int = 40) -> dict[int, str]:
+    """The satellite version each answering worker reports (a new connection per request, so the kernel
+    hands them to different workers)."""
+    seen: dict[int, str] = {}
+    for _ in range(tries):
+        ready = httpx.get(url + "/readyz", timeout=10).json()
+        seen[ready["worker"]] = ready["indexes"]["satellite"]["version"]
+    return seen
+
+
+def test_one_reload_swaps_every_worker(served, smaller):
+    job, url = start_serve(
+        "--satellite-index", str(served / "satellite"), "--workers", "2", "--watch-indexes-s", "0.5",
+        env={"ASA_TORCH_THREADS": "1"},
+    )  # fmt: skip
+    try:
+        before = readiness_by_worker(url)
+        assert len(before) == 2 and len(set(before.values())) == 1  # two workers, one build
+        republish(served / "satellite", smaller)
+        answer = httpx.post(url + "/admin/reload", timeout=60).json()  # reaches one of them
+        new = answer["indexes"]["satellite"]["version"]
+        assert answer["reloaded"] == ["satellite"] and new != next(iter(before.values()))
+        deadline = time.monotonic() + 30
+        while set((seen := readiness_by_worker(url, 20)).values()) != {new} and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert set(seen.values()) == {new} and len(readiness_by_worker(url)) == 2
+    finally:
+        job.terminate()
+        job.wait(timeout=30)

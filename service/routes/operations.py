@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
@@ -26,7 +28,11 @@ async def readyz(loaded: LoadedDep) -> Readiness:
     drone = len(loaded.drone) if loaded.drone else None
     indexes = {view: served.describe() for view, served in loaded.served.items()}
     return Readiness(
-        status="ready", satellite_vectors=len(loaded.satellite), drone_vectors=drone, indexes=indexes
+        status="ready",
+        satellite_vectors=len(loaded.satellite),
+        drone_vectors=drone,
+        indexes=indexes,
+        worker=os.getpid(),
     )
 
 
