@@ -30,6 +30,7 @@ Usage:
   python bench/bench_scale.py --vectors 10000000 --out data/scale/10m --compare data/scale/1m \\
       --json bench/results/scale-10m.json
 Re-running a killed build resumes it; an index already built is only measured (--rebuild to build anew).
+--build-only stops after the build, so that the measures can run later on an idle machine.
 """
 
 from __future__ import annotations
@@ -298,6 +299,7 @@ def main() -> None:
     parser.add_argument("--budget", default="4G", help="--memory-budget of the build (default 4G)")
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument("--rebuild", action="store_true")
+    parser.add_argument("--build-only", action="store_true", help="build (or resume), measure later")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--measure-only", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--queries-file", type=Path, help=argparse.SUPPRESS)
@@ -314,15 +316,16 @@ def main() -> None:
 
     gallery = GeneratedGallery(Base.load(args.base), args.vectors)
     results: dict[str, Any] = {"machine": machine(), "vectors": args.vectors, "base": gallery.describe()[0]}
+    figures = args.out.with_name(args.out.name + ".build.json")  # beside the index, from its build
     if args.rebuild or not (args.out / "manifest.json").is_file():
         options = BuildOptions(view="satellite", factory="auto", memory_budget=parse_memory(args.budget))
         results["build"] = build(args.out, gallery, options)
+        figures.write_text(json.dumps(results["build"], indent=2))
     else:
-        results["build"] = (
-            json.loads((args.out / "build.json").read_text()) if (args.out / "build.json").is_file() else None
-        )
-    if results["build"] is not None:
-        (args.out / "build.json").write_text(json.dumps(results["build"], indent=2))
+        results["build"] = json.loads(figures.read_text()) if figures.is_file() else None
+    if args.build_only:
+        print(json.dumps(results["build"], indent=2))
+        return
     queries = gallery.queries(args.queries, seed=1)
     scratch = args.out.parent / f".{args.out.name}.queries.npy"
     np.save(scratch, queries)

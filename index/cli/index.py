@@ -212,6 +212,11 @@ def format_info(manifest: dict, path: Path) -> str:
         f"factory    {manifest['factory']}  search params {manifest['search_params'] or '-'}"
         + (f"  trained on {manifest['train_vectors']}" if manifest.get("train_vectors") else ""),
         f"recall     {recall_text}",
+        *(
+            ["vectors    float16 store (vectors.f16.npy): candidates re-ranked exactly"]
+            if manifest["vector_store"]
+            else []
+        ),
         f"checkpoint {manifest['checkpoint_sha256']}  ({model['backbone']}, {model['img_size']} px, "
         f"K={model['num_parts']})",
         f"built      {manifest['built_at']} in {manifest['build_seconds']:.1f} s",
