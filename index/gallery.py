@@ -76,13 +76,15 @@ class GalleryIndex:
         index = _read_faiss(path / FAISS_FILE, mmap)
         if not (path / SQLITE_FILE).is_file():
             raise IndexFormatError(f"{path}: missing {SQLITE_FILE}")
-        table = GalleryTable(path / SQLITE_FILE)
+        table, store = GalleryTable(path / SQLITE_FILE), None
         try:
             store = _open_store(path, manifest)
             _check_consistent(path, manifest, index, table, checkpoint_sha256, store)
             local_features = open_feature_sets(path, manifest.local_features)
         except IndexFormatError:
             table.close()
+            if store is not None:
+                store.close()
             raise
         if store is None:
             enable_reconstruction(index)  # a direct map: 8 bytes a vector, not needed beside a store
@@ -170,6 +172,8 @@ class GalleryIndex:
 
     def close(self) -> None:
         self.table.close()
+        if self.store is not None:
+            self.store.close()
 
 
 def _read_faiss(path: Path, mmap: bool) -> faiss.Index:

@@ -1,4 +1,4 @@
-"""Full descriptors kept on disk beside a compressed index, at float16, memory-mapped (`vectors.f16.npy`).
+"""Full descriptors kept on disk beside a compressed index, at float16 (`vectors.f16.npy`, a plain `.npy`).
 
 A PQ or SQ index answers from lossy codes: close neighbours of unit descriptors differ by less than PQ's
 quantization error (bench_search: IVF-PQ alone tops out at recall@10 0.6-0.7). The store lets a search take
@@ -6,13 +6,15 @@ the index's top candidates and re-rank them by exact distance, and gives back an
 `--near` prior, the flight filter) without a direct map in memory. float16 keeps a 1536-d unit vector's
 dot products within about 1e-5 of float32, far below the gaps between neighbours, at half the disk.
 
-Reads gather rows through the page cache (random access: no read-ahead), so a server's resident memory
-grows with the rows it touches, not with the gallery; those pages are clean and the kernel can drop them.
+Rows are read and written with positional file I/O through the page cache, not through a memory map: a
+mapping's faults also map the cached neighbours of every page touched (the kernel's fault-around), so a
+server's resident set grew to the whole 3 GB store of a 1M index after 1,000 queries (bench_scale), and a
+build's to every page it wrote. Read this way, resident memory holds only the rows of the batch at hand.
 """
 
 from __future__ import annotations
 
-import mmap
+import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -27,59 +29,87 @@ EXACT_CHUNK = 65_536  # rows compared at a time by exact_neighbours (65k x 1536-
 
 
 class VectorWriter:
-    """Rows appended in id order into a preallocated `.npy` of [count, dim] float16."""
+    """Rows appended in id order to a new `.npy` of [count, dim] float16."""
 
     def __init__(self, path: Path, count: int, dim: int) -> None:
         self.path, self.count = path, count
-        self._rows = np.lib.format.open_memmap(path, mode="w+", dtype=STORE_DTYPE, shape=(count, dim))
+        self._file = path.open("wb")
+        header = {"descr": np.lib.format.dtype_to_descr(np.dtype(STORE_DTYPE)), "fortran_order": False}
+        np.lib.format.write_array_header_1_0(self._file, {**header, "shape": (count, dim)})
         self.written = 0
 
     def append(self, vectors: np.ndarray) -> None:
         end = self.written + len(vectors)
         if end > self.count:
             raise ValueError(f"{self.path}: {end} rows written, the store holds {self.count}")
-        self._rows[self.written : end] = vectors
+        self._file.write(np.ascontiguousarray(vectors, dtype=STORE_DTYPE).tobytes())
         self.written = end
 
     def close(self) -> None:
+        self._file.close()
         if self.written != self.count:
             raise ValueError(f"{self.path}: {self.written} of {self.count} rows written")
-        self._rows.flush()
-        del self._rows
 
 
 class VectorStore:
-    """The stored descriptors of an index, read-only."""
+    """The stored descriptors of an index, read-only; safe to read from several threads (positional
+    reads share no file offset)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         try:
-            self._rows = np.load(path, mmap_mode="r")
+            with path.open("rb") as handle:
+                version = np.lib.format.read_magic(handle)
+                read_header = {(1, 0): np.lib.format.read_array_header_1_0}.get(
+                    version, np.lib.format.read_array_header_2_0
+                )
+                shape, fortran, dtype = read_header(handle)
+                self._offset = handle.tell()
+            size = path.stat().st_size
         except (OSError, ValueError) as exc:
             raise IndexFormatError(f"{path}: not a readable vector store ({exc})") from exc
-        if self._rows.ndim != 2 or self._rows.dtype != STORE_DTYPE:
-            raise IndexFormatError(f"{path}: expected a 2-d float16 array, found {self._rows.dtype}")
-        _advise_random(self._rows)
+        if len(shape) != 2 or dtype != STORE_DTYPE or fortran:
+            raise IndexFormatError(f"{path}: expected a 2-d float16 array, found {dtype} {shape}")
+        self._shape = shape
+        self._row_bytes = shape[1] * np.dtype(STORE_DTYPE).itemsize
+        if size != self._offset + shape[0] * self._row_bytes:
+            raise IndexFormatError(
+                f"{path}: {size} bytes, a {shape[0]} x {shape[1]} store needs more or fewer"
+            )
+        self._fd = os.open(path, os.O_RDONLY)
 
     def __len__(self) -> int:
-        return self._rows.shape[0]
+        return self._shape[0]
 
     @property
     def dim(self) -> int:
-        return self._rows.shape[1]
+        return self._shape[1]
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
-        """float32 [len(ids), dim] (ids need not be sorted; -1 is not allowed)."""
+        """float32 [len(ids), dim] (any order; -1 is not allowed)."""
         ids = np.asarray(ids, dtype=np.int64)
-        order = np.argsort(ids, kind="stable")  # ascending reads touch each page once
-        out = np.empty((len(ids), self.dim), dtype=np.float32)
-        out[order] = self._rows[ids[order]]
-        return out
+        if len(ids) and (ids.min() < 0 or ids.max() >= len(self)):
+            raise IndexError(f"{self.path}: ids outside 0..{len(self) - 1}")
+        out = np.empty((len(ids), self.dim), dtype=STORE_DTYPE)
+        buffer = memoryview(out.reshape(-1).view(np.uint8))
+        size = self._row_bytes
+        for j, i in enumerate(ids.tolist()):
+            os.preadv(self._fd, [buffer[j * size : (j + 1) * size]], self._offset + i * size)
+        return out.astype(np.float32)
+
+    def _block(self, start: int, count: int) -> np.ndarray:
+        data = os.pread(self._fd, count * self._row_bytes, self._offset + start * self._row_bytes)
+        if len(data) != count * self._row_bytes:
+            raise IndexFormatError(f"{self.path}: short read at row {start}")
+        return np.frombuffer(data, dtype=STORE_DTYPE).reshape(count, self.dim).astype(np.float32)
+
+    def close(self) -> None:
+        os.close(self._fd)
 
     def chunks(self, size: int = EXACT_CHUNK) -> Iterator[tuple[int, np.ndarray]]:
         """(first id, float32 rows) over the whole store."""
         for start in range(0, len(self), size):
-            yield start, np.asarray(self._rows[start : start + size], dtype=np.float32)
+            yield start, self._block(start, min(size, len(self) - start))
 
     def rerank(self, queries: np.ndarray, candidates: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest of each query's candidate ids ([B, R], -1 = none) by exact squared L2, as FAISS
@@ -139,10 +169,3 @@ def exact_neighbours(chunks: Iterable[tuple[int, np.ndarray]], queries: np.ndarr
     for first, rows in chunks:
         search.add(first, rows)
     return search.ids
-
-
-def _advise_random(rows: np.memmap) -> None:
-    """No read-ahead: a re-rank reads scattered rows, and read-ahead would fill memory with neighbours."""
-    base = getattr(rows, "_mmap", None)
-    if base is not None and hasattr(base, "madvise"):
-        base.madvise(mmap.MADV_RANDOM)
