@@ -74,28 +74,45 @@ class Base:
     east_north: np.ndarray  # [B, 2] metres from the world's south-west corner
     extent_m: float  # side of the square the world covers
     source: str
+    origin: tuple[float, float] = ORIGIN  # lat, lon of the world's south-west corner: replica 0 lies there
 
     @classmethod
     def load(cls, path: Path) -> Base:
         with np.load(path) as data:
-            return cls(data["vectors"], data["east_north"], float(data["extent_m"]), str(data["source"]))
+            origin = tuple(data["origin"]) if "origin" in data else ORIGIN
+            return cls(
+                data["vectors"], data["east_north"], float(data["extent_m"]), str(data["source"]), origin
+            )
+
+    @classmethod
+    def of_index(cls, index_dir: Path) -> Base:
+        """The vectors and tile centres of an index of a generated world; replica 0 is that world, where
+        it lies."""
+        index = GalleryIndex.open(index_dir, mmap=False)
+        vectors = index.vectors(np.arange(len(index)))
+        records = index.table.records(list(range(len(index))))
+        latlon = np.array([[records[i].lat, records[i].lon] for i in range(len(index))])
+        index.close()
+        lat0, lon0 = latlon[:, 0].min(), latlon[:, 1].min()
+        east = (latlon[:, 1] - lon0) * M_PER_DEG * math.cos(math.radians(lat0))
+        north = (latlon[:, 0] - lat0) * M_PER_DEG
+        extent = float(max(east.max(), north.max()) + TILE_M)
+        return cls(vectors, np.stack([east, north], 1), extent, str(index_dir), (float(lat0), float(lon0)))
 
 
 def make_base(index_dir: Path, out: Path) -> None:
     """The base from an index of a generated world (its vectors and tile centres)."""
-    index = GalleryIndex.open(index_dir, mmap=False)
-    vectors = index.vectors(np.arange(len(index)))
-    records = index.table.records(list(range(len(index))))
-    latlon = np.array([[records[i].lat, records[i].lon] for i in range(len(index))])
-    lat0 = latlon[:, 0].min()
-    east = (latlon[:, 1] - latlon[:, 1].min()) * M_PER_DEG * math.cos(math.radians(lat0))
-    north = (latlon[:, 0] - lat0) * M_PER_DEG
-    extent = float(max(east.max(), north.max()) + TILE_M)
+    base = Base.of_index(index_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(
-        out, vectors=vectors, east_north=np.stack([east, north], 1), extent_m=extent, source=str(index_dir)
+        out,
+        vectors=base.vectors,
+        east_north=base.east_north,
+        extent_m=base.extent_m,
+        source=base.source,
+        origin=np.array(base.origin),
     )
-    print(f"base: {len(vectors)} descriptors of {index_dir}, {extent:.0f} m across -> {out}")
+    print(f"base: {len(base.vectors)} descriptors of {index_dir}, {base.extent_m:.0f} m across -> {out}")
 
 
 def distortion(replica: int, dim: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -159,7 +176,7 @@ class GeneratedGallery:
 
     def iter_records(self) -> Iterator[GalleryRecord]:
         half = TILE_M / 2
-        lat0, lon0 = ORIGIN
+        lat0, lon0 = self.base.origin
         per_lon = M_PER_DEG * math.cos(math.radians(lat0))
         for i in range(self.count):
             replica, tile = divmod(i, len(self.base.vectors))

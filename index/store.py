@@ -34,6 +34,7 @@ FAISS_FILE = "index.faiss"
 SQLITE_FILE = "gallery.sqlite"
 TRAINED_FILE = "trained.faiss"  # the empty trained index (IVF/PQ only): what shards must share to merge
 EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius (IUGG)
+MAX_VARIABLES = 30_000  # ids bound in one SQLite query
 
 
 class Recall(BaseModel):
@@ -278,9 +279,13 @@ class GalleryTable:
         ids = [int(i) for i in ids if 0 <= int(i) < 2**63]  # SQLite integers are 64-bit
         if not ids:
             return {}
-        placeholders = ", ".join("?" * len(ids))
-        rows = self._query(f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id IN ({placeholders})", ids)
-        return dict(record_from_row(row) for row in rows)
+        found = {}
+        for start in range(0, len(ids), MAX_VARIABLES):  # SQLite binds at most 32,766 by default
+            chunk = ids[start : start + MAX_VARIABLES]
+            placeholders = ", ".join("?" * len(chunk))
+            rows = self._query(f"SELECT {', '.join(_COLUMNS)} FROM items WHERE id IN ({placeholders})", chunk)
+            found.update(record_from_row(row) for row in rows)
+        return found
 
     def all_records(self, chunk: int = 10_000) -> Iterator[GalleryRecord]:
         """Every record in id order, read in chunks (the lock is never held between them)."""

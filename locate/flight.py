@@ -138,7 +138,7 @@ def exif_times(paths: list[Path], records: dict[str, GalleryRecord]) -> np.ndarr
 
 @dataclass(frozen=True)
 class FlightScores:
-    states: GalleryStates  # the filter's states: the gallery's positioned items
+    states: GalleryStates  # the filter's states: the gallery's positioned items (or those around candidates)
     scores: np.ndarray  # [frames, N] cosine scores of every frame against every state
     descriptors: np.ndarray  # [frames, dim] the frames' unit descriptors
 
@@ -148,12 +148,13 @@ class FlightScores:
 
 
 def frame_scores(describer: Describer, index: GalleryIndex, flight: FlightFrames) -> FlightScores:
-    """Every frame's scores against every positioned gallery item."""
-    states = GalleryStates.of(index)
+    """Every frame's scores against the states it is tracked over (`GalleryStates.for_frames`: every
+    positioned gallery item, or for a large gallery those around the frames' candidates)."""
     paths = [str(p) for p in flight.paths]
     descriptors = np.concatenate(
         [describe_files(describer, paths[i : i + BATCH]) for i in range(0, len(paths), BATCH)]
     )
+    states = GalleryStates.for_frames(index, descriptors)
     return FlightScores(states, states.scores(descriptors), descriptors)  # both unit-norm
 
 

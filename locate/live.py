@@ -10,7 +10,10 @@ Per frame:
    (`locate.refine.PRIOR_CANDIDATES`, off); a verified fix becomes sharp evidence for the grid filter;
 3. the grid filter's step, then the online Kalman filter's (the verified fix with its small spread, else
    the grid filter's position with its own; a fix far from the prediction is gated out).
-Memory per track: one belief over the gallery's items and a bounded history.
+Memory per track: one belief over the gallery's items and a bounded history. Over a gallery too large to
+hold (`locate.states.LargeGallery`), a track's states are looked up anew each frame around the frame's
+candidates and where its belief holds mass, and the belief is carried over by gallery id: memory and cost
+per frame follow the windows, not the gallery.
 """
 
 from __future__ import annotations
@@ -24,10 +27,11 @@ from index.errors import FlightRecordError
 from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
 from locate.kalman import KalmanFilter, grid_fix_sigma
 from locate.refine import SURE_RADIUS_M, VERIFIED_SIGMA_M, GalleryVerifier
-from locate.states import STATE_SIGMA_M, GalleryStates
+from locate.states import STATE_SIGMA_M, GalleryStates, LargeGallery
 from locate.verify import Matcher
 
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
+SUPPORT_SHARE = 1e-3  # over a large gallery, states kept around those with this share of the top belief
 
 
 @dataclass(frozen=True)
@@ -48,7 +52,7 @@ class LiveTrack:
 
     def __init__(
         self,
-        gallery: GalleryStates,
+        gallery: GalleryStates | LargeGallery,
         motion: MotionModel,
         temperature: float,
         max_frames: int,
@@ -57,10 +61,14 @@ class LiveTrack:
         matcher: Matcher | None = None,
     ) -> None:
         """`transition`: the gallery's, shared by the tracks of one server (`Transition` caches pairs);
-        `matcher`: what verifies the frames (default `locate.matchers.matcher_named()`)."""
-        self.gallery, self.motion, self.top_k = gallery, motion, top_k
-        self.filter = TrackFilter(gallery.plane.states, motion, temperature, transition)
-        self.verifier = GalleryVerifier(gallery, matcher)
+        `matcher`: what verifies the frames (default `locate.matchers.matcher_named()`). A `LargeGallery`
+        gives the states frame by frame (`_follow`)."""
+        self.large = gallery if isinstance(gallery, LargeGallery) else None
+        self.motion, self.top_k, self.temperature = motion, top_k, temperature
+        self.gallery: GalleryStates | None = None
+        self.verifier = GalleryVerifier(None, matcher)
+        if self.large is None:
+            self._use(gallery, TrackFilter(gallery.plane.states, motion, temperature, transition))
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self.kalman = KalmanFilter()
         self.frames = 0
@@ -84,6 +92,8 @@ class LiveTrack:
         if last is not None and time_s < last:
             raise FlightRecordError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
         dt = None if last is None else time_s - last
+        if self.large is not None:
+            self._follow(descriptor)
         scores = self.gallery.scores(descriptor)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
         move = displacement if self.frames else None
@@ -132,11 +142,42 @@ class LiveTrack:
                 if found is not None:
                     return plane.point(found.lat, found.lon)
                 prior = (ahead, radius)
-        refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.filter.temperature)
+        refined = self.verifier.candidates(image, order[:CANDIDATES], scores, self.temperature)
         if refined.verified:
             return plane.point(refined.lat, refined.lon)
         if prior is not None:  # after the own candidates: a drifted prediction holds look-alikes
-            inside = self.verifier.inside(image, *prior, scores, self.filter.temperature)
+            inside = self.verifier.inside(image, *prior, scores, self.temperature)
             if inside is not None and inside.verified:
                 return plane.point(inside.lat, inside.lon)
         return None
+
+    def _use(self, states: GalleryStates, track_filter: TrackFilter) -> None:
+        self.gallery, self.filter = states, track_filter
+        self.verifier.use(states)
+
+    def _follow(self, descriptor: np.ndarray) -> None:
+        """Over a large gallery: the states around this frame's candidates and the belief's support, the
+        belief carried over to them by gallery id (uniform when nothing carries)."""
+        support = np.zeros((0, 2))
+        if self.gallery is not None:
+            held = self.filter.belief >= SUPPORT_SHARE * self.filter.belief.max()
+            support = self.gallery.latlon[held]
+        states = self.large.states_around(descriptor, support)
+        if self.gallery is not None and np.array_equal(states.ids, self.gallery.ids):
+            return
+        track_filter = TrackFilter(states.plane.states, self.motion, self.temperature)
+        if self.gallery is not None:
+            carried = _carried(self.gallery.ids, self.filter.belief, states.ids)
+            if carried.sum() > 0:
+                track_filter.belief = carried / carried.sum()
+            track_filter.frames = self.filter.frames
+        self._use(states, track_filter)
+
+
+def _carried(old_ids: np.ndarray, belief: np.ndarray, new_ids: np.ndarray) -> np.ndarray:
+    """The belief over `new_ids` (sorted) that `old_ids` (sorted) held; 0 for the new states."""
+    at = np.searchsorted(old_ids, new_ids)
+    known = (at < len(old_ids)) & (old_ids[np.minimum(at, len(old_ids) - 1)] == new_ids)
+    out = np.zeros(len(new_ids))
+    out[known] = belief[at[known]]
+    return out

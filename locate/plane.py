@@ -24,8 +24,12 @@ class Plane:
     """A local azimuthal-equidistant plane (metres) around a set of positions [N, 2] (lat, lon), and
     those positions in it (`states`, [N, 2] east, north)."""
 
-    def __init__(self, latlon: np.ndarray) -> None:
-        self._forward, self._inverse = local_plane(float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
+    def __init__(self, latlon: np.ndarray, centre: tuple[float, float] | None = None) -> None:
+        """Centred on `centre` (lat, lon), else on the positions' mean: the tracks of one large gallery
+        share its centre, so that their states' coordinates do not move when the states do."""
+        lat, lon = centre if centre is not None else (float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
+        self.centre = (lat, lon)
+        self._forward, self._inverse = local_plane(lat, lon)
         self.states = self.from_latlon(latlon)
 
     @property

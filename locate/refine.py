@@ -155,18 +155,26 @@ class GalleryVerifier:
     matcher): a query's ranked candidates, or the orthophoto around a position (a flight's frame around where
     its track puts it). Counts attempts and time spent."""
 
-    def __init__(self, states: GalleryStates, matcher: Matcher | None = None) -> None:
+    def __init__(self, states: GalleryStates | None, matcher: Matcher | None = None) -> None:
+        """`states`: what it verifies against (None: given later by `use`, before the first query)."""
+        self.matcher = matcher or matcher_named()
+        self.references: References | None = None
+        if states is not None:
+            self.use(states)
+        self.attempts = 0  # verifications around a position, and how many placed the query
+        self.successes = 0
+        self.seconds = 0.0  # spent verifying (candidates and around positions)
+
+    def use(self, states: GalleryStates) -> None:
+        """Verify against these states from now on (a live track over a large gallery moves them)."""
         self.records, self.ids, self.latlon, self.plane = (
             states.records,
             states.ids,
             states.latlon,
             states.plane,
         )
-        self.matcher = matcher or matcher_named()
-        self.references = References(self.matcher, states.local_features.get(self.matcher.name))
-        self.attempts = 0  # verifications around a position, and how many placed the query
-        self.successes = 0
-        self.seconds = 0.0  # spent verifying (candidates and around positions)
+        if self.references is None:  # the same gallery's stored features, whatever the states
+            self.references = References(self.matcher, states.local_features.get(self.matcher.name))
 
     def features(self, image: np.ndarray | QueryFeatures, heading_deg: float | None = None) -> QueryFeatures:
         """A query's features for this verifier's matcher: computed once, verified against many."""

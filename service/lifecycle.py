@@ -31,7 +31,7 @@ from index.onnx_describer import OnnxDescriber
 from index.torch_describer import TorchDescriber
 from locate.matchers import matcher_named
 from locate.references import References
-from locate.states import GalleryStates
+from locate.states import MAX_STATES, GalleryStates, LargeGallery
 from locate.verify import Matcher
 from model.config import ModelConfig
 from model.errors import CheckpointError, OnnxModelError, UserError
@@ -67,7 +67,9 @@ class Loaded:
     batcher: MicroBatcher
     decoder: ThreadPoolExecutor
     limits: ImageLimits
-    live: GalleryStates | None = None  # the satellite gallery as live tracks need it (None: not trackable)
+    live: GalleryStates | LargeGallery | None = (
+        None  # the satellite gallery as live tracks use it (None: off)
+    )
     matcher: Matcher | None = None  # what verifies queries and frames (None: OpenCV missing, refine is 501)
     ready: bool = False
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # one reload at a time
@@ -258,10 +260,13 @@ def check_candidates(settings: ServiceSettings, satellite: GalleryIndex, matcher
         )
 
 
-def live_gallery(satellite: GalleryIndex) -> GalleryStates | None:
-    """Every positioned satellite item for the live tracks, loaded once; None (and /tracks answers 501)
-    when the gallery has no positions or more than the grid filter holds."""
+def live_gallery(satellite: GalleryIndex) -> GalleryStates | LargeGallery | None:
+    """What the live tracks track over: every positioned satellite item, loaded once, or for a gallery
+    larger than the grid filter holds (`MAX_STATES`) the gallery itself, looked up frame by frame; None (and
+    /tracks answers 501) when no item has a position."""
     try:
+        if len(satellite) > MAX_STATES:
+            return LargeGallery(satellite)
         return GalleryStates.of(satellite)
     except IndexConfigError as exc:
         log.warning("live tracks are off: %s", exc)

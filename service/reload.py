@@ -27,7 +27,7 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 
-from locate.states import GalleryStates
+from locate.states import GalleryStates, LargeGallery
 from service.lifecycle import (
     Loaded,
     StartupError,
@@ -141,7 +141,7 @@ def open_if_changed(loaded: Loaded, view: str, path: Path, mmap: bool) -> Served
         raise refused(loaded, view, path, str(exc)) from None
 
 
-async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> GalleryStates | None:
+async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> GalleryStates | LargeGallery | None:
     """A real query on each new build; the live tracks' gallery of a new satellite build (None: no new
     satellite build, or one that cannot be tracked over)."""
     for view, served in fresh.items():
@@ -161,7 +161,7 @@ async def warm_up_fresh(loaded: Loaded, fresh: dict[str, ServedIndex]) -> Galler
 def swap(
     loaded: Loaded,
     fresh: dict[str, ServedIndex],
-    live: GalleryStates | None,
+    live: GalleryStates | LargeGallery | None,
     metrics: ServiceMetrics,
     tracks: TrackStore,
 ) -> dict[str, str]:

@@ -20,7 +20,7 @@ from datetime import datetime
 
 from locate.grid import MotionModel, Transition
 from locate.live import LiveTrack
-from locate.states import GalleryStates
+from locate.states import GalleryStates, LargeGallery
 from locate.verify import Matcher
 from service.problems import Problem
 from service.settings import ServiceSettings
@@ -43,7 +43,10 @@ class TrackEntry:
 
 class TrackStore:
     def __init__(
-        self, gallery: GalleryStates | None, settings: ServiceSettings, matcher: Matcher | None = None
+        self,
+        gallery: GalleryStates | LargeGallery | None,
+        settings: ServiceSettings,
+        matcher: Matcher | None = None,
     ) -> None:
         """`matcher`: what verifies the frames (None: tracks run unverified; verify=true is a 501)."""
         self.settings, self.matcher = settings, matcher
@@ -52,11 +55,13 @@ class TrackStore:
         self.tracks: dict[str, TrackEntry] = {}
         self.gone: OrderedDict[str, None] = OrderedDict()
 
-    def use_gallery(self, gallery: GalleryStates | None) -> None:
+    def use_gallery(self, gallery: GalleryStates | LargeGallery | None) -> None:
         """The gallery new tracks use (None: no track can be opened, 501). A track keeps the gallery it
-        was opened with: its belief is over that gallery's items, so after a reload it finishes there."""
+        was opened with: its belief is over that gallery's items, so after a reload it finishes there.
+        Tracks over held states share one transition (its cached neighbourhoods)."""
         self.gallery = gallery
-        self.transition = Transition(gallery.plane.states, self.motion) if gallery is not None else None
+        held = isinstance(gallery, GalleryStates)
+        self.transition = Transition(gallery.plane.states, self.motion) if held else None
 
     def create(self, owner: str | None, now: datetime) -> TrackEntry:
         if self.gallery is None:
