@@ -13,8 +13,10 @@ Load, all at once:
 - every `--reload-every` seconds the other build published over the served directory (as `asa-index
   build` publishes: a staged copy swapped in atomically) and `POST /admin/reload`.
 Every answer that is not the one asked for (2xx, and `reloaded` after a republish) counts as a failure,
-as does any transport error. The server's resident set is sampled every 5 s; after `--warm-up` seconds,
-its drift is (max - min) / the value at the end of the warm-up.
+as does any transport error. The server's resident set is sampled every 5 s. Its drift is the median of
+the last minute against the median of the first minute after `--warm-up` seconds (a steady growth shows,
+the moment of a reload, when the old and the new build are both open, does not); the peak after the
+warm-up is reported beside it.
 
 Usage: python bench/soak.py [--seconds 600] [--json bench/results/soak.json]
 """
@@ -25,6 +27,7 @@ import argparse
 import asyncio
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -194,8 +197,6 @@ async def soak(url: str, pid: int, served: Path, builds: list[Path], bodies: lis
             reloader(http, served, builds, tally, until, args.reload_every),
             sample_rss(pid, samples, until, started),
         )
-    after = [rss for t, rss in samples if t >= args.warm_up]
-    at_warm = after[0] if after else float("nan")
     return {
         "seconds": args.seconds,
         "requests": tally.requests,
@@ -204,9 +205,24 @@ async def soak(url: str, pid: int, served: Path, builds: list[Path], bodies: lis
         "failure_examples": tally.failures[:10],
         "reloads": tally.reloads,
         "rss_mb": [[round(t, 1), round(rss, 1)] for t, rss in samples],
-        "rss_after_warm_up_mb": round(at_warm, 1),
-        "rss_max_mb": round(max(after), 1) if after else None,
-        "rss_drift": round((max(after) - min(after)) / at_warm, 4) if after else None,
+        **rss_figures(samples, args.warm_up),
+    }
+
+
+def rss_figures(samples: list[tuple[float, float]], warm_up_s: float) -> dict:
+    """The steady drift and the peak of the resident set after the warm-up (see the module doc)."""
+    after = [(t, rss) for t, rss in samples if t >= warm_up_s]
+    if len(after) < 2:
+        return {"rss_drift": None}
+    end = after[-1][0]
+    first = statistics.median(rss for t, rss in after if t < after[0][0] + 60)
+    last = statistics.median(rss for t, rss in after if t > end - 60)
+    return {
+        "rss_first_minute_mb": round(first, 1),
+        "rss_last_minute_mb": round(last, 1),
+        "rss_drift": round((last - first) / first, 4),
+        "rss_peak_mb": round(max(rss for _, rss in after), 1),
+        "rss_peak_over_first": round(max(rss for _, rss in after) / first - 1, 4),
     }
 
 
@@ -236,8 +252,9 @@ def main() -> None:
     report(results, args.json)
     print(
         f"soak {result['seconds']:.0f} s: {result['total_requests']} requests {result['requests']}, "
-        f"{result['failures']} failures, {result['reloads']} reloads; RSS after warm-up "
-        f"{result['rss_after_warm_up_mb']} MB, max {result['rss_max_mb']} MB, drift {result['rss_drift']:.1%}"
+        f"{result['failures']} failures, {result['reloads']} reloads; RSS {result['rss_first_minute_mb']} MB "
+        f"after the warm-up, {result['rss_last_minute_mb']} MB in the last minute "
+        f"({result['rss_drift']:+.1%}), peak {result['rss_peak_mb']} MB"
     )
 
 
