@@ -60,6 +60,8 @@ def assemble_index(run: BuildRun) -> Manifest:
             sample = RecallSample(recall_at, recall_queries, neighbours.ids)
             params, recall = tune_search_params(index, sample, store=store)
             recall = recall or measure_recall(index, sample, params, store)
+        if store is not None:
+            store.close()
         manifest = Manifest(
             view=run.options.view,
             checkpoint_sha256=run.describer.checkpoint_sha256,
