@@ -8,7 +8,7 @@ from importlib.metadata import PackageNotFoundError, version
 from fastapi import FastAPI
 
 from service.contract import install_contract
-from service.lifecycle import lifespan
+from service.lifespan import lifespan
 from service.metrics import ServiceMetrics
 from service.middleware import install_middleware
 from service.problems import install_error_handlers

@@ -12,15 +12,14 @@ import asyncio
 import logging
 import os
 import warnings
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import asynccontextmanager, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from fastapi import FastAPI
 from PIL import Image
 from pydantic import ValidationError
 
@@ -40,7 +39,6 @@ from service.images import ImageLimits
 from service.metrics import ServiceMetrics
 from service.served import IndexVersion, ServedIndex, read_version
 from service.settings import ServiceSettings
-from service.tracks import TrackStore
 
 log = logging.getLogger("asa.service")
 GAUGED_SETTINGS = (  # published as asa_setting{name}
@@ -290,41 +288,3 @@ async def release(loaded: Loaded) -> None:
     loaded.decoder.shutdown(wait=False)
     for _, index in loaded.indexes():
         index.close()
-
-
-@asynccontextmanager
-async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    """Load, warm up and mark ready (`app.state.loaded`); on shut-down stop the batcher, close the indexes."""
-    settings: ServiceSettings = app.state.settings
-    metrics: ServiceMetrics = app.state.metrics
-    loaded = await asyncio.to_thread(load_everything, settings, metrics)
-    app.state.loaded = loaded
-    # without a gallery, opening a track is a 501
-    app.state.tracks = TrackStore(loaded.live, settings, loaded.matcher)
-    loaded.batcher.start()
-    await warm_up(loaded)
-    loaded.ready = True
-    metrics.ready.set(1)
-    log.info(
-        "ready: %s vectors (satellite)%s",
-        len(loaded.satellite),
-        f", {len(loaded.drone)} (drone)" if loaded.drone else "",
-    )
-    watcher = start_watching(app, loaded, settings)
-    try:
-        yield
-    finally:
-        metrics.ready.set(0)
-        if watcher is not None:
-            watcher.cancel()
-        await release(loaded)
-
-
-def start_watching(app: FastAPI, loaded: Loaded, settings: ServiceSettings) -> asyncio.Task | None:
-    """The task that swaps in new builds found on disk (`reload.watch_indexes`), if watching is on."""
-    if not settings.watch_interval_s:
-        return None
-    from service.reload import watch_indexes  # reload builds on this module
-
-    log.info("watching the index directories every %g s for new builds", settings.watch_interval_s)
-    return asyncio.create_task(watch_indexes(loaded, settings, app.state.metrics, app.state.tracks))
