@@ -5,6 +5,7 @@ row id = plan position, so when every item is readable it is the published `gall
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import sys
@@ -61,8 +62,13 @@ def spool_records(records: Iterable[GalleryRecord], path: Path, progress: bool =
 
     digest = hashlib.sha256()
     path.unlink(missing_ok=True)
-    with tqdm(unit="rec", desc="records", disable=not progress, file=sys.stderr, dynamic_ncols=True) as bar:
-        count = write_gallery(path, _digested(records, digest, bar.update))
+    records = iter(records)
+    first = next(records, None)  # a source that cannot be opened fails here, before any bar is drawn
+    if first is None:
+        return 0, digest.hexdigest()
+    bar = tqdm(unit="rec", desc="records", disable=not progress, file=sys.stderr, dynamic_ncols=True, delay=1)
+    with bar:
+        count = write_gallery(path, _digested(itertools.chain([first], records), digest, bar.update))
     return count, digest.hexdigest()
 
 
