@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -108,6 +109,7 @@ def test_health_ready_metrics_page(client, region):
     assert client.get("/healthz").json() == {"status": "alive"}
     ready = client.get("/readyz").json()
     indexes = ready.pop("indexes")
+    assert ready.pop("worker") == os.getpid()  # the test client runs the app in this process
     assert ready == {"status": "ready", "satellite_vectors": 8, "drone_vectors": 17}
     assert {view: i["count"] for view, i in indexes.items()} == {"satellite": 8, "drone": 17}
     client.post("/localize", content=drone_photo(region).read_bytes())
