@@ -95,9 +95,12 @@ def generated(scale, count: int, seed: int = 0):
     return scale.GeneratedGallery(base, count, seed=seed)
 
 
+# The --auto family (a PCA, IVF, PQ) for the streaming test; the others need only some compressed type:
+# SQ8 trains at once (PQ16's code books on 3000 x 1536-d take 18 s here).
 COMPRESSED = BuildOptions(
     view="satellite", factory="PCAR64,IVF32,PQ16", partition_size=512, train_size=3000, workers=0
 )
+QUICK = BuildOptions(view="satellite", factory="IVF16,SQ8", partition_size=512, train_size=3000, workers=0)
 
 
 def test_a_compressed_build_streams_and_reranks_to_exact_results(scale, tmp_path):
@@ -125,7 +128,7 @@ def test_a_compressed_build_streams_and_reranks_to_exact_results(scale, tmp_path
 
 def test_near_searches_a_compressed_index_exactly_from_the_store(scale, tmp_path):
     gallery = generated(scale, 3000, seed=4)
-    scale.build(tmp_path / "index", gallery, COMPRESSED, progress=False)
+    scale.build(tmp_path / "index", gallery, QUICK, progress=False)
     index = GalleryIndex.open(tmp_path / "index")
     first = index.table.records([1234])[1234]
     near = Near(first.lat, first.lon, 100.0)
@@ -140,8 +143,8 @@ def test_near_searches_a_compressed_index_exactly_from_the_store(scale, tmp_path
 
 def test_compressed_shards_merge_with_their_stores(scale, tmp_path):
     a, b = generated(scale, 2000, seed=6), generated(scale, 1500, seed=7)
-    scale.build(tmp_path / "a", a, COMPRESSED, progress=False)
-    shard_b = BuildOptions(**{**COMPRESSED.__dict__, "trained_from": tmp_path / "a"})
+    scale.build(tmp_path / "a", a, QUICK, progress=False)
+    shard_b = BuildOptions(**{**QUICK.__dict__, "trained_from": tmp_path / "a"})
     scale.build(tmp_path / "b", b, shard_b, progress=False)
     merged = merge_indexes(tmp_path / "merged", [tmp_path / "a", tmp_path / "b"])
     assert merged.count == 3500 and merged.vector_store
@@ -163,12 +166,12 @@ def test_a_resumed_build_reuses_the_quantizer_it_trained(scale, tmp_path, monkey
     with monkeypatch.context() as patch:
         patch.setattr(assemble, "write_index", disk_full)  # fails after training and filling
         with pytest.raises(OSError, match="disk full"):
-            scale.build(tmp_path / "index", gallery, COMPRESSED, progress=False)
+            scale.build(tmp_path / "index", gallery, QUICK, progress=False)
     assert len(list(tmp_path.glob(".index.work-*/trained-*.faiss"))) == 1
 
     def no_training(*args, **kwargs):
         raise AssertionError("trained again")
 
     monkeypatch.setattr(assemble, "train_index", no_training)
-    scale.build(tmp_path / "index", gallery, COMPRESSED, progress=False)
+    scale.build(tmp_path / "index", gallery, QUICK, progress=False)
     assert GalleryIndex.open(tmp_path / "index").manifest.train_vectors == 3000
