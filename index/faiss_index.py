@@ -274,11 +274,6 @@ def search_index(
     return store.rerank(queries, candidates, k)
 
 
-def default_params(index: faiss.Index, store: VectorStore | None) -> dict[str, int]:
-    """Search parameters before tuning: re-ranking whenever there is a vector store."""
-    return {**default_search_params(index), **({"rerank": RERANK_DEPTH} if store is not None else {})}
-
-
 @dataclass(frozen=True)
 class RecallSample:
     """Gallery items used as queries and their exact neighbours, computed once per build."""

@@ -162,9 +162,10 @@ class LiveTrack:
         if self.gallery is not None:
             held = self.filter.belief >= SUPPORT_SHARE * self.filter.belief.max()
             support = self.gallery.latlon[held]
-        states = self.large.states_around(descriptor, support)
-        if self.gallery is not None and np.array_equal(states.ids, self.gallery.ids):
-            return
+        ids = self.large.ids_around(descriptor, support)
+        if self.gallery is not None and np.array_equal(ids, self.gallery.ids):
+            return  # the same states: nothing read again
+        states = self.large.states(ids)
         track_filter = TrackFilter(states.plane.states, self.motion, self.temperature)
         if self.gallery is not None:
             carried = _carried(self.gallery.ids, self.filter.belief, states.ids)

@@ -96,7 +96,7 @@ def ids_around_candidates(
 class LargeGallery:
     """A gallery too large to hold as states (more than MAX_STATES positioned items), as live tracks
     use it: each frame's states are looked up around its candidates and the track's belief
-    (`states_around`), in one plane centred on the gallery, so coordinates do not move with the states."""
+    (`ids_around`), in one plane centred on the gallery, so coordinates do not move with the states."""
 
     def __init__(self, index: GalleryIndex) -> None:
         bounds = index.table.bounds()
@@ -108,13 +108,16 @@ class LargeGallery:
     def __len__(self) -> int:
         return len(self.index)
 
-    def states_around(self, descriptor: np.ndarray, support: np.ndarray) -> GalleryStates:
-        """The items within WINDOW_M of the frame's candidates and of `support` ([n, 2] lat, lon: where
-        the belief holds its mass)."""
+    def ids_around(self, descriptor: np.ndarray, support: np.ndarray) -> np.ndarray:
+        """Sorted ids of the items within WINDOW_M of the frame's candidates and of `support` ([n, 2] lat,
+        lon: where the belief holds its mass)."""
         ids = set(ids_around_candidates(self.index, descriptor).tolist())
         for lat, lon in _cell_centres(support, WINDOW_M):
             ids.update(self.index.table.ids_near(lat, lon, WINDOW_M * 1.5))
-        return GalleryStates.of(self.index, np.array(sorted(ids), dtype=np.int64), self.centre)
+        return np.array(sorted(ids), dtype=np.int64)
+
+    def states(self, ids: np.ndarray) -> GalleryStates:
+        return GalleryStates.of(self.index, ids, self.centre)
 
 
 def _cell_centres(latlon: np.ndarray, cell_m: float) -> np.ndarray:
