@@ -349,9 +349,15 @@ def main() -> None:
     truth_file = args.out.parent / f".{args.out.name}.truth.npy"
     np.save(truth_file, exact_truth(args.out, queries[:200]))
     results["serve"] = measure_in_subprocess(args.out, scratch, truth_file)
-    for other in args.compare:  # same queries, same run
-        results.setdefault("compare", {})[str(other)] = measure_in_subprocess(other, scratch, None)
     serve = results["serve"]
+    for other in args.compare:  # same queries, same run: the goals are ratios to these
+        measured = measure_in_subprocess(other, scratch, None)
+        measured["p50_ratio"] = round(serve["p50_ms_batch1"] / measured["p50_ms_batch1"], 2)
+        other_build = other.with_name(other.name + ".build.json")
+        if results["build"] and other_build.is_file():
+            peak = json.loads(other_build.read_text())["build_peak_rss_gb"]
+            measured["build_peak_rss_ratio"] = round(results["build"]["build_peak_rss_gb"] / peak, 2)
+        results.setdefault("compare", {})[str(other)] = measured
     results.update(
         build_peak_rss_gb=results["build"]["build_peak_rss_gb"] if results["build"] else None,
         serve_rss_gb=serve["serve_rss_gb"],
