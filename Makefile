@@ -59,7 +59,7 @@ demo: $(DEMO)/index-satellite/manifest.json $(DEMO)/index-drone/manifest.json
 
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=30
 
 lint: setup
 	$(BIN)/ruff check .

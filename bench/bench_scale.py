@@ -36,6 +36,7 @@ Re-running a killed build resumes it; an index already built is only measured (-
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import subprocess
@@ -291,6 +292,20 @@ def exact_truth(index_dir: Path, queries: np.ndarray) -> np.ndarray:
     return search.ids
 
 
+def cached_truth(index_dir: Path, queries: np.ndarray) -> Path:
+    """The file of the queries' exact top 10, computed once per build of the index (a pass over its whole
+    store: minutes at 10M) and reused while the build and the queries are the same."""
+    key = hashlib.sha256(queries.tobytes()).hexdigest()[:16]
+    built_at = json.loads((index_dir / "manifest.json").read_text())["built_at"]
+    path = index_dir.parent / f".{index_dir.name}.truth-{key}.npz"
+    if path.is_file():
+        with np.load(path) as cached:
+            if str(cached["built_at"]) == built_at:
+                return path
+    np.savez(path, ids=exact_truth(index_dir, queries), built_at=built_at)
+    return path
+
+
 def measure_in_subprocess(index_dir: Path, queries_file: Path, truth_file: Path | None) -> dict[str, Any]:
     command = [
         sys.executable,
@@ -326,7 +341,7 @@ def main() -> None:
         make_base(args.make_base, args.base)
         return
     if args.measure_only:
-        truth = np.load(args.truth_file) if args.truth_file else None
+        truth = np.load(args.truth_file)["ids"] if args.truth_file else None
         print(json.dumps(measure(args.measure_only, np.load(args.queries_file), truth)))
         return
     from index.faiss_index import parse_memory
@@ -346,8 +361,7 @@ def main() -> None:
     queries = gallery.queries(args.queries, seed=1)
     scratch = args.out.parent / f".{args.out.name}.queries.npy"
     np.save(scratch, queries)
-    truth_file = args.out.parent / f".{args.out.name}.truth.npy"
-    np.save(truth_file, exact_truth(args.out, queries[:200]))
+    truth_file = cached_truth(args.out, queries[:200])
     results["serve"] = measure_in_subprocess(args.out, scratch, truth_file)
     serve = results["serve"]
     for other in args.compare:  # same queries, same run: the goals are ratios to these
