@@ -55,6 +55,7 @@ from index.build.embedding import save_partition, unfinished_partitions
 from index.build.options import BuildOptions
 from index.build.plan import plan_build
 from index.build.runner import finish_build
+from index.faiss_index import search_index
 from index.gallery import GalleryIndex
 from index.records import GalleryRecord
 from index.store import FAISS_FILE
@@ -306,6 +307,32 @@ def cached_truth(index_dir: Path, queries: np.ndarray) -> Path:
     return path
 
 
+def search_grid(index_dir: Path, count: int, base: Path, grid: str) -> list[dict[str, Any]]:
+    """Recall@10 (and 1-recall@10: the exact nearest among the 10) of the measure's 200 truth queries and
+    the p50 of 100 of them at batch 1, at each nprobe:rerank of `grid`."""
+    queries = GeneratedGallery(Base.load(base), count).queries(1000, seed=1)[:200]
+    with np.load(cached_truth(index_dir, queries)) as cached:
+        truth = cached["ids"]
+    index = GalleryIndex.open(index_dir)
+    rows = []
+    for nprobe, rerank in (map(int, pair.split(":")) for pair in grid.split(",")):
+        params = {"nprobe": nprobe, "rerank": rerank}
+        times = []
+        for i in range(100):
+            started = time.perf_counter()
+            search_index(index.index, queries[i : i + 1], K, params, index.store)
+            times.append(1000 * (time.perf_counter() - started))
+        _, found = search_index(index.index, queries, K, params, index.store)
+        pairs = list(zip(found, truth, strict=True))
+        rows.append({
+            **params,
+            "recall_at_10": round(float(np.mean([len(set(f) & set(t)) / K for f, t in pairs])), 4),
+            "one_recall_at_10": round(float(np.mean([t[0] in f for f, t in pairs])), 4),
+            "p50_ms_batch1": round(float(np.median(times)), 2),
+        })  # fmt: skip
+    return rows
+
+
 def measure_in_subprocess(index_dir: Path, queries_file: Path, truth_file: Path | None) -> dict[str, Any]:
     command = [
         sys.executable,
@@ -333,12 +360,18 @@ def main() -> None:
     parser.add_argument("--rebuild", action="store_true")
     parser.add_argument("--build-only", action="store_true", help="build (or resume), measure later")
     parser.add_argument("--json", type=Path)
+    parser.add_argument(
+        "--grid", help="NPROBE:RERANK,...: recall@10 and p50 of a built index at each, nothing else measured"
+    )
     parser.add_argument("--measure-only", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--queries-file", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--truth-file", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.make_base:
         make_base(args.make_base, args.base)
+        return
+    if args.grid:
+        print(json.dumps(search_grid(args.out, args.vectors, args.base, args.grid), indent=2))
         return
     if args.measure_only:
         truth = np.load(args.truth_file)["ids"] if args.truth_file else None
