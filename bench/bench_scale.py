@@ -68,6 +68,7 @@ M_PER_DEG = 111_320.0
 ORIGIN = (37.0, 32.0)  # lat, lon of the first replica's south-west corner
 TILE_M = 140.0
 K = 10
+TRUTH_QUERIES = 200  # of the measure's queries, with their exact top 10 (a pass over the whole store)
 
 
 @dataclass(frozen=True)
@@ -267,15 +268,19 @@ def measure(index_dir: Path, queries: np.ndarray, exact_ids: np.ndarray | None) 
     out["serve_rss_anon_gb"] = round(proc_memory_mb("RssAnon") / 1024, 3)
     if exact_ids is not None:
         found = [[h.id for h in hits] for hits in index.search(queries[: len(exact_ids)], K)]
-        out["recall_at_10"] = round(
-            float(np.mean([len(set(f) & set(t)) / K for f, t in zip(found, exact_ids, strict=True)])), 4
-        )
+        out["recall_at_10"] = recall_at_10(found, exact_ids)
     size = (index_dir / FAISS_FILE).stat().st_size
     out["bytes_per_vector"] = round(size / len(index), 1)
     out["disk_bytes_per_vector"] = round(
         sum(f.stat().st_size for f in index_dir.rglob("*") if f.is_file()) / len(index), 1
     )
     return out
+
+
+def recall_at_10(found, truth: np.ndarray) -> float:
+    """The share of each query's exact top 10 among its 10 hits, averaged."""
+    pairs = zip(found, truth, strict=True)
+    return round(float(np.mean([len(set(f) & set(t)) / K for f, t in pairs])), 4)
 
 
 def exact_truth(index_dir: Path, queries: np.ndarray) -> np.ndarray:
@@ -307,15 +312,14 @@ def cached_truth(index_dir: Path, queries: np.ndarray) -> Path:
     return path
 
 
-def search_grid(index_dir: Path, count: int, base: Path, grid: str) -> list[dict[str, Any]]:
-    """Recall@10 (and 1-recall@10: the exact nearest among the 10) of the measure's 200 truth queries and
-    the p50 of 100 of them at batch 1, at each nprobe:rerank of `grid`."""
-    queries = GeneratedGallery(Base.load(base), count).queries(1000, seed=1)[:200]
+def search_grid(index_dir: Path, queries: np.ndarray, grid: list[tuple[int, int]]) -> list[dict[str, Any]]:
+    """Recall@10 (and 1-recall@10: the exact nearest among the 10) of the truth queries and the p50 of 100
+    of them at batch 1, at each (nprobe, rerank) of `grid`."""
     with np.load(cached_truth(index_dir, queries)) as cached:
         truth = cached["ids"]
     index = GalleryIndex.open(index_dir)
     rows = []
-    for nprobe, rerank in (map(int, pair.split(":")) for pair in grid.split(",")):
+    for nprobe, rerank in grid:
         params = {"nprobe": nprobe, "rerank": rerank}
         times = []
         for i in range(100):
@@ -323,14 +327,26 @@ def search_grid(index_dir: Path, count: int, base: Path, grid: str) -> list[dict
             search_index(index.index, queries[i : i + 1], K, params, index.store)
             times.append(1000 * (time.perf_counter() - started))
         _, found = search_index(index.index, queries, K, params, index.store)
-        pairs = list(zip(found, truth, strict=True))
         rows.append({
             **params,
-            "recall_at_10": round(float(np.mean([len(set(f) & set(t)) / K for f, t in pairs])), 4),
-            "one_recall_at_10": round(float(np.mean([t[0] in f for f, t in pairs])), 4),
+            "recall_at_10": recall_at_10(found, truth),
+            "one_recall_at_10": round(float(np.mean([t[0] in f for f, t in zip(found, truth)])), 4),  # noqa: B905
             "p50_ms_batch1": round(float(np.median(times)), 2),
         })  # fmt: skip
     return rows
+
+
+def parse_grid(text: str) -> list[tuple[int, int]]:
+    """NPROBE:RERANK,... as (nprobe, rerank) pairs (argparse type)."""
+    try:
+        pairs = [tuple(int(v) for v in pair.split(":")) for pair in text.split(",")]
+    except ValueError:
+        pairs = []
+    if not pairs or any(len(p) != 2 or min(p) < 1 for p in pairs):
+        raise argparse.ArgumentTypeError(
+            f"expected NPROBE:RERANK[,NPROBE:RERANK...] of positive integers: {text!r}"
+        )
+    return pairs
 
 
 def measure_in_subprocess(index_dir: Path, queries_file: Path, truth_file: Path | None) -> dict[str, Any]:
@@ -361,7 +377,9 @@ def main() -> None:
     parser.add_argument("--build-only", action="store_true", help="build (or resume), measure later")
     parser.add_argument("--json", type=Path)
     parser.add_argument(
-        "--grid", help="NPROBE:RERANK,...: recall@10 and p50 of a built index at each, nothing else measured"
+        "--grid",
+        type=parse_grid,
+        help="NPROBE:RERANK,...: recall@10 and p50 of the built --out index at each, nothing else measured",
     )
     parser.add_argument("--measure-only", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--queries-file", type=Path, help=argparse.SUPPRESS)
@@ -370,16 +388,22 @@ def main() -> None:
     if args.make_base:
         make_base(args.make_base, args.base)
         return
-    if args.grid:
-        print(json.dumps(search_grid(args.out, args.vectors, args.base, args.grid), indent=2))
-        return
     if args.measure_only:
         truth = np.load(args.truth_file)["ids"] if args.truth_file else None
         print(json.dumps(measure(args.measure_only, np.load(args.queries_file), truth)))
         return
+    if args.vectors is None or args.out is None:
+        parser.error("--vectors N and --out DIR are needed (or --make-base INDEX)")
+    for index_dir in ([args.out] if args.grid else []) + args.compare:
+        if not (index_dir / "manifest.json").is_file():
+            parser.error(f"{index_dir}: not a built index (no manifest.json)")
     from index.faiss_index import parse_memory
 
     gallery = GeneratedGallery(Base.load(args.base), args.vectors)
+    if args.grid:
+        truth_queries = gallery.queries(args.queries, seed=1)[:TRUTH_QUERIES]
+        print(json.dumps(search_grid(args.out, truth_queries, args.grid), indent=2))
+        return
     results: dict[str, Any] = {"machine": machine(), "vectors": args.vectors, "base": gallery.describe()[0]}
     figures = args.out.with_name(args.out.name + ".build.json")  # beside the index, from its build
     if args.rebuild or not (args.out / "manifest.json").is_file():
@@ -394,7 +418,7 @@ def main() -> None:
     queries = gallery.queries(args.queries, seed=1)
     scratch = args.out.parent / f".{args.out.name}.queries.npy"
     np.save(scratch, queries)
-    truth_file = cached_truth(args.out, queries[:200])
+    truth_file = cached_truth(args.out, queries[:TRUTH_QUERIES])
     results["serve"] = measure_in_subprocess(args.out, scratch, truth_file)
     serve = results["serve"]
     for other in args.compare:  # same queries, same run: the goals are ratios to these
