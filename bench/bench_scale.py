@@ -64,6 +64,7 @@ from model.runtime import start_processes
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "demo-synth.safetensors"
 RANK = 32  # of each replica's distortion
+CALIBRATION_REPLICAS = 8
 M_PER_DEG = 111_320.0
 ORIGIN = (37.0, 32.0)  # lat, lon of the first replica's south-west corner
 TILE_M = 140.0
@@ -118,32 +119,47 @@ def make_base(index_dir: Path, out: Path) -> None:
     print(f"base: {len(base.vectors)} descriptors of {index_dir}, {base.extent_m:.0f} m across -> {out}")
 
 
-def distortion(replica: int, dim: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def variation_of(vectors: np.ndarray) -> np.ndarray:
+    """[dim, r] the directions the descriptors vary in, each scaled by the square root of its share of the
+    variance (r: all but 1e-6 of it): `variation @ g` for g ~ N(0, I_r) is a random change of unit
+    expected norm shaped as the descriptors' own differences are."""
+    centred = (vectors - vectors.mean(0)).astype(np.float64)
+    share, directions = np.linalg.eigh(centred.T @ centred)
+    share, directions = share[::-1].clip(min=0) / share.sum(), directions[:, ::-1]
+    r = int(np.searchsorted(np.cumsum(share), 1 - 1e-6)) + 1
+    return np.ascontiguousarray(directions[:, :r] * np.sqrt(share[:r]), dtype=np.float32)
+
+
+def distortion(replica: int, variation: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Replica r's factors: x -> x + (x V) U^T moves x along U, in the directions descriptors vary in."""
     rng = np.random.default_rng([seed, replica])
-    u = rng.standard_normal((dim, RANK), dtype=np.float32) / math.sqrt(dim)
-    v = rng.standard_normal((dim, RANK), dtype=np.float32) / math.sqrt(dim)
+    u = variation @ rng.standard_normal((variation.shape[1], RANK), dtype=np.float32)
+    v = rng.standard_normal((variation.shape[0], RANK), dtype=np.float32) / math.sqrt(variation.shape[0])
     return u, v
 
 
-def distort(base: np.ndarray, replica: int, eps: float, seed: int) -> np.ndarray:
+def distort(base: np.ndarray, replica: int, eps: float, seed: int, variation: np.ndarray) -> np.ndarray:
     if replica == 0:
         return base.copy()
-    u, v = distortion(replica, base.shape[1], seed)
+    u, v = distortion(replica, variation, seed)
     x = base + eps * math.sqrt(base.shape[1] / RANK) * (base @ v) @ u.T
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
-def calibrate_eps(base: np.ndarray, seed: int) -> float:
-    """eps at which a tile's counterpart in replica 1 is as far as its 10th nearest real neighbour
-    (medians over 500 tiles)."""
+def calibrate_eps(base: np.ndarray, seed: int, variation: np.ndarray) -> float:
+    """eps at which a tile's counterparts in other replicas are as far as its 10th nearest real neighbour
+    (medians over 500 tiles and their counterparts in replicas 1 to CALIBRATION_REPLICAS: the size of a
+    shaped distortion varies from replica to replica)."""
     rng = np.random.default_rng(seed)
     chosen = np.sort(rng.choice(len(base), min(500, len(base)), replace=False))
     tenth = np.sqrt(np.median(exact_distances(base, base[chosen], K + 1)[:, K]))
     lo, hi = 0.0, 4.0
     for _ in range(30):
         eps = (lo + hi) / 2
-        moved = distort(base[chosen], 1, eps, seed)
-        gap = np.median(np.linalg.norm(moved - base[chosen], axis=1))
+        gap = np.median([
+            np.linalg.norm(distort(base[chosen], r, eps, seed, variation) - base[chosen], axis=1)
+            for r in range(1, CALIBRATION_REPLICAS + 1)
+        ])  # fmt: skip
         lo, hi = (eps, hi) if gap < tenth else (lo, eps)
     return (lo + hi) / 2
 
@@ -159,7 +175,8 @@ class GeneratedGallery:
 
     def __init__(self, base: Base, count: int, seed: int = 0) -> None:
         self.base, self.count, self.seed = base, count, seed
-        self.eps = calibrate_eps(base.vectors, seed)
+        self.variation = variation_of(base.vectors)
+        self.eps = calibrate_eps(base.vectors, seed, self.variation)
         self.replicas = -(-count // len(base.vectors))
         self.columns = math.ceil(math.sqrt(self.replicas))
 
@@ -173,7 +190,11 @@ class GeneratedGallery:
         for r in np.unique(replicas):
             at = replicas == r
             out[at] = distort(
-                self.base.vectors[items[at] % len(self.base.vectors)], int(r), self.eps, self.seed
+                self.base.vectors[items[at] % len(self.base.vectors)],
+                int(r),
+                self.eps,
+                self.seed,
+                self.variation,
             )
         return out
 
@@ -204,18 +225,22 @@ class GeneratedGallery:
             )
 
     def queries(self, count: int, seed: int) -> np.ndarray:
-        """Gallery items moved by isotropic noise as large as the replicas' distortion."""
+        """Gallery items moved by noise as large as the replicas' distortion and shaped as it is."""
         rng = np.random.default_rng([self.seed, seed])
         items = np.sort(rng.choice(self.count, count, replace=False))
         x = np.concatenate([self.descriptors(range(i, i + 1)) for i in items])
         gap = float(
             np.median(
                 np.linalg.norm(
-                    distort(self.base.vectors[:200], 1, self.eps, self.seed) - self.base.vectors[:200], axis=1
+                    distort(self.base.vectors[:200], 1, self.eps, self.seed, self.variation)
+                    - self.base.vectors[:200],
+                    axis=1,
                 )
             )
         )
-        x += rng.standard_normal(x.shape, dtype=np.float32) * gap / math.sqrt(x.shape[1])
+        x += (
+            rng.standard_normal((len(x), self.variation.shape[1]), dtype=np.float32) @ self.variation.T
+        ) * gap
         return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 

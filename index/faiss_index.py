@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from dataclasses import dataclass
 
 import faiss
@@ -28,7 +29,7 @@ HNSW_QUANTIZER_FROM = 2**14  # inverted lists from which the coarse quantizer is
 REDUCED_DIM = 256  # PCA output of the compressed indexes
 MAX_PQ_BYTES = 64  # code size of the compressed indexes: re-ranking makes larger codes buy little
 MAX_TRAIN_BYTES = 4 * 2**30  # a training sample larger than this is cut (float32 in memory during a build)
-RERANK_DEPTH = 128  # candidates a compressed index's search re-ranks by exact distance
+RERANK_DEPTHS = (128, 256, 512, 1024)  # candidates a compressed index's search may re-rank exactly
 IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
 
@@ -326,20 +327,39 @@ def tune_search_params(
     target: float = RECALL_TARGET,
     store: VectorStore | None = None,
 ) -> tuple[dict[str, int], Recall | None]:
-    """The smallest nprobe / efSearch whose measured recall@10 reaches `target` (exact indexes: none);
-    with a vector store, at RERANK_DEPTH re-ranked candidates."""
-    base = {"rerank": RERANK_DEPTH} if store is not None else {}
+    """The smallest nprobe / efSearch whose measured recall@10 reaches `target` (exact indexes: none).
+
+    With a vector store, the re-rank depth is tuned too: for each depth of RERANK_DEPTHS the smallest
+    nprobe that reaches the target, then the quickest of those pairs as measured on the sample (a denser
+    gallery needs a deeper candidate list before it needs more probes, and each candidate is a read of the
+    store). A deeper list at the same nprobe finds at least as much, so each depth only tries fewer probes
+    than the last depth needed. When no pair reaches the target: the deepest list at the most probes."""
     if _ivf(index) is not None:
         key, values = "nprobe", [v for v in IVF_NPROBES if v <= _ivf(index).nlist] or [1]
     elif _hnsw(index) is not None:
         key, values = "efSearch", list(HNSW_EFS)
     elif store is not None:
-        return base, measure_recall(index, sample, base, store)
+        params = {"rerank": RERANK_DEPTHS[0]}
+        return params, measure_recall(index, sample, params, store)
     else:
         return {}, None
+    depths = RERANK_DEPTHS if store is not None else (0,)
+    reached: list[tuple[float, dict[str, int], Recall]] = []
     recall = None
-    for value in values:
-        recall = measure_recall(index, sample, {key: value, **base}, store)
-        if recall.at_10 >= target:
-            return {key: value, **base}, recall
-    return {key: values[-1], **base}, recall
+    for depth in depths:
+        extra = {"rerank": depth} if depth else {}
+        for value in values:
+            params = {key: value, **extra}
+            started = time.perf_counter()
+            recall = measure_recall(index, sample, params, store)
+            if recall.at_10 >= target:
+                reached.append((time.perf_counter() - started, params, recall))
+                values = values[: values.index(value)]  # deeper lists: only fewer probes are worth trying
+                break
+        if not values:
+            break
+    if reached:
+        _, params, recall = min(reached, key=lambda r: r[0])
+        return params, recall
+    last = {key: values[-1] if values else 1, **({"rerank": depths[-1]} if depths[-1] else {})}
+    return last, recall

@@ -287,6 +287,22 @@ class GalleryTable:
             found.update(record_from_row(row) for row in rows)
         return found
 
+    def positions(self, ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted ids, [n, 2] lat, lon) of those of `ids` that have a position: what a flight's states
+        need of their records, without decoding the rest (footprints, windows)."""
+        ids = sorted({int(i) for i in ids if 0 <= int(i) < 2**63})
+        rows: list[tuple] = []
+        for start in range(0, len(ids), MAX_VARIABLES):
+            chunk = ids[start : start + MAX_VARIABLES]
+            placeholders = ", ".join("?" * len(chunk))
+            rows += self._query(
+                f"SELECT id, lat, lon FROM items WHERE id IN ({placeholders}) AND lat IS NOT NULL "
+                "AND lon IS NOT NULL ORDER BY id",
+                chunk,
+            )
+        table = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+        return table[:, 0].astype(np.int64), table[:, 1:]
+
     def all_records(self, chunk: int = 10_000) -> Iterator[GalleryRecord]:
         """Every record in id order, read in chunks (the lock is never held between them)."""
         next_id = 0

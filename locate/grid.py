@@ -107,6 +107,28 @@ class Transition:
         self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._lock = threading.Lock()  # live tracks share a transition across threads
 
+    def carried(self, positions: np.ndarray, rows: np.ndarray) -> Transition:
+        """The transition over new `positions` whose i-th is this one's `rows[i]` (-1: a new state), with
+        its cached pairs carried over: the pairs between states both held are kept (their distances do
+        not change), only those that touch a new state are looked up (a live track's states move a
+        little each frame over a large gallery)."""
+        out = Transition(positions, self.motion)
+        with self._lock:
+            cached = dict(self._cache)
+        held, fresh = np.flatnonzero(rows >= 0), np.flatnonzero(rows < 0)
+        renumber = np.full(len(self.positions), -1)
+        renumber[rows[held]] = held
+        for radius, (old_rows, old_cols, old_d) in cached.items():
+            keep = (renumber[old_rows] >= 0) & (renumber[old_cols] >= 0)
+            from_fresh = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh], radius)
+            to_fresh = NeighbourGrid(out.positions[fresh], radius).pairs(out.positions[held], radius)
+            out._cache[radius] = (
+                np.concatenate([renumber[old_rows[keep]], fresh[from_fresh[0]], held[to_fresh[0]]]),
+                np.concatenate([renumber[old_cols[keep]], from_fresh[1], fresh[to_fresh[1]]]),
+                np.concatenate([old_d[keep], from_fresh[2], to_fresh[2]]),
+            )
+        return out
+
     def _weights(self, dt_s: float, displacement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(from, to, weight) of the step's pairs and each state's total outgoing weight."""
         sigma = self.motion.sigma_m

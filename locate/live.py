@@ -165,20 +165,16 @@ class LiveTrack:
         ids = self.large.ids_around(descriptor, support)
         if self.gallery is not None and np.array_equal(ids, self.gallery.ids):
             return  # the same states: nothing read again
-        states = self.large.states(ids)
-        track_filter = TrackFilter(states.plane.states, self.motion, self.temperature)
-        if self.gallery is not None:
-            carried = _carried(self.gallery.ids, self.filter.belief, states.ids)
+        states = self.large.states(ids, self.gallery)
+        if self.gallery is None:
+            track_filter = TrackFilter(states.plane.states, self.motion, self.temperature)
+        else:
+            rows = self.gallery.rows_of(states.ids)
+            transition = self.filter.transition.carried(states.plane.states, rows)
+            track_filter = TrackFilter(states.plane.states, self.motion, self.temperature, transition)
+            carried = np.where(rows >= 0, self.filter.belief[np.maximum(rows, 0)], 0.0)
             if carried.sum() > 0:
                 track_filter.belief = carried / carried.sum()
             track_filter.frames = self.filter.frames
         self._use(states, track_filter)
 
-
-def _carried(old_ids: np.ndarray, belief: np.ndarray, new_ids: np.ndarray) -> np.ndarray:
-    """The belief over `new_ids` (sorted) that `old_ids` (sorted) held; 0 for the new states."""
-    at = np.searchsorted(old_ids, new_ids)
-    known = (at < len(old_ids)) & (old_ids[np.minimum(at, len(old_ids) - 1)] == new_ids)
-    out = np.zeros(len(new_ids))
-    out[known] = belief[at[known]]
-    return out

@@ -9,6 +9,7 @@ and its look-alikes are states and the rest of the gallery is not.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -26,14 +27,38 @@ WINDOW_M = 250.0  # ... and every item within this distance of each
 STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
 
+class LazyRecords(Mapping[int, GalleryRecord]):
+    """The records of a large gallery's states, read from its table when first asked for (verification
+    asks for a few per frame; decoding every state's footprint each frame cost more than the filter)."""
+
+    def __init__(self, index: GalleryIndex, ids: np.ndarray) -> None:
+        self.index, self.ids = index, ids
+        self._read: dict[int, GalleryRecord] = {}
+
+    def __getitem__(self, item: int) -> GalleryRecord:
+        if item not in self._read:
+            at = np.searchsorted(self.ids, item)
+            if at >= len(self.ids) or self.ids[at] != item:
+                raise KeyError(item)
+            self._read.update(self.index.table.records([int(item)]))
+        return self._read[item]
+
+    def __iter__(self) -> Iterator[int]:
+        return (int(i) for i in self.ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
 @dataclass(frozen=True)
 class GalleryStates:
-    ids: np.ndarray  # [N] gallery ids of the positioned items
+    ids: np.ndarray  # [N] sorted gallery ids of the positioned items
     latlon: np.ndarray  # [N, 2]
     vectors: np.ndarray  # [N, dim] float32 unit descriptors, C-contiguous
-    records: dict[int, GalleryRecord]  # by gallery id
+    records: Mapping[int, GalleryRecord]  # by gallery id
     local_features: dict[str, LocalFeatureStore] = field(default_factory=dict)  # the index's, by matcher
     centre: tuple[float, float] | None = None  # of the metric plane (default: the states' mean)
+    known_spacing_m: float | None = None  # the gallery's stride when known (else measured on the states)
 
     @classmethod
     def of(
@@ -41,19 +66,52 @@ class GalleryStates:
     ) -> GalleryStates:
         """The positioned items of an open gallery index, or of `ids` of it (IndexConfigError when there
         are too many or none), in the plane around `centre` (default: their mean position)."""
-        if ids is None and len(index) > MAX_STATES:
+        if ids is not None:
+            return cls.following(None, index, ids, centre)
+        if len(index) > MAX_STATES:
             raise IndexConfigError(
                 f"the gallery has {len(index)} items; the flight filter holds at most {MAX_STATES}"
             )
-        wanted = range(len(index)) if ids is None else [int(i) for i in ids]
-        records = index.table.records(list(wanted))
-        ids = np.array([i for i in wanted if i in records and records[i].has_position], dtype=np.int64)
+        records = index.table.records(list(range(len(index))))
+        ids = np.array([i for i in range(len(index)) if i in records and records[i].has_position], np.int64)
         if not len(ids):
             raise IndexConfigError("no gallery item has a position: nothing to track over")
         latlon = np.array([[records[i].lat, records[i].lon] for i in ids])
-        vectors = index.vectors(ids)
         records = {int(i): records[int(i)] for i in ids}
-        return cls(ids, latlon, vectors, records, index.local_features, centre)
+        return cls(ids, latlon, index.vectors(ids), records, index.local_features, centre)
+
+    @classmethod
+    def following(
+        cls,
+        previous: GalleryStates | None,
+        index: GalleryIndex,
+        ids: np.ndarray,
+        centre: tuple[float, float] | None = None,
+        spacing_m: float | None = None,
+    ) -> GalleryStates:
+        """The positioned items among `ids`, their positions and descriptors taken from `previous` where
+        it holds them and read for the others only (a live track's states move a little each frame)."""
+        ids = np.unique(np.asarray(ids, dtype=np.int64))
+        held = previous.rows_of(ids) if previous is not None else np.full(len(ids), -1)
+        fresh_ids, fresh_latlon = index.table.positions(ids[held < 0])
+        kept = held[held >= 0]
+        all_ids = np.concatenate([previous.ids[kept] if len(kept) else ids[:0], fresh_ids])
+        if not len(all_ids):
+            raise IndexConfigError("no gallery item has a position: nothing to track over")
+        order = np.argsort(all_ids, kind="stable")
+        latlon = np.concatenate([previous.latlon[kept] if len(kept) else np.zeros((0, 2)), fresh_latlon])
+        fresh_vectors = index.vectors(fresh_ids)
+        vectors = np.concatenate([previous.vectors[kept], fresh_vectors]) if len(kept) else fresh_vectors
+        all_ids = all_ids[order]
+        return cls(
+            all_ids,
+            latlon[order],
+            np.ascontiguousarray(vectors[order], dtype=np.float32),
+            LazyRecords(index, all_ids),
+            index.local_features,
+            centre,
+            spacing_m,
+        )
 
     @classmethod
     def for_frames(cls, index: GalleryIndex, descriptors: np.ndarray) -> GalleryStates:
@@ -73,7 +131,14 @@ class GalleryStates:
 
     @cached_property
     def spacing_m(self) -> float:
-        return self.plane.spacing_m
+        return self.known_spacing_m if self.known_spacing_m is not None else self.plane.spacing_m
+
+    def rows_of(self, ids: np.ndarray) -> np.ndarray:
+        """The row of each of `ids` among the states, -1 where it is not one."""
+        if not len(self.ids):
+            return np.full(len(ids), -1)
+        at = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
+        return np.where(self.ids[at] == ids, at, -1)
 
     def scores(self, descriptors: np.ndarray) -> np.ndarray:
         """Cosine scores [frames, N] (or [N] for one descriptor) of unit descriptors against every state."""
@@ -104,6 +169,7 @@ class LargeGallery:
             raise IndexConfigError("no gallery item has a position: nothing to track over")
         west, south, east, north = bounds
         self.index, self.centre = index, ((south + north) / 2, (west + east) / 2)
+        self._spacing_m: float | None = None
 
     def __len__(self) -> int:
         return len(self.index)
@@ -116,8 +182,13 @@ class LargeGallery:
             ids.update(self.index.table.ids_near(lat, lon, WINDOW_M * 1.5))
         return np.array(sorted(ids), dtype=np.int64)
 
-    def states(self, ids: np.ndarray) -> GalleryStates:
-        return GalleryStates.of(self.index, ids, self.centre)
+    def states(self, ids: np.ndarray, previous: GalleryStates | None = None) -> GalleryStates:
+        """The states `ids` in the gallery's plane, reusing what `previous` holds of them; the gallery's
+        stride is measured once, on the first states."""
+        states = GalleryStates.following(previous, self.index, ids, self.centre, self._spacing_m)
+        if self._spacing_m is None:
+            self._spacing_m = states.spacing_m  # the same for every track: a race only repeats it
+        return states
 
 
 def _cell_centres(latlon: np.ndarray, cell_m: float) -> np.ndarray:

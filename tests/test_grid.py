@@ -136,3 +136,23 @@ def test_the_sparse_transition_equals_the_dense_kernel_it_truncates():
         assert got == pytest.approx(expected, rel=1e-4, abs=1e-9)
         assert got.sum() == pytest.approx(1.0)
         assert transition.pull(belief, dt, move) == pytest.approx(pulled, rel=1e-4, abs=1e-9)
+
+
+def test_a_carried_transition_has_the_pairs_of_one_computed_afresh():
+    rng = np.random.default_rng(3)
+    old = rng.uniform(-500, 500, (400, 2))
+    motion = MotionModel(max_speed_m_s=15.0, sigma_m=20.0)
+    before = Transition(old, motion)
+    belief = np.full(400, 1 / 400)
+    for dt in (2.0, 6.0):  # two cached step lengths
+        before.predict(belief, dt)
+    kept = np.sort(rng.choice(400, 250, replace=False))  # the states still held, then 150 new ones
+    positions = np.concatenate([old[kept], rng.uniform(-500, 500, (150, 2))])
+    rows = np.concatenate([kept, np.full(150, -1)])
+    carried, afresh = before.carried(positions, rows), Transition(positions, motion)
+    probe = rng.random(400)
+    assert carried.predict(probe, 2.0) == pytest.approx(afresh.predict(probe, 2.0), rel=1e-9)
+    assert carried.predict(probe, 6.0) == pytest.approx(afresh.predict(probe, 6.0), rel=1e-9)
+    assert carried._cache.keys() == afresh._cache.keys() and len(afresh._cache) == 2
+    for (r1, c1, d1), (r2, c2, d2) in zip(carried._cache.values(), afresh._cache.values(), strict=True):
+        assert sorted(zip(r1.tolist(), c1.tolist())) == sorted(zip(r2.tolist(), c2.tolist()))

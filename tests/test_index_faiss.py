@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from index.faiss_index import (
+    RERANK_DEPTHS,
     IndexConfigError,
     RecallSample,
     auto_factory,
@@ -19,6 +20,7 @@ from index.faiss_index import (
     train_index,
     tune_search_params,
 )
+from index.vectors import VectorStore, VectorWriter
 
 
 def clustered(n: int, dim: int = 64, seed: int = 0) -> np.ndarray:
@@ -117,6 +119,21 @@ def test_tuning_reaches_the_recall_target():
         assert set(params) == {key} and recall.at_10 >= 0.95
         again = measure_recall(trained, RecallSample.draw(vectors), params)
         assert again.at_10 == pytest.approx(recall.at_10)
+
+
+def test_tuning_a_compressed_index_deepens_the_re_rank_where_probes_cannot_help(tmp_path):
+    vectors = clustered(12_000, dim=32)
+    coarse = train_index("IVF8,PQ2", vectors).index  # 2-byte codes: they order the gallery only roughly
+    coarse.add(vectors)
+    writer = VectorWriter(tmp_path / "store.npy", len(vectors), 32)
+    writer.append(vectors)
+    writer.close()
+    store, sample = VectorStore(tmp_path / "store.npy"), RecallSample.draw(vectors)
+    params, recall = tune_search_params(coarse, sample, target=0.95, store=store)
+    assert params["rerank"] > RERANK_DEPTHS[0] and recall.at_10 >= 0.95
+    shallow = measure_recall(coarse, sample, {"nprobe": 8, "rerank": RERANK_DEPTHS[0]}, store)
+    assert shallow.at_10 < 0.95  # every list probed, the first depth still falls short
+    assert measure_recall(coarse, sample, params, store).at_10 == pytest.approx(recall.at_10)
 
 
 @pytest.mark.parametrize("factory", ["Flat", "IVF16,Flat", "HNSW16,Flat", "IVF16,PQ8"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from index.build.options import BuildOptions
-from index.faiss_index import keeps_exact_vectors
+from index.faiss_index import RERANK_DEPTHS, keeps_exact_vectors
 from index.gallery import GalleryIndex, Near
 from index.merge import merge_indexes
 from index.vectors import VECTORS_FILE, ExactNeighbours, VectorStore, VectorWriter
@@ -114,7 +114,7 @@ def test_a_compressed_build_streams_and_reranks_to_exact_results(scale, tmp_path
     # and a partition. (tracemalloc sees numpy's buffers, not FAISS's.)
     assert peak < 0.3 * every.nbytes
     index = GalleryIndex.open(tmp_path / "index")
-    assert index.manifest.vector_store and index.manifest.search_params["rerank"] == 128
+    assert index.manifest.vector_store and index.manifest.search_params["rerank"] in RERANK_DEPTHS
     assert index.manifest.recall.at_10 >= 0.95 and figures["build_recall_at_10"] >= 0.95
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # partitions and spool removed
     np.testing.assert_allclose(index.vectors(np.arange(20_000)), every, atol=1e-3)  # float16

@@ -88,3 +88,26 @@ def test_a_live_track_over_a_large_gallery_follows_its_states(world, small_limit
     assert max(sizes) < len(large) / 2
     a, b = metre_errors(dense, flight.truth), metre_errors(sparse, flight.truth)
     assert b["median_m"] <= a["median_m"] + 10 and b["p95_m"] <= a["p95_m"] + 20, (b, a)
+
+
+def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeypatch):
+    _, large, _ = world
+    before, after = np.arange(0, 3000, 2), np.arange(1000, 4000, 3)
+    first = GalleryStates.of(large, before)
+    read: list[int] = []
+    stored = large.vectors
+
+    def spy(ids):
+        read.extend(int(i) for i in ids)
+        return stored(ids)
+
+    monkeypatch.setattr(large, "vectors", spy)
+    moved = GalleryStates.following(first, large, after)
+    fresh = GalleryStates.of(large, after)
+    assert np.array_equal(moved.ids, after) and np.array_equal(moved.latlon, fresh.latlon)
+    assert np.array_equal(moved.vectors, fresh.vectors)
+    assert sorted(read[: len(read) - len(after)]) == sorted(set(after.tolist()) - set(before.tolist()))
+    some = int(after[7])
+    assert moved.records[some] == large.table.records([some])[some] and len(moved.records) == len(after)
+    with pytest.raises(KeyError):
+        moved.records[1]  # not one of the states
