@@ -177,4 +177,3 @@ class LiveTrack:
                 track_filter.belief = carried / carried.sum()
             track_filter.frames = self.filter.frames
         self._use(states, track_filter)
-

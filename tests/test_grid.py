@@ -154,5 +154,8 @@ def test_a_carried_transition_has_the_pairs_of_one_computed_afresh():
     assert carried.predict(probe, 2.0) == pytest.approx(afresh.predict(probe, 2.0), rel=1e-9)
     assert carried.predict(probe, 6.0) == pytest.approx(afresh.predict(probe, 6.0), rel=1e-9)
     assert carried._cache.keys() == afresh._cache.keys() and len(afresh._cache) == 2
-    for (r1, c1, d1), (r2, c2, d2) in zip(carried._cache.values(), afresh._cache.values(), strict=True):
-        assert sorted(zip(r1.tolist(), c1.tolist())) == sorted(zip(r2.tolist(), c2.tolist()))
+    for ours, theirs in zip(carried._cache.values(), afresh._cache.values(), strict=True):
+        triples = [
+            np.array(sorted(zip(*(a.tolist() for a in pairs), strict=True))) for pairs in (ours, theirs)
+        ]
+        np.testing.assert_allclose(triples[0], triples[1])  # the same (from, to, distance) pairs
