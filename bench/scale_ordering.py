@@ -7,8 +7,9 @@ of N items (bench_scale's generator and its 200 truth queries), without the inve
 the codes allow with every list probed):
 
 - `pca{d}`: exact distances between the d-d PCA projections (any code of that projection does no better);
-- `pca256-pq64`: the PQ64 codes of the 256-d projection, asymmetric distances (what the index uses);
-- `pca256-sq8`: 8-bit scalar codes of the 256-d projection (a finer in-memory code of the same projection).
+- `pca256-pq64`: the PQ64 codes of the 256-d projection, asymmetric distances (the index's until
+  2026-12-23);
+- `pca{d}-sq{b}`: b-bit scalar codes of the d-d projection (d bytes a vector at 8 bits).
 
 Every replica is generated from the base by its low-rank distortion (bench_scale's `distort`): its
 projections are computed from the base's projections and the distortion's factors, so a pass over 10M
@@ -31,6 +32,12 @@ from tqdm import tqdm
 
 DEPTHS = (10, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 PCA_DIMS = (256, 384, 512, 768)
+SQ_BITS = {
+    4: faiss.ScalarQuantizer.QT_4bit,
+    6: faiss.ScalarQuantizer.QT_6bit,
+    8: faiss.ScalarQuantizer.QT_8bit,
+}
+CODES = (("pq64", 256, 0), ("sq8", 256, 8), ("sq6", 256, 6), ("sq4", 256, 4), ("sq8", 128, 8))
 PCA_SAMPLE = 60_000  # generated items the projection and the codes are trained on
 
 
@@ -77,15 +84,17 @@ def main() -> None:
     directions = pca(sample, max(PCA_DIMS))
     q_proj = queries @ directions
     base_proj = base @ directions
-    pq = faiss.IndexPQ(256, 64, 8)
-    pq.train(sample @ directions[:, :256])
-    sq = faiss.IndexScalarQuantizer(256, faiss.ScalarQuantizer.QT_8bit)
-    sq.train(sample @ directions[:, :256])
+    codes = {}
+    for kind, dims, bits in CODES:
+        code = (
+            faiss.IndexPQ(dims, 64, 8) if kind == "pq64" else faiss.IndexScalarQuantizer(dims, SQ_BITS[bits])
+        )
+        code.train(np.ascontiguousarray(sample @ directions[:, :dims]))
+        codes[f"pca{dims}-{kind}"] = (dims, code)
     deepest = max(DEPTHS)
     exact = TopR(len(queries), 10)
     lists = {f"pca{d}": TopR(len(queries), deepest) for d in PCA_DIMS}
-    lists["pca256-pq64"] = TopR(len(queries), deepest)
-    lists["pca256-sq8"] = TopR(len(queries), deepest)
+    lists.update({name: TopR(len(queries), deepest) for name in codes})
     scale = gallery.eps * math.sqrt(base.shape[1] / RANK)
     for replica in tqdm(range(gallery.replicas), desc="replicas", unit="replica"):
         first, count = replica * n_base, min(n_base, args.vectors - replica * n_base)
@@ -103,10 +112,10 @@ def main() -> None:
         for d in PCA_DIMS:
             p = x_proj[:, :d]
             lists[f"pca{d}"].add(first, (p**2).sum(1)[None] - 2 * q_proj[:, :d] @ p.T)
-        for name, code in (("pca256-pq64", pq), ("pca256-sq8", sq)):
+        for name, (dims, code) in codes.items():
             code.reset()
-            code.add(np.ascontiguousarray(x_proj[:, :256]))
-            dist, ids = code.search(np.ascontiguousarray(q_proj[:, :256]), min(deepest, count))
+            code.add(np.ascontiguousarray(x_proj[:, :dims]))
+            dist, ids = code.search(np.ascontiguousarray(q_proj[:, :dims]), min(deepest, count))
             full = np.full((len(queries), count), np.inf, np.float32)
             np.put_along_axis(full, ids, dist, 1)
             lists[name].add(first, full)

@@ -58,9 +58,12 @@ def bytes_per_vector(factory: str, dim: int) -> float:
     if "PQ" in factory:
         m = int(re.search(r"PQ(\d+)", factory).group(1))
         return m + 8
-    if "SQ8" in factory:
-        return dim + 8
-    return 4 * dim + 8  # IVF...,Flat
+    coded = re.match(r"PCAR?(\d+),", factory)
+    coded_dim = int(coded.group(1)) if coded else dim  # a PCA's output is what the codes hold
+    sq = re.search(r"SQ(\d+)", factory)
+    if sq:
+        return coded_dim * int(sq.group(1)) / 8 + 8
+    return 4 * coded_dim + 8  # IVF...,Flat
 
 
 def pq_subquantizers(dim: int, bytes_available: float, largest: int = 192) -> int:
@@ -83,10 +86,13 @@ def auto_factory(count: int, dim: int, memory_budget: int) -> str:
 
     Up to 1e5 vectors: exact Flat. Beyond, IVF(4√N) with Flat lists while the full vectors fit the budget
     (bench_search measured IVF faster than HNSW32 at equal recall at 100k and 1M, and HNSW32 at 1M short
-    of recall@10 0.95 at any efSearch). When they do not fit: a PCA rotation to 256 dimensions, IVF and
-    PQ codes of at most 64 bytes, re-ranked exactly from the float16 vector store on disk (`index.vectors`):
-    the codes only have to bring the true neighbours into the top candidates, and k-means on 256-d
-    projections trains six times faster than on 1536-d (bench_scale).
+    of recall@10 0.95 at any efSearch). When they do not fit: a PCA rotation to 256 dimensions and IVF with
+    the finest codes that fit, re-ranked exactly from the float16 vector store on disk (`index.vectors`):
+    8-bit, then 4-bit scalar codes of the projection, else PQ codes of at most 64 bytes. The codes only have
+    to bring the true neighbours into the re-ranked candidates, but a denser gallery crowds more items
+    into a code's error: at 1M generated look-alikes (`bench/scale_ordering.py`) the exact top 10 were all
+    among the first 32 by 8-bit codes and the first 128 by 4-bit ones, but 8% of them lay beyond the first
+    128 by PQ64. k-means on 256-d projections trains six times faster than on 1536-d (bench_scale).
     """
     per_vector = memory_budget / max(count, 1)
 
@@ -99,8 +105,12 @@ def auto_factory(count: int, dim: int, memory_budget: int) -> str:
     if fits(f"{lists},Flat"):
         return f"{lists},Flat"
     reduced = min(dim, REDUCED_DIM)
+    rotation = f"PCAR{reduced}," if reduced < dim else ""
+    for bits in (8, 4):
+        if fits(f"{rotation}{lists},SQ{bits}"):
+            return f"{rotation}{lists},SQ{bits}"
     m = pq_subquantizers(reduced, per_vector, largest=MAX_PQ_BYTES)
-    return f"PCAR{reduced},{lists},PQ{m}" if reduced < dim else f"{lists},PQ{m}"
+    return f"{rotation}{lists},PQ{m}"
 
 
 _EXACT_FACTORY = re.compile(r"(IDMap2?,)?((IVF\d+(_HNSW\d+)?|HNSW\d+)(,Flat)?|Flat)")

@@ -44,10 +44,13 @@ def test_parse_memory():
         (50_000, "4G", "Flat"),
         (500_000, "8G", f"IVF{nlist_for(500_000)},Flat"),
         (500_000, "2.9G", f"IVF{nlist_for(500_000)},Flat"),  # 6.2 KB/vector fits
-        (500_000, "2.8G", f"PCAR256,IVF{nlist_for(500_000)},PQ64"),  # re-ranked from the vector store
+        (500_000, "2.8G", f"PCAR256,IVF{nlist_for(500_000)},SQ8"),  # re-ranked from the vector store
+        (500_000, "100M", f"PCAR256,IVF{nlist_for(500_000)},SQ4"),  # 136 bytes a vector fit, 264 do not
         (500_000, "20M", f"PCAR256,IVF{nlist_for(500_000)},PQ32"),  # the largest code that fits
-        (1_000_000, "4G", "PCAR256,IVF4096,PQ64"),
-        (10_000_000, "4G", "PCAR256,IVF16384_HNSW32,PQ64"),  # an HNSW quantizer from 2^14 lists
+        (1_000_000, "4G", "PCAR256,IVF4096,SQ8"),
+        (10_000_000, "4G", "PCAR256,IVF16384_HNSW32,SQ8"),  # an HNSW quantizer from 2^14 lists
+        (10_000_000, "2G", "PCAR256,IVF16384_HNSW32,SQ4"),
+        (10_000_000, "1G", "PCAR256,IVF16384_HNSW32,PQ64"),
         (10_000_000, "80G", "IVF16384_HNSW32,Flat"),
     ],
 )
