@@ -4,15 +4,26 @@ Data. Real descriptors of a large generated world are the base: the demo model's
 tile at a 35 m stride of an `asa-synth --export-world` orthomosaic (`--make-base INDEX`, from an index built
 of it: 13,225 tiles of a 4.2 km city). Item i of the generated gallery is tile i % B of replica i // B:
 
-    x = normalize(b + eps * U_r (V_r^T b))    U_r, V_r: [dim, RANK] Gaussian / sqrt(dim), seeded by replica
+    x = normalize(b + eps * sqrt(dim / RANK) * U_r (V_r^T b))    V_r: [dim, RANK] Gaussian / sqrt(dim)
+                                                                  U_r = S G_r, G_r: [r, RANK] Gaussian
 
-a low-rank linear distortion, different per replica. It keeps each replica's neighbourhoods as the real
-tiles have them (overlapping tiles stay near, look-alikes stay alike) while replicas are other places with
-the same kind of content; eps is set so that a tile and its counterpart in another replica are about as far
-apart as a tile and its 10th nearest real neighbour (`calibrate_eps`), i.e. the other replicas are
-look-alikes, not copies. Replicas are laid out side by side on the ground, so positions (and `--near`)
-stay coherent with descriptors. Queries are gallery items moved by isotropic noise of the same size, never
-gallery members.
+a low-rank linear distortion, different per replica, along directions drawn as the real descriptors vary:
+S [dim, r] holds the base's principal directions, each scaled by the square root of its share of the
+variance (`variation_of`). It keeps each replica's neighbourhoods as the real tiles have them (overlapping
+tiles stay near, look-alikes stay alike) while replicas are other places with the same kind of content;
+eps is set so that a tile and its counterparts in other replicas are about as far apart as a tile and its
+10th nearest real neighbour (`calibrate_eps`), i.e. the other replicas are look-alikes, not copies.
+Replicas are laid out side by side on the ground, so positions (and `--near`) stay coherent with
+descriptors. Queries are gallery items moved by noise of the same size and shape (S times a Gaussian),
+never gallery members.
+
+Why shaped (since 2026-12-23; before, U_r and the query noise were isotropic): the demo model's
+descriptors vary in few directions (32 principal directions hold 99.4% of the base's variance, 162 all but
+1e-6 of it), and real neighbours differ only there (99.9% of a tile's difference to its 10 nearest lies
+in the first 64). An isotropic distortion put 77% of a look-alike's difference outside the first 256,
+where no real descriptor varies: a PCA dropped most of what told the look-alikes apart, and a frame's
+descriptor scored every look-alike lower than its true tile by the same margin. Shaped, a look-alike
+differs from its tile as another real tile would (`python bench/scale_ordering.py` measures both effects).
 
 Build: the records and descriptors go through `index.build` as `asa-index build --auto` runs it (plan, record
 spool, partitions, streamed assembly); only the embedding is replaced by the generator, partition by
