@@ -24,13 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from index.errors import FlightRecordError
-from locate.grid import MotionModel, TrackFilter, Transition, point_evidence
+from locate.grid import MotionModel, TrackFilter, Transition, emission, point_evidence
 from locate.kalman import KalmanFilter, grid_fix_sigma
 from locate.refine import SURE_RADIUS_M, VERIFIED_SIGMA_M, GalleryVerifier
 from locate.states import STATE_SIGMA_M, GalleryStates, LargeGallery
 from locate.verify import Matcher
 
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
+ENTRY_FRAMES = 8  # over a large gallery, the recent frames whose evidence states that enter start from
 SUPPORT_SHARE = 1e-3  # over a large gallery, states kept around those with this share of the top belief
 
 
@@ -72,6 +73,7 @@ class LiveTrack:
         self.history: deque[LiveFix] = deque(maxlen=max_frames)
         self.kalman = KalmanFilter()
         self.frames = 0
+        self.recent: deque[np.ndarray] = deque(maxlen=ENTRY_FRAMES)  # descriptors, for entering states
 
     @property
     def last_time_s(self) -> float | None:
@@ -110,6 +112,8 @@ class LiveTrack:
             used = False
         lat, lon = self.gallery.plane.to_latlon(self.kalman.position[None])[0]
         self.frames += 1
+        if self.large is not None:
+            self.recent.append(np.asarray(descriptor, dtype=np.float32))
         live = LiveFix(
             frame=self.frames,
             time_s=time_s,
@@ -173,7 +177,23 @@ class LiveTrack:
             transition = self.filter.transition.carried(states.plane.states, rows)
             track_filter = TrackFilter(states.plane.states, self.motion, self.temperature, transition)
             carried = np.where(rows >= 0, self.filter.belief[np.maximum(rows, 0)], 0.0)
+            carried = self._entering(states, rows < 0, carried)
             if carried.sum() > 0:
                 track_filter.belief = carried / carried.sum()
             track_filter.frames = self.filter.frames
         self._use(states, track_filter)
+
+    def _entering(self, states: GalleryStates, new: np.ndarray, carried: np.ndarray) -> np.ndarray:
+        """The belief of states the track did not hold, from the recent frames' evidence: as much as the
+        held states' mean, times how much better (or worse) the recent frames fit them than the held
+        states on average. Entering at zero, the true place, found among a frame's candidates only after
+        the track had settled on a look-alike, could not overtake it within a flight."""
+        if not new.any() or new.all() or not self.recent:
+            return carried
+        scores = states.vectors @ np.stack(self.recent).T  # [states, recent frames]
+        outlier = self.motion.outlier_p
+        fit = sum(np.log(emission(column, self.temperature, outlier)) for column in scores.T)
+        held_fit = np.logaddexp.reduce(fit[~new]) - np.log((~new).sum())  # log of the held states' mean
+        out = carried.copy()
+        out[new] = carried[~new].mean() * np.exp(np.minimum(fit[new] - held_fit, 50.0))
+        return out

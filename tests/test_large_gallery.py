@@ -111,3 +111,20 @@ def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeyp
     assert moved.records[some] == large.table.records([some])[some] and len(moved.records) == len(after)
     with pytest.raises(KeyError):
         moved.records[1]  # not one of the states
+
+
+def test_states_that_enter_a_track_start_from_how_well_the_recent_frames_fit_them():
+    rng = np.random.default_rng(0)
+    vectors = rng.standard_normal((40, 16)).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    latlon = np.stack([np.full(40, 47.0), 8.0 + 0.001 * np.arange(40)], axis=1)
+    states = GalleryStates(np.arange(40), latlon, vectors, {})
+    track = LiveTrack(states, MOTION, DEFAULT_TEMPERATURE, max_frames=10)
+    for _ in range(3):  # recent frames that look like state 35, one of those entering
+        frame = vectors[35] + 0.05 * rng.standard_normal(16).astype(np.float32)
+        track.recent.append(frame / np.linalg.norm(frame))
+    new = np.arange(40) >= 30
+    carried = np.where(new, 0.0, 1 / 30)
+    entered = track._entering(states, new, carried)
+    np.testing.assert_array_equal(entered[~new], carried[~new])  # the held keep their belief
+    assert entered[35] == entered[new].max() and entered[35] > carried[~new].mean() > np.median(entered[new])
