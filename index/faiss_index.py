@@ -21,7 +21,10 @@ from index.vectors import VectorStore, exact_neighbours
 
 RECALL_QUERIES = 500  # gallery items used as queries to measure an approximate index against exact search
 RECALL_DEPTH = 11  # exact neighbours kept per recall query: its own entry and ten others
-RECALL_TARGET = 0.95  # recall@10 the build tunes nprobe / efSearch to reach
+# recall@10 the build tunes nprobe / efSearch to reach, on gallery items as queries (their own entry left
+# out): such queries sit on the gallery's points, real ones between them. At 1M generated look-alikes
+# (bench_scale) 0.972 on items was 0.922 on fresh queries, 0.990 on items 0.973.
+RECALL_TARGET = 0.99
 TRAIN_PER_LIST = 256  # FAISS's own k-means cap (max_points_per_centroid): it subsamples anything beyond
 MIN_TRAIN = 10_000  # for PQ / SQ code books and tiny IVF
 HNSW_DEFAULT_EF = 64
@@ -29,7 +32,7 @@ HNSW_QUANTIZER_FROM = 2**14  # inverted lists from which the coarse quantizer is
 REDUCED_DIM = 256  # PCA output of the compressed indexes
 MAX_PQ_BYTES = 64  # code size of the compressed indexes: re-ranking makes larger codes buy little
 MAX_TRAIN_BYTES = 4 * 2**30  # a training sample larger than this is cut (float32 in memory during a build)
-RERANK_DEPTHS = (128, 256, 512, 1024)  # candidates a compressed index's search may re-rank exactly
+RERANK_DEPTHS = (32, 64, 128, 256, 512, 1024)  # candidates a compressed index's search may re-rank exactly
 IVF_NPROBES = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 HNSW_EFS = (16, 32, 64, 128, 256, 512, 1024)
 

@@ -24,7 +24,7 @@ from index.errors import IndexFormatError
 
 VECTORS_FILE = "vectors.f16.npy"
 STORE_DTYPE = np.float16
-RERANK_BATCH = 8  # queries re-ranked at a time (8 x 128 candidates x 1536-d: 6 MB gathered)
+RERANK_ROWS = 1024  # candidate rows gathered at a time by a re-rank (1024 x 1536-d float32: 6 MB)
 EXACT_CHUNK = 65_536  # rows compared at a time by exact_neighbours (65k x 1536-d float32: 400 MB)
 
 
@@ -113,11 +113,12 @@ class VectorStore:
 
     def rerank(self, queries: np.ndarray, candidates: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The k nearest of each query's candidate ids ([B, R], -1 = none) by exact squared L2, as FAISS
-        gives results ([B, k] distances and ids, -1 padded). Queries go RERANK_BATCH at a time, so the
-        gathered rows stay small whatever the batch."""
+        gives results ([B, k] distances and ids, -1 padded). Queries go a few at a time, so that about
+        RERANK_ROWS rows are gathered at once whatever the batch and the depth."""
+        batch = max(1, RERANK_ROWS // max(candidates.shape[1], 1))
         parts = [
-            self._rerank(queries[i : i + RERANK_BATCH], candidates[i : i + RERANK_BATCH], k)
-            for i in range(0, len(queries), RERANK_BATCH)
+            self._rerank(queries[i : i + batch], candidates[i : i + batch], k)
+            for i in range(0, len(queries), batch)
         ]
         return np.concatenate([d for d, _ in parts]), np.concatenate([i for _, i in parts])
 
