@@ -14,8 +14,10 @@ build's to every page it wrote. Read this way, resident memory holds only the ro
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,15 @@ from index.errors import IndexFormatError
 VECTORS_FILE = "vectors.f16.npy"
 STORE_DTYPE = np.float16
 RERANK_ROWS = 1024  # candidate rows gathered at a time by a re-rank (1024 x 1536-d float32: 6 MB)
+READ_THREADS = 8  # positional reads of one rows() call in flight at once
+CONCURRENT_FROM = 32  # rows from which a rows() call reads with threads
 EXACT_CHUNK = 65_536  # rows compared at a time by exact_neighbours (65k x 1536-d float32: 400 MB)
+
+
+@functools.cache
+def _reader() -> ThreadPoolExecutor:
+    """The process's reading threads, started once (preadv releases the GIL)."""
+    return ThreadPoolExecutor(READ_THREADS, thread_name_prefix="vector-store")
 
 
 class VectorWriter:
@@ -86,16 +96,26 @@ class VectorStore:
         return self._shape[1]
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
-        """float32 [len(ids), dim] (any order; -1 is not allowed)."""
+        """float32 [len(ids), dim] (any order; -1 is not allowed). Many rows are read by READ_THREADS
+        threads at once: a store larger than the page cache answers each from the disk, and the disk
+        serves concurrent reads in about the time of one."""
         ids = np.asarray(ids, dtype=np.int64)
         if len(ids) and (ids.min() < 0 or ids.max() >= len(self)):
             raise IndexError(f"{self.path}: ids outside 0..{len(self) - 1}")
         out = np.empty((len(ids), self.dim), dtype=STORE_DTYPE)
         buffer = memoryview(out.reshape(-1).view(np.uint8))
-        size = self._row_bytes
-        for j, i in enumerate(ids.tolist()):
-            os.preadv(self._fd, [buffer[j * size : (j + 1) * size]], self._offset + i * size)
+        if len(ids) < CONCURRENT_FROM:
+            self._read_into(buffer, ids.tolist(), 0)
+        else:
+            step = -(-len(ids) // READ_THREADS)
+            parts = [(ids[j : j + step].tolist(), j) for j in range(0, len(ids), step)]
+            list(_reader().map(lambda part: self._read_into(buffer, *part), parts))
         return out.astype(np.float32)
+
+    def _read_into(self, buffer: memoryview, ids: list[int], first: int) -> None:
+        size = self._row_bytes
+        for j, i in enumerate(ids, start=first):
+            os.preadv(self._fd, [buffer[j * size : (j + 1) * size]], self._offset + i * size)
 
     def _block(self, start: int, count: int) -> np.ndarray:
         data = os.pread(self._fd, count * self._row_bytes, self._offset + start * self._row_bytes)
