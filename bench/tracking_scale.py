@@ -14,7 +14,10 @@ For each flight, without verification (the look-alikes have no pixels to verify 
 - live (`/tracks`' path, `verify=false`): every frame through a `LiveTrack` over the world's states
   (loaded once, as the server does) or over the large gallery (`LargeGallery`: states per frame).
 Reported: the fused (recorded) and live errors in metres, and the milliseconds per frame of each part;
-the cost per frame includes describing the frame (the same for both galleries).
+the cost per frame includes describing the frame (the same for both galleries). Beside them, the errors of
+a live track over the large gallery that holds every state of the recorded pass from its first frame (it
+knows the flight's future candidates, so it is no live method): what forward filtering alone can do among
+the look-alikes, whatever states it follows.
 
 Usage: python bench/tracking_scale.py --world-index DIR --flights DIR --large DIR [--vectors 1000000]
        [--json OUT]
@@ -112,6 +115,10 @@ def main() -> None:
                 "recorded": recorded(index, descriptors, flight),
                 "live": live(gallery, descriptors, flight),
             }
+        # The live filter's own limit over the look-alikes: a live track that holds, from its first frame,
+        # every state the recorded pass holds (the flight's future candidates too: not a live method).
+        held = GalleryStates.for_frames(large, descriptors)
+        row["large"]["live_over_all_states"] = live(held, descriptors, flight)["errors"]
         for kind, cost in (("recorded", lambda r: sum(r["recorded"]["ms_per_frame"].values())),
                            ("live", lambda r: r["live"]["ms_per_step"])):  # fmt: skip
             row[f"{kind}_cost_ratio"] = (describe_ms + cost(row["large"])) / (
@@ -123,7 +130,8 @@ def main() -> None:
             f"{folder.name}: fused median {w['recorded']['fused']['median_m']:.1f} / "
             f"{g['recorded']['fused']['median_m']:.1f} m, p95 {w['recorded']['fused']['p95_m']:.1f} / "
             f"{g['recorded']['fused']['p95_m']:.1f} m (world / large); live median "
-            f"{w['live']['errors']['median_m']:.1f} / {g['live']['errors']['median_m']:.1f} m; cost ratio "
+            f"{w['live']['errors']['median_m']:.1f} / {g['live']['errors']['median_m']:.1f} m (holding all "
+            f"the flight's states: {g['live_over_all_states']['median_m']:.1f} m); cost ratio "
             f"recorded {row['recorded_cost_ratio']:.2f}, live {row['live_cost_ratio']:.2f}"
         )
     report(results, args.json)

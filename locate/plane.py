@@ -3,6 +3,7 @@ WGS-84), and where a camera stands that sees a given ground point at its image c
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -11,8 +12,11 @@ from pyproj import Geod, Transformer
 GEOD = Geod(ellps="WGS84")
 
 
+@functools.lru_cache(maxsize=64)
 def local_plane(lat: float, lon: float) -> tuple[Transformer, Transformer]:
-    """Forward (lon, lat -> x, y metres) and inverse transformers of the plane centred on (lat, lon)."""
+    """Forward (lon, lat -> x, y metres) and inverse transformers of the plane centred on (lat, lon); made
+    once per centre (14 ms each; a live track over a large gallery makes a plane every frame around the
+    same centre). pyproj's transformers are thread-safe from 3.1 on."""
     aeqd = f"+proj=aeqd +lat_0={lat!r} +lon_0={lon!r} +datum=WGS84 +units=m +no_defs"
     return (
         Transformer.from_crs("EPSG:4326", aeqd, always_xy=True),

@@ -9,6 +9,7 @@ and its look-alikes are states and the rest of the gallery is not.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -23,7 +24,9 @@ from locate.plane import Plane
 
 MAX_STATES = 50_000  # tracked over all its items up to this (50k x 1536-d: 300 MB); beyond: sparse
 FRAME_CANDIDATES = 10  # a large gallery's states: each frame's best hits ...
-WINDOW_M = 250.0  # ... and every item within this distance of each
+WINDOW_M = 150.0  # ... and every item within this distance of each
+WINDOW_CACHE = 4096  # windows a large gallery keeps (a few hundred ids each)
+METRES_PER_DEGREE = 111_320.0
 STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
 
@@ -94,23 +97,21 @@ class GalleryStates:
         ids = np.unique(np.asarray(ids, dtype=np.int64))
         held = previous.rows_of(ids) if previous is not None else np.full(len(ids), -1)
         fresh_ids, fresh_latlon = index.table.positions(ids[held < 0])
-        kept = held[held >= 0]
-        all_ids = np.concatenate([previous.ids[kept] if len(kept) else ids[:0], fresh_ids])
+        kept = ids[held >= 0]
+        all_ids = np.union1d(kept, fresh_ids)  # sorted: the positioned among ids
         if not len(all_ids):
             raise IndexConfigError("no gallery item has a position: nothing to track over")
-        order = np.argsort(all_ids, kind="stable")
-        latlon = np.concatenate([previous.latlon[kept] if len(kept) else np.zeros((0, 2)), fresh_latlon])
-        fresh_vectors = index.vectors(fresh_ids)
-        vectors = np.concatenate([previous.vectors[kept], fresh_vectors]) if len(kept) else fresh_vectors
-        all_ids = all_ids[order]
+        at_kept, at_fresh = np.searchsorted(all_ids, kept), np.searchsorted(all_ids, fresh_ids)
+        latlon = np.empty((len(all_ids), 2))
+        vectors = np.empty((len(all_ids), index.dim), dtype=np.float32)  # filled once, not copied again
+        if len(kept):
+            latlon[at_kept], vectors[at_kept] = (
+                previous.latlon[held[held >= 0]],
+                previous.vectors[held[held >= 0]],
+            )
+        latlon[at_fresh], vectors[at_fresh] = fresh_latlon, index.vectors(fresh_ids)
         return cls(
-            all_ids,
-            latlon[order],
-            np.ascontiguousarray(vectors[order], dtype=np.float32),
-            LazyRecords(index, all_ids),
-            index.local_features,
-            centre,
-            spacing_m,
+            all_ids, latlon, vectors, LazyRecords(index, all_ids), index.local_features, centre, spacing_m
         )
 
     @classmethod
@@ -170,17 +171,37 @@ class LargeGallery:
         west, south, east, north = bounds
         self.index, self.centre = index, ((south + north) / 2, (west + east) / 2)
         self._spacing_m: float | None = None
+        self._windows: dict[tuple, np.ndarray] = {}  # ids near a hit or a belief cell, by key
+        self._lock = threading.Lock()  # the tracks of a server share the windows
 
     def __len__(self) -> int:
         return len(self.index)
 
     def ids_around(self, descriptor: np.ndarray, support: np.ndarray) -> np.ndarray:
-        """Sorted ids of the items within WINDOW_M of the frame's candidates and of `support` ([n, 2] lat,
-        lon: where the belief holds its mass)."""
-        ids = set(ids_around_candidates(self.index, descriptor).tolist())
-        for lat, lon in _cell_centres(support, WINDOW_M):
-            ids.update(self.index.table.ids_near(lat, lon, WINDOW_M * 1.5))
-        return np.array(sorted(ids), dtype=np.int64)
+        """Sorted ids of the items within WINDOW_M of the frame's candidates and within 1.5 WINDOW_M of
+        the centres of the WINDOW_M cells that `support` ([n, 2] lat, lon: where the belief holds its
+        mass) occupies. Each window is looked up once and kept (the same hits and cells come back frame
+        after frame)."""
+        hits = self.index.search(np.atleast_2d(descriptor), FRAME_CANDIDATES)[0]
+        windows = [
+            self._window(("hit", h.id), h.record.lat, h.record.lon, WINDOW_M)
+            for h in hits
+            if h.record.has_position
+        ]
+        for cell, (lat, lon) in zip(*_cells(support, WINDOW_M), strict=True):
+            windows.append(self._window(("cell", *cell), lat, lon, 1.5 * WINDOW_M))
+        return np.unique(np.concatenate([np.zeros(0, np.int64), *windows]))
+
+    def _window(self, key: tuple, lat: float, lon: float, radius_m: float) -> np.ndarray:
+        with self._lock:
+            found = self._windows.get(key)
+        if found is None:
+            found = np.array(self.index.table.ids_near(lat, lon, radius_m), dtype=np.int64)
+            with self._lock:
+                if len(self._windows) >= WINDOW_CACHE:
+                    self._windows.pop(next(iter(self._windows)))
+                self._windows[key] = found
+        return found
 
     def states(self, ids: np.ndarray, previous: GalleryStates | None = None) -> GalleryStates:
         """The states `ids` in the gallery's plane, reusing what `previous` holds of them; the gallery's
@@ -191,20 +212,15 @@ class LargeGallery:
         return states
 
 
-def _cell_centres(latlon: np.ndarray, cell_m: float) -> np.ndarray:
-    """One position per occupied cell of side cell_m (degrees scaled at each latitude): the places to
-    look up around a belief's support without a lookup per state."""
+def _cells(latlon: np.ndarray, cell_m: float) -> tuple[list[tuple[int, int]], np.ndarray]:
+    """The cells of side cell_m (degrees scaled at each latitude) that positions [n, 2] (lat, lon) occupy,
+    and their centres: the places to look up around a belief's support without a lookup per state."""
     if not len(latlon):
-        return latlon
-    metres_per_degree = 111_320.0
-    cells = np.floor(
-        np.stack(
-            [
-                latlon[:, 0] * metres_per_degree / cell_m,
-                latlon[:, 1] * metres_per_degree * np.cos(np.radians(latlon[:, 0])) / cell_m,
-            ],
-            axis=1,
-        )
-    )
-    _, first = np.unique(cells, axis=0, return_index=True)
-    return latlon[np.sort(first)]
+        return [], np.zeros((0, 2))
+    per_degree = METRES_PER_DEGREE / cell_m
+    rows = np.floor(latlon[:, 0] * per_degree)
+    cols = np.floor(latlon[:, 1] * per_degree * np.cos(np.radians(latlon[:, 0])))
+    cells = np.unique(np.stack([rows, cols], axis=1), axis=0)
+    lat = (cells[:, 0] + 0.5) / per_degree
+    lon = (cells[:, 1] + 0.5) / (per_degree * np.cos(np.radians(lat)))
+    return [(int(r), int(c)) for r, c in cells], np.stack([lat, lon], axis=1)
