@@ -3,8 +3,10 @@ format tag in the safetensors header, so a checkpoint alone rebuilds its network
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +99,30 @@ def read_header(path: str | Path) -> tuple[ModelConfig, dict[str, Any], bool]:
     return config, json.loads(metadata.get("extra", "{}")), metadata.get(INFERENCE_ONLY) == "true"
 
 
+_INITIALISERS = (
+    "uniform_", "normal_", "trunc_normal_", "constant_", "ones_", "zeros_",
+    "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_", "xavier_normal_", "orthogonal_",
+)  # fmt: skip
+
+
+@contextlib.contextmanager
+def initialisation_skipped() -> Iterator[None]:
+    """torch.nn.init's initialisers do nothing while a network whose weights are about to be loaded is
+    built: initialising ViT-L/14's 300M parameters took 14 s, for values the checkpoint replaces."""
+    saved = {name: getattr(torch.nn.init, name) for name in _INITIALISERS}
+    try:
+        for name in saved:
+            setattr(torch.nn.init, name, _unchanged)
+        yield
+    finally:
+        for name, function in saved.items():
+            setattr(torch.nn.init, name, function)
+
+
+def _unchanged(tensor: torch.Tensor, *args: Any, **kwargs: Any) -> torch.Tensor:
+    return tensor
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> ASANet:
     """Rebuild the network from a checkpoint, in eval mode. Any missing, unexpected or mis-shaped tensor is
     a CheckpointError naming it. An inference checkpoint gives a model without classifier layers
@@ -104,7 +130,8 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> ASA
     from safetensors.torch import load_file
 
     config, _, inference_only = read_header(path)
-    model = ASANet(config, classifiers=not inference_only)
+    with initialisation_skipped():  # every parameter is loaded below (a missing one is an error)
+        model = ASANet(config, classifiers=not inference_only)
     state = load_file(str(path))
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
