@@ -346,7 +346,10 @@ def tune_search_params(
     nprobe that reaches the target, then the quickest of those pairs as measured on the sample (a denser
     gallery needs a deeper candidate list before it needs more probes, and each candidate is a read of the
     store). A deeper list at the same nprobe finds at least as much, so each depth only tries fewer probes
-    than the last depth needed. When no pair reaches the target: the deepest list at the most probes."""
+    than the last depth needed, and the deeper depths are left untried once a depth's quickest attempt
+    (its fewest probes) took longer than the quickest pair found: a deeper list re-ranks more rows than
+    that attempt did at no fewer probes. When no pair reaches the target: the deepest list at the most
+    probes."""
     if _ivf(index) is not None:
         key, values = "nprobe", [v for v in IVF_NPROBES if v <= _ivf(index).nlist] or [1]
     elif _hnsw(index) is not None:
@@ -361,15 +364,18 @@ def tune_search_params(
     recall = None
     for depth in depths:
         extra = {"rerank": depth} if depth else {}
+        quickest = math.inf  # of this depth's attempts
         for value in values:
             params = {key: value, **extra}
             started = time.perf_counter()
             recall = measure_recall(index, sample, params, store)
+            took = time.perf_counter() - started
+            quickest = min(quickest, took)
             if recall.at_10 >= target:
-                reached.append((time.perf_counter() - started, params, recall))
+                reached.append((took, params, recall))
                 values = values[: values.index(value)]  # deeper lists: only fewer probes are worth trying
                 break
-        if not values:
+        if not values or (reached and quickest >= min(r[0] for r in reached)):
             break
     if reached:
         _, params, recall = min(reached, key=lambda r: r[0])

@@ -20,6 +20,7 @@ from index.faiss_index import (
     train_index,
     tune_search_params,
 )
+from index.store import Recall
 from index.vectors import VectorStore, VectorWriter
 
 
@@ -137,6 +138,29 @@ def test_tuning_a_compressed_index_deepens_the_re_rank_where_probes_cannot_help(
     shallow = measure_recall(coarse, sample, {"nprobe": 8, "rerank": RERANK_DEPTHS[0]}, store)
     assert shallow.at_10 < 0.95  # every list probed, the first depth still falls short
     assert measure_recall(coarse, sample, params, store).at_10 == pytest.approx(recall.at_10)
+
+
+def test_tuning_stops_deepening_once_a_depth_is_slower_than_the_quickest_pair(monkeypatch):
+    """A fake index whose recall and search time follow the probes and the depth: the tuner keeps the
+    quickest reaching pair and tries no depth beyond the first whose fewest probes were already slower."""
+    import index.faiss_index as faiss_index
+
+    index = faiss.index_factory(16, "IVF64,Flat")
+    clock, tried = [0.0], []
+
+    def fake_recall(_index, _sample, params, _store=None):
+        nprobe, depth = params["nprobe"], params["rerank"]
+        tried.append((nprobe, depth))
+        clock[0] += nprobe * 1.0 + depth * 0.1  # probes cost more than re-ranked rows, until deep lists
+        return Recall(at_1=0.0, at_10=0.99 if nprobe * depth >= 32 * 8 else 0.5, queries=1, method="fake")
+
+    monkeypatch.setattr(faiss_index, "measure_recall", fake_recall)
+    monkeypatch.setattr(faiss_index.time, "perf_counter", lambda: clock[0])
+    params, recall = tune_search_params(index, None, target=0.99, store=object())
+    # depth 32 reaches at nprobe 8 (11.2 s), 64 at 4 (10.4 s, the quickest), 128 at 2 after its first
+    # attempt (1 probe: 13.8 s) was already slower than 10.4 s, so 256 and deeper are never tried.
+    assert params == {"nprobe": 4, "rerank": 64} and recall.at_10 == 0.99
+    assert {depth for _, depth in tried} == {32, 64, 128}
 
 
 @pytest.mark.parametrize("factory", ["Flat", "IVF16,Flat", "HNSW16,Flat", "IVF16,PQ8"])
