@@ -138,6 +138,11 @@ def new_index(factory: str, dim: int) -> faiss.Index:
         # (averages of many near-orthogonal descriptors) take most assignments. At 1M x 1536-d (bench_search)
         # lists were 16x imbalanced and nprobe 16 scanned 7.4% of the gallery; spherical: 1.0x and 0.4%.
         ivf.cp.spherical = True
+    coded = faiss.downcast_index(ivf if ivf is not None else index)
+    if hasattr(coded, "do_polysemous_training"):
+        # PQ codes are trained for polysemous (Hamming) filtering by default, which search never uses
+        # here: PCAR64,IVF32,PQ16 on 3000 vectors trained in 21 s with it, 5 s without.
+        coded.do_polysemous_training = False
     return index
 
 

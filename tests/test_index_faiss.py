@@ -14,6 +14,7 @@ from index.faiss_index import (
     RecallSample,
     auto_factory,
     measure_recall,
+    new_index,
     nlist_for,
     parse_memory,
     search_parameters,
@@ -112,6 +113,14 @@ def test_search_parameters_are_per_call_and_checked():
         search_parameters(ivf, {"nprobe": 0})
     assert search_parameters(ivf, {"nprobe": 999}).nprobe == 16  # capped at nlist
     assert faiss.extract_index_ivf(ivf).nprobe == 1  # the shared index is never changed
+
+
+def test_pq_codes_are_not_trained_for_polysemous_search():
+    """Search never filters by Hamming distance; that training tripled a PQ index's training time."""
+    for factory in ("IVF16,PQ8", "PCAR32,IVF16,PQ8", "PQ8"):
+        index = new_index(factory, 64)
+        coded = faiss.extract_index_ivf(index) if "IVF" in factory else index
+        assert not faiss.downcast_index(coded).do_polysemous_training, factory
 
 
 def test_tuning_reaches_the_recall_target():
