@@ -94,8 +94,8 @@ def cli_build(out: Path, gallery: Path, geotags: Path, *extra: str) -> list[str]
 def test_killed_build_keeps_old_index_and_resumes(synth, satellite_index, tmp_path):
     out = tmp_path / "index"
     subprocess.run(["cp", "-r", str(satellite_index), str(out)], check=True)
-    gallery = tmp_path / "gallery"  # 20 copies of the drone gallery: long enough a build to kill mid-way
-    for copy in range(20):
+    gallery = tmp_path / "gallery"  # 8 copies of the drone gallery: long enough a build to kill mid-way
+    for copy in range(8):
         (gallery / f"copy{copy:02d}").mkdir(parents=True)
         for location in (synth / "test" / "gallery_drone").iterdir():
             (gallery / f"copy{copy:02d}" / location.name).symlink_to(location)
@@ -111,13 +111,13 @@ def test_killed_build_keeps_old_index_and_resumes(synth, satellite_index, tmp_pa
     job.wait()
     assert work_dirs, "the build never saved a partition"
     kept = {p.name: p.stat().st_mtime_ns for p in work_dirs[0].glob("part-*.npz")}
-    assert 2 <= len(kept) < 60  # killed mid-way (480 items = 60 partitions)
+    assert 2 <= len(kept) < 24  # killed mid-way (192 items = 24 partitions)
     assert GalleryIndex.open(out).manifest.view == "satellite"  # the old index, untouched and loadable
     assert not list(tmp_path.glob(".index.new-*"))  # no half-assembled index either
 
     resumed = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    assert GalleryIndex.open(out).manifest.view == "drone" and len(GalleryIndex.open(out)) == 480
+    assert GalleryIndex.open(out).manifest.view == "drone" and len(GalleryIndex.open(out)) == 192
     assert not work_dirs[0].exists()  # cleaned up after success
     fresh = tmp_path / "fresh"
     subprocess.run(
