@@ -18,11 +18,14 @@ class LoRALinear(nn.Linear):
     """`nn.Linear` + a trainable low-rank update (`lora_A` [r, in], `lora_B` [out, r])."""
 
     def __init__(self, base: nn.Linear, rank: int, alpha: float) -> None:
-        super().__init__(base.in_features, base.out_features, bias=base.bias is not None)
+        # On the meta device: nn.Linear's own weight would be allocated and initialised only to be replaced
+        # (ViT-L/14's 96 adapted layers: 300M values).
+        super().__init__(base.in_features, base.out_features, bias=base.bias is not None, device="meta")
         self.weight, self.bias = base.weight, base.bias  # the same tensors: pretrained values kept
         self.rank, self.scale = rank, alpha / rank
-        self.lora_A = nn.Parameter(torch.empty(rank, base.in_features))
-        self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank))
+        like = {"device": base.weight.device, "dtype": base.weight.dtype}
+        self.lora_A = nn.Parameter(torch.empty(rank, base.in_features, **like))
+        self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, **like))
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))  # nn.Linear's own rule
 
     def forward(self, x: Tensor) -> Tensor:
@@ -30,12 +33,12 @@ class LoRALinear(nn.Linear):
 
     def merged(self) -> nn.Linear:
         """A plain layer computing the same function (up to float rounding)."""
-        layer = nn.Linear(self.in_features, self.out_features, bias=self.bias is not None)
+        layer = nn.Linear(self.in_features, self.out_features, bias=self.bias is not None, device="meta")
         with torch.no_grad():
-            layer.weight.copy_(self.weight + self.scale * self.lora_B @ self.lora_A)
+            layer.weight = nn.Parameter(self.weight + self.scale * self.lora_B @ self.lora_A)
             if self.bias is not None:
-                layer.bias.copy_(self.bias)
-        return layer.to(self.weight.device, self.weight.dtype)
+                layer.bias = nn.Parameter(self.bias.clone())
+        return layer
 
 
 def add_lora(blocks: nn.ModuleList, rank: int, alpha: float) -> int:

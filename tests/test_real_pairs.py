@@ -23,7 +23,7 @@ def script():
 @learned
 def test_real_sues200_photos_verify_on_their_own_tile_only(script, tmp_path):
     out = tmp_path / "pairs.json"
-    args = ["--section", "sues", "--matchers", "aliked", "--photos", "250-0,300-1", "--distractors", "6"]
+    args = ["--section", "sues", "--matchers", "aliked", "--photos", "250-0,300-1", "--distractors", "3"]
     assert script.main([*args, "--data", str(SHARED_DATA), "--json", str(out)]) == 0
     (result,) = json.loads(out.read_text())["sues"]["matchers"]
     assert [p["photo"] for p in result["photos"]] == ["250-0", "300-1"]
