@@ -17,7 +17,8 @@ Reported: the fused (recorded) and live errors in metres, and the milliseconds p
 the cost per frame includes describing the frame (the same for both galleries). Beside them, the errors of
 a live track over the large gallery that holds every state of the recorded pass from its first frame (it
 knows the flight's future candidates, so it is no live method): what forward filtering alone can do among
-the look-alikes, whatever states it follows.
+the look-alikes, whatever states it follows. For each live run, the frame from which it stays within
+SETTLED_M of the truth and its errors from there on.
 
 Usage: python bench/tracking_scale.py --world-index DIR --flights DIR --large DIR [--vectors 1000000]
        [--json OUT]
@@ -48,10 +49,11 @@ from locate.live import LiveTrack  # noqa: E402
 from locate.posterior import DEFAULT_TEMPERATURE  # noqa: E402
 from locate.states import GalleryStates, LargeGallery  # noqa: E402
 from model.checkpoint import DEMO_CHECKPOINT  # noqa: E402
-from model.metres import metre_errors  # noqa: E402
+from model.metres import geodesic_m, metre_errors  # noqa: E402
 from model.poses import POSES_FILE  # noqa: E402
 
 MOTION = MotionModel()
+SETTLED_M = 200.0  # a live track has found its place when it stays this close
 
 
 def recorded(index: GalleryIndex, descriptors: np.ndarray, flight) -> dict:
@@ -83,9 +85,25 @@ def live(gallery: GalleryStates | LargeGallery, descriptors: np.ndarray, flight)
     seconds = time.perf_counter() - started
     return {
         "errors": metre_errors(np.array(fixes), flight.truth),
+        **settling(np.array(fixes), flight.truth),
         "states_per_frame": float(np.mean(sizes)),
         "ms_per_step": 1000 * seconds / len(descriptors),
     }
+
+
+def settling(fixes: np.ndarray, truth: np.ndarray) -> dict:
+    """The first frame (1-based) from which every live fix is within SETTLED_M of the truth, and the
+    errors from there on: among look-alikes a forward filter is lost until the frames tell the true
+    place apart, whatever states it holds; after that it should be as good as over the world alone."""
+    metres = geodesic_m(fixes, truth)
+    beyond = np.flatnonzero(metres > SETTLED_M)
+    first = int(beyond[-1]) + 1 if len(beyond) else 0
+    settled = metre_errors(fixes[first:], truth[first:]) if first < len(fixes) else None
+    return {"settled_frame": first + 1 if settled else None, "settled_errors": settled}
+
+
+def settled_median(run: dict) -> str:
+    return "-" if run["settled_errors"] is None else f"{run['settled_errors']['median_m']:.1f}"
 
 
 def main() -> None:
@@ -118,7 +136,8 @@ def main() -> None:
         # The live filter's own limit over the look-alikes: a live track that holds, from its first frame,
         # every state the recorded pass holds (the flight's future candidates too: not a live method).
         held = GalleryStates.for_frames(large, descriptors)
-        row["large"]["live_over_all_states"] = live(held, descriptors, flight)["errors"]
+        over_all = live(held, descriptors, flight)
+        row["large"]["live_over_all_states"] = {k: over_all[k] for k in ("errors", "settled_frame")}
         for kind, cost in (("recorded", lambda r: sum(r["recorded"]["ms_per_frame"].values())),
                            ("live", lambda r: r["live"]["ms_per_step"])):  # fmt: skip
             row[f"{kind}_cost_ratio"] = (describe_ms + cost(row["large"])) / (
@@ -131,7 +150,10 @@ def main() -> None:
             f"{g['recorded']['fused']['median_m']:.1f} m, p95 {w['recorded']['fused']['p95_m']:.1f} / "
             f"{g['recorded']['fused']['p95_m']:.1f} m (world / large); live median "
             f"{w['live']['errors']['median_m']:.1f} / {g['live']['errors']['median_m']:.1f} m (holding all "
-            f"the flight's states: {g['live_over_all_states']['median_m']:.1f} m); cost ratio "
+            f"the flight's states: {g['live_over_all_states']['errors']['median_m']:.1f} m); settled at "
+            f"frame {w['live']['settled_frame']} / {g['live']['settled_frame']} (all states: "
+            f"{g['live_over_all_states']['settled_frame']}), then median "
+            f"{settled_median(w['live'])} / {settled_median(g['live'])} m; cost ratio "
             f"recorded {row['recorded_cost_ratio']:.2f}, live {row['live_cost_ratio']:.2f}"
         )
     report(results, args.json)
