@@ -14,10 +14,11 @@ For each flight, without verification (the look-alikes have no pixels to verify 
 - live (`/tracks`' path, `verify=false`): every frame through a `LiveTrack` over the world's states
   (loaded once, as the server does) or over the large gallery (`LargeGallery`: states per frame).
 Reported: the fused (recorded) and live errors in metres, and the milliseconds per frame of each part;
-the cost per frame includes describing the frame (the same for both galleries). Beside them, the errors of
-a live track over the large gallery that holds every state of the recorded pass from its first frame (it
-knows the flight's future candidates, so it is no live method): what forward filtering alone can do among
-the look-alikes, whatever states it follows. For each live run, the frame from which it stays within
+the cost per frame includes describing the frame (the same for both galleries: the flight's frames in
+batches for a recorded flight, one by one for a live track, as `/tracks` receives them). Beside them, the
+errors of a live track over the large gallery that holds every state of the recorded pass from its first
+frame (it knows the flight's future candidates, so it is no live method): what forward filtering alone can
+do among the look-alikes, whatever states it follows. For each live run, the frame from which it stays within
 SETTLED_M of the truth and its errors from there on.
 
 Usage: python bench/tracking_scale.py --world-index DIR --flights DIR --large DIR [--vectors 1000000]
@@ -127,7 +128,12 @@ def main() -> None:
         started = time.perf_counter()
         descriptors = describe_files(describer, [str(p) for p in flight.paths])
         describe_ms = 1000 * (time.perf_counter() - started) / len(flight.paths)
+        started = time.perf_counter()
+        for path in flight.paths:  # a live track's frames arrive one by one: described at batch 1
+            describe_files(describer, [str(path)])
+        one_ms = 1000 * (time.perf_counter() - started) / len(flight.paths)
         row = {"frames": len(flight.paths), "describe_ms_per_frame": describe_ms}
+        row["describe_ms_batch_1"] = one_ms
         for name, index, gallery in (("world", world, world_states), ("large", large, LargeGallery(large))):
             row[name] = {
                 "recorded": recorded(index, descriptors, flight),
@@ -138,11 +144,11 @@ def main() -> None:
         held = GalleryStates.for_frames(large, descriptors)
         over_all = live(held, descriptors, flight)
         row["large"]["live_over_all_states"] = {k: over_all[k] for k in ("errors", "settled_frame")}
-        for kind, cost in (("recorded", lambda r: sum(r["recorded"]["ms_per_frame"].values())),
-                           ("live", lambda r: r["live"]["ms_per_step"])):  # fmt: skip
-            row[f"{kind}_cost_ratio"] = (describe_ms + cost(row["large"])) / (
-                describe_ms + cost(row["world"])
-            )
+        for kind, described, cost in (
+            ("recorded", describe_ms, lambda r: sum(r["recorded"]["ms_per_frame"].values())),
+            ("live", one_ms, lambda r: r["live"]["ms_per_step"]),
+        ):
+            row[f"{kind}_cost_ratio"] = (described + cost(row["large"])) / (described + cost(row["world"]))
         results["flights"][folder.name] = row
         w, g = row["world"], row["large"]
         print(

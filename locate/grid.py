@@ -90,7 +90,7 @@ class NeighbourGrid:
                 rows.append(np.repeat(np.arange(len(queries)), counts))
                 cols.append(self.order[np.repeat(lo, counts) + np.arange(total) - first])
         rows, cols = np.concatenate(rows), np.concatenate(cols)
-        d = np.linalg.norm(queries[rows] - self.positions[cols], axis=1)
+        d = np.hypot(*(queries[rows] - self.positions[cols]).T)
         keep = d <= radius_m
         return rows[keep], cols[keep], d[keep]
 
@@ -118,14 +118,16 @@ class Transition:
         held, fresh = np.flatnonzero(rows >= 0), np.flatnonzero(rows < 0)
         renumber = np.full(len(self.positions), -1)
         renumber[rows[held]] = held
+        is_held = rows >= 0
         for radius, (old_rows, old_cols, old_d) in cached.items():
             keep = (renumber[old_rows] >= 0) & (renumber[old_cols] >= 0)
-            from_fresh = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh], radius)
-            to_fresh = NeighbourGrid(out.positions[fresh], radius).pairs(out.positions[held], radius)
+            starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh], radius)
+            starts = fresh[starts]
+            back = is_held[ends]  # distance is symmetric: a held state reaches a fresh one as it is reached
             out._cache[radius] = (
-                np.concatenate([renumber[old_rows[keep]], fresh[from_fresh[0]], held[to_fresh[0]]]),
-                np.concatenate([renumber[old_cols[keep]], from_fresh[1], fresh[to_fresh[1]]]),
-                np.concatenate([old_d[keep], from_fresh[2], to_fresh[2]]),
+                np.concatenate([renumber[old_rows[keep]], starts, ends[back]]),
+                np.concatenate([renumber[old_cols[keep]], ends, starts[back]]),
+                np.concatenate([old_d[keep], d, d[back]]),
             )
         return out
 

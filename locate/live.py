@@ -94,9 +94,9 @@ class LiveTrack:
         if last is not None and time_s < last:
             raise FlightRecordError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
         dt = None if last is None else time_s - last
-        if self.large is not None:
-            self._follow(descriptor)
-        scores = self.gallery.scores(descriptor)
+        scores = self._follow(descriptor) if self.large is not None else None
+        if scores is None:
+            scores = self.gallery.scores(descriptor)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
         move = displacement if self.frames else None
         point = self._verify(image, heading_deg, scores, order, dt, move) if image is not None else None
@@ -159,17 +159,20 @@ class LiveTrack:
         self.gallery, self.filter = states, track_filter
         self.verifier.use(states)
 
-    def _follow(self, descriptor: np.ndarray) -> None:
+    def _follow(self, descriptor: np.ndarray) -> np.ndarray | None:
         """Over a large gallery: the states around this frame's candidates and the belief's support, the
-        belief carried over to them by gallery id (uniform when nothing carries)."""
+        belief carried over to them by gallery id (uniform when nothing carries). Returns the frame's
+        scores against the new states when they were computed with the recent frames' (one pass over the
+        states' descriptors), else None."""
         support = np.zeros((0, 2))
         if self.gallery is not None:
             held = self.filter.belief >= SUPPORT_SHARE * self.filter.belief.max()
             support = self.gallery.latlon[held]
         ids = self.large.ids_around(descriptor, support)
         if self.gallery is not None and np.array_equal(ids, self.gallery.ids):
-            return  # the same states: nothing read again
+            return None  # the same states: nothing read again
         states = self.large.states(ids, self.gallery)
+        scores = None
         if self.gallery is None:
             track_filter = TrackFilter(states.plane.states, self.motion, self.temperature)
         else:
@@ -177,20 +180,28 @@ class LiveTrack:
             transition = self.filter.transition.carried(states.plane.states, rows)
             track_filter = TrackFilter(states.plane.states, self.motion, self.temperature, transition)
             carried = np.where(rows >= 0, self.filter.belief[np.maximum(rows, 0)], 0.0)
-            carried = self._entering(states, rows < 0, carried)
+            recent, scores = None, None
+            if self.recent:
+                both = states.scores(np.stack([*self.recent, np.asarray(descriptor, dtype=np.float32)]))
+                recent, scores = both[:-1].T, both[-1]
+            carried = self._entering(states, rows < 0, carried, recent)
             if carried.sum() > 0:
                 track_filter.belief = carried / carried.sum()
             track_filter.frames = self.filter.frames
         self._use(states, track_filter)
+        return scores
 
-    def _entering(self, states: GalleryStates, new: np.ndarray, carried: np.ndarray) -> np.ndarray:
+    def _entering(
+        self, states: GalleryStates, new: np.ndarray, carried: np.ndarray, recent: np.ndarray | None = None
+    ) -> np.ndarray:
         """The belief of states the track did not hold, from the recent frames' evidence: as much as the
         held states' mean, times how much better (or worse) the recent frames fit them than the held
         states on average. Entering at zero, the true place, found among a frame's candidates only after
-        the track had settled on a look-alike, could not overtake it within a flight."""
+        the track had settled on a look-alike, could not overtake it within a flight. `recent`: the
+        states' scores [states, frames] against the recent frames, when already computed."""
         if not new.any() or new.all() or not self.recent:
             return carried
-        scores = states.vectors @ np.stack(self.recent).T  # [states, recent frames]
+        scores = states.scores(np.stack(self.recent)).T if recent is None else recent  # [states, frames]
         outlier = self.motion.outlier_p
         fit = sum(np.log(emission(column, self.temperature, outlier)) for column in scores.T)
         held_fit = np.logaddexp.reduce(fit[~new]) - np.log((~new).sum())  # log of the held states' mean

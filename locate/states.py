@@ -101,14 +101,14 @@ class GalleryStates:
         all_ids = np.union1d(kept, fresh_ids)  # sorted: the positioned among ids
         if not len(all_ids):
             raise IndexConfigError("no gallery item has a position: nothing to track over")
-        at_kept, at_fresh = np.searchsorted(all_ids, kept), np.searchsorted(all_ids, fresh_ids)
-        latlon = np.empty((len(all_ids), 2))
-        vectors = np.empty((len(all_ids), index.dim), dtype=np.float32)  # filled once, not copied again
-        if len(kept):
-            latlon[at_kept], vectors[at_kept] = (
-                previous.latlon[held[held >= 0]],
-                previous.vectors[held[held >= 0]],
-            )
+        at_fresh = np.searchsorted(all_ids, fresh_ids)
+        if len(kept):  # one gather of the held rows (the fresh ones' places filled after): one pass
+            source = np.zeros(len(all_ids), dtype=np.int64)
+            source[np.searchsorted(all_ids, kept)] = held[held >= 0]
+            latlon, vectors = previous.latlon[source], previous.vectors.take(source, axis=0)
+        else:
+            latlon = np.empty((len(all_ids), 2))
+            vectors = np.empty((len(all_ids), index.dim), dtype=np.float32)
         latlon[at_fresh], vectors[at_fresh] = fresh_latlon, index.vectors(fresh_ids)
         return cls(
             all_ids, latlon, vectors, LazyRecords(index, all_ids), index.local_features, centre, spacing_m
