@@ -66,7 +66,7 @@ from index.build.embedding import save_partition, unfinished_partitions
 from index.build.options import BuildOptions
 from index.build.plan import plan_build
 from index.build.runner import finish_build
-from index.faiss_index import search_index
+from index.faiss_index import RECALL_DEPTH, RecallSample, recall_positions, search_index, tune_search_params
 from index.gallery import GalleryIndex
 from index.records import GalleryRecord
 from index.store import FAISS_FILE
@@ -348,6 +348,29 @@ def cached_truth(index_dir: Path, queries: np.ndarray) -> Path:
     return path
 
 
+def retune(index_dir: Path) -> dict[str, Any]:
+    """Tune a built compressed index's search parameters again, as its build does after the fill (the
+    build's recall sample: the same gallery items, their exact neighbours over the store), and write them
+    into its manifest: for an index built before a fix to the search or the tuner, without building again.
+    The manifest's build stamp is kept (the vectors did not change)."""
+    index = GalleryIndex.open(index_dir)
+    if index.store is None:
+        raise SystemExit(f"{index_dir}: not a compressed index with a vector store")
+    at = recall_positions(len(index))
+    queries = index.store.rows(at)
+    neighbours = ExactNeighbours(queries, RECALL_DEPTH)
+    for first, rows in tqdm(index.store.chunks(), desc="exact", total=-(-len(index) // 65536), unit="chunk"):
+        neighbours.add(first, rows)
+    sample = RecallSample(at, queries, neighbours.ids)
+    params, recall = tune_search_params(index.index, sample, store=index.store)
+    path = index_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest.update(search_params=params, recall=None if recall is None else recall.model_dump())
+    path.with_suffix(".tmp").write_text(json.dumps(manifest, indent=2))
+    path.with_suffix(".tmp").replace(path)
+    return {"search_params": params, "recall": manifest["recall"]}
+
+
 def search_grid(index_dir: Path, queries: np.ndarray, grid: list[tuple[int, int]]) -> list[dict[str, Any]]:
     """Recall@10 (and 1-recall@10: the exact nearest among the 10) of the truth queries and the p50 of 100
     of them at batch 1, at each (nprobe, rerank) of `grid`."""
@@ -411,6 +434,7 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument("--rebuild", action="store_true")
     parser.add_argument("--build-only", action="store_true", help="build (or resume), measure later")
+    parser.add_argument("--retune", action="store_true", help="tune the built --out index's search again")
     parser.add_argument("--json", type=Path)
     parser.add_argument(
         "--grid",
@@ -423,6 +447,11 @@ def main() -> None:
     args = parser.parse_args()
     if args.make_base:
         make_base(args.make_base, args.base)
+        return
+    if args.retune:
+        if args.out is None:
+            parser.error("--retune needs --out DIR")
+        print(json.dumps(retune(args.out), indent=2))
         return
     if args.measure_only:
         truth = np.load(args.truth_file)["ids"] if args.truth_file else None

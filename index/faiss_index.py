@@ -210,6 +210,14 @@ def search_parameters(
     if "nprobe" in params:
         ivf = _ivf(index)
         out = faiss.SearchParametersIVF(nprobe=min(params["nprobe"], ivf.nlist))
+        quantizer = faiss.downcast_index(ivf.quantizer)
+        if isinstance(quantizer, faiss.IndexHNSW):
+            # An HNSW coarse quantizer finds the nprobe nearest lists only if its own search is that wide:
+            # at its default efSearch (16) nprobe 1024 probed the lists of a 16-wide search, and the 10M
+            # index's recall@10 stayed at 0.92 from nprobe 1024 to 16384.
+            width = faiss.SearchParametersHNSW(efSearch=max(out.nprobe, quantizer.hnsw.efSearch))
+            out.quantizer_params = width
+            out.referenced_quantizer_params = width  # FAISS holds a bare pointer: keep it alive with `out`
     elif "efSearch" in params:
         out = faiss.SearchParametersHNSW(efSearch=params["efSearch"])
     else:

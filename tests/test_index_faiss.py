@@ -123,6 +123,18 @@ def test_pq_codes_are_not_trained_for_polysemous_search():
         assert not faiss.downcast_index(coded).do_polysemous_training, factory
 
 
+def test_an_hnsw_coarse_quantizer_searches_as_wide_as_nprobe():
+    """Every list probed through an HNSW quantizer finds what exact search finds."""
+    vectors = clustered(6000, dim=32)
+    index = train_index("IVF256_HNSW8,Flat", vectors).index
+    index.add(vectors)
+    queries = clustered(50, dim=32, seed=9)
+    exact = faiss.IndexFlatL2(32)
+    exact.add(vectors)
+    _, every = index.search(queries, 10, params=search_parameters(index, {"nprobe": 256}))
+    np.testing.assert_array_equal(every, exact.search(queries, 10)[1])
+
+
 def test_tuning_reaches_the_recall_target():
     vectors = clustered(4000)
     for factory, key in (("IVF32,Flat", "nprobe"), ("HNSW16,Flat", "efSearch")):
