@@ -380,7 +380,9 @@ def test_one_reload_swaps_every_worker(served, smaller):
         republish(served / "satellite", smaller)
         answer = httpx.post(url + "/admin/reload", timeout=60).json()  # reaches one of them
         new = answer["indexes"]["satellite"]["version"]
-        assert answer["reloaded"] == ["satellite"] and new != next(iter(before.values()))
+        # The new build is served, swapped by this call or, a moment before it, by the worker's own watcher
+        # (every 0.5 s): then the call finds nothing left to reload.
+        assert new != next(iter(before.values())) and answer["reloaded"] in (["satellite"], [])
         deadline = time.monotonic() + 30
         while set((seen := readiness_by_worker(url, 20)).values()) != {new} and time.monotonic() < deadline:
             time.sleep(0.5)
