@@ -66,11 +66,12 @@ from index.build.embedding import save_partition, unfinished_partitions
 from index.build.options import BuildOptions
 from index.build.plan import plan_build
 from index.build.runner import finish_build
+from index.errors import IndexConfigError, IndexFormatError
 from index.faiss_index import RECALL_DEPTH, RecallSample, recall_positions, search_index, tune_search_params
 from index.gallery import GalleryIndex
 from index.records import GalleryRecord
-from index.store import FAISS_FILE
-from index.vectors import ExactNeighbours
+from index.store import FAISS_FILE, replace_manifest
+from index.vectors import EXACT_CHUNK, exact_neighbours
 from model.runtime import start_processes
 
 CHECKPOINT = Path(__file__).resolve().parent.parent / "weights" / "demo-synth.safetensors"
@@ -322,16 +323,13 @@ def recall_at_10(found, truth: np.ndarray) -> float:
 def exact_truth(index_dir: Path, queries: np.ndarray) -> np.ndarray:
     """Each query's exact top 10 over the index's stored vectors (streamed)."""
     index = GalleryIndex.open(index_dir)
-    search = ExactNeighbours(queries, K)
     if index.store is not None:
         chunks = index.store.chunks()
     else:
         chunks = (
             (s, index.vectors(np.arange(s, min(s + 65536, len(index))))) for s in range(0, len(index), 65536)
         )
-    for first, rows in chunks:
-        search.add(first, rows)
-    return search.ids
+    return exact_neighbours(chunks, queries, K)
 
 
 def cached_truth(index_dir: Path, queries: np.ndarray) -> Path:
@@ -355,20 +353,14 @@ def retune(index_dir: Path) -> dict[str, Any]:
     The manifest's build stamp is kept (the vectors did not change)."""
     index = GalleryIndex.open(index_dir)
     if index.store is None:
-        raise SystemExit(f"{index_dir}: not a compressed index with a vector store")
+        raise IndexConfigError(f"{index_dir}: not a compressed index with a vector store")
     at = recall_positions(len(index))
     queries = index.store.rows(at)
-    neighbours = ExactNeighbours(queries, RECALL_DEPTH)
-    for first, rows in tqdm(index.store.chunks(), desc="exact", total=-(-len(index) // 65536), unit="chunk"):
-        neighbours.add(first, rows)
-    sample = RecallSample(at, queries, neighbours.ids)
+    chunks = tqdm(index.store.chunks(), desc="exact", total=-(-len(index) // EXACT_CHUNK), unit="chunk")
+    sample = RecallSample(at, queries, exact_neighbours(chunks, queries, RECALL_DEPTH))
     params, recall = tune_search_params(index.index, sample, store=index.store)
-    path = index_dir / "manifest.json"
-    manifest = json.loads(path.read_text())
-    manifest.update(search_params=params, recall=None if recall is None else recall.model_dump())
-    path.with_suffix(".tmp").write_text(json.dumps(manifest, indent=2))
-    path.with_suffix(".tmp").replace(path)
-    return {"search_params": params, "recall": manifest["recall"]}
+    replace_manifest(index_dir, index.manifest.model_copy(update={"search_params": params, "recall": recall}))
+    return {"search_params": params, "recall": recall.model_dump() if recall else None}
 
 
 def search_grid(index_dir: Path, queries: np.ndarray, grid: list[tuple[int, int]]) -> list[dict[str, Any]]:
@@ -451,7 +443,10 @@ def main() -> None:
     if args.retune:
         if args.out is None:
             parser.error("--retune needs --out DIR")
-        print(json.dumps(retune(args.out), indent=2))
+        try:
+            print(json.dumps(retune(args.out), indent=2))
+        except (IndexConfigError, IndexFormatError) as exc:
+            parser.error(str(exc))
         return
     if args.measure_only:
         truth = np.load(args.truth_file)["ids"] if args.truth_file else None

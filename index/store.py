@@ -89,16 +89,22 @@ def add_feature_set(directory: Path, entry: FeatureSet) -> Manifest:
     the manifest is replaced in one rename, so a reader sees it before or after, never half written."""
     manifest = read_manifest(directory)
     kept = [e for e in manifest.local_features if e.name != entry.name]
-    manifest = manifest.model_copy(update={"local_features": [*kept, entry]})
-    temporary = directory / f".{MANIFEST_FILE}.tmp"
-    temporary.write_text(manifest.model_dump_json(indent=2) + "\n")
-    os.replace(temporary, directory / MANIFEST_FILE)
+    manifest = replace_manifest(directory, manifest.model_copy(update={"local_features": [*kept, entry]}))
     # Sets the manifest no longer names (replaced, or left by a run stopped before this step) are deleted;
     # a server still reading one keeps its mapped files until it reloads.
     named = {directory / e.directory for e in manifest.local_features}
     for child in (directory / FEATURES_DIR).iterdir():
         if child.is_dir() and not child.name.startswith(".") and child not in named:
             shutil.rmtree(child, ignore_errors=True)
+    return manifest
+
+
+def replace_manifest(directory: Path, manifest: Manifest) -> Manifest:
+    """Replace a published index's manifest in one rename (a reader sees it before or after, never half
+    written); its build stamp is kept."""
+    temporary = directory / f".{MANIFEST_FILE}.tmp"
+    temporary.write_text(manifest.model_dump_json(indent=2) + "\n")
+    os.replace(temporary, directory / MANIFEST_FILE)
     return manifest
 
 

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from index.build.options import BuildOptions
-from index.faiss_index import RERANK_DEPTHS, keeps_exact_vectors
+from index.faiss_index import RECALL_TARGET, RERANK_DEPTHS, keeps_exact_vectors
 from index.gallery import GalleryIndex, Near
 from index.merge import merge_indexes
+from index.store import read_manifest, replace_manifest
 from index.vectors import VECTORS_FILE, ExactNeighbours, VectorStore, VectorWriter
 from tests.support.bench import load_bench_script
 
@@ -177,3 +178,16 @@ def test_a_resumed_build_reuses_the_quantizer_it_trained(scale, tmp_path, monkey
     monkeypatch.setattr(assemble, "train_index", no_training)
     scale.build(tmp_path / "index", gallery, QUICK, progress=False)
     assert GalleryIndex.open(tmp_path / "index").manifest.train_vectors == 3000
+
+
+def test_retune_tunes_a_built_index_again_and_keeps_its_build_stamp(scale, tmp_path):
+    gallery = generated(scale, 3000, seed=9)
+    scale.build(tmp_path / "index", gallery, QUICK, progress=False)
+    built = read_manifest(tmp_path / "index")
+    stale = {"search_params": {"nprobe": 1, "rerank": 32}, "recall": None}  # as a search fix would leave it
+    replace_manifest(tmp_path / "index", built.model_copy(update=stale))
+    answer = scale.retune(tmp_path / "index")
+    again = read_manifest(tmp_path / "index")
+    assert again.search_params == answer["search_params"] and again.search_params["rerank"] in RERANK_DEPTHS
+    assert again.recall.at_10 >= RECALL_TARGET and again.recall.queries == built.recall.queries
+    assert again.built_at == built.built_at and again.count == built.count  # the build itself untouched
