@@ -38,6 +38,15 @@ def _reader() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(READ_THREADS, thread_name_prefix="vector-store")
 
 
+def _runs(ids: np.ndarray) -> np.ndarray:
+    """The runs of consecutive ids in `ids` (in their order): [n, 3] of (position of the run's first id,
+    that id, the run's length)."""
+    if not len(ids):
+        return np.zeros((0, 3), np.int64)
+    starts = np.flatnonzero(np.diff(ids, prepend=ids[0] - 2) != 1)
+    return np.stack([starts, ids[starts], np.diff(starts, append=len(ids))], axis=1)
+
+
 class VectorWriter:
     """Rows appended in id order to a new `.npy` of [count, dim] float16."""
 
@@ -96,26 +105,27 @@ class VectorStore:
         return self._shape[1]
 
     def rows(self, ids: np.ndarray) -> np.ndarray:
-        """float32 [len(ids), dim] (any order; -1 is not allowed). Many rows are read by READ_THREADS
-        threads at once: a store larger than the page cache answers each from the disk, and the disk
-        serves concurrent reads in about the time of one."""
+        """float32 [len(ids), dim] (any order; -1 is not allowed). A run of consecutive ids is one read (a
+        flight's states come in runs: the tiles of a window along a raster row); many runs are read by
+        READ_THREADS threads at once: a store larger than the page cache answers each from the disk, and
+        the disk serves concurrent reads in about the time of one."""
         ids = np.asarray(ids, dtype=np.int64)
         if len(ids) and (ids.min() < 0 or ids.max() >= len(self)):
             raise IndexError(f"{self.path}: ids outside 0..{len(self) - 1}")
         out = np.empty((len(ids), self.dim), dtype=STORE_DTYPE)
         buffer = memoryview(out.reshape(-1).view(np.uint8))
-        if len(ids) < CONCURRENT_FROM:
-            self._read_into(buffer, ids.tolist(), 0)
+        runs = _runs(ids)  # [n, 3]: (first row in out, first id, count)
+        if len(ids) < CONCURRENT_FROM or len(runs) == 1:
+            self._read_into(buffer, runs)
         else:
-            step = -(-len(ids) // READ_THREADS)
-            parts = [(ids[j : j + step].tolist(), j) for j in range(0, len(ids), step)]
-            list(_reader().map(lambda part: self._read_into(buffer, *part), parts))
+            parts = np.array_split(runs, min(READ_THREADS, len(runs)))
+            list(_reader().map(lambda part: self._read_into(buffer, part), parts))
         return out.astype(np.float32)
 
-    def _read_into(self, buffer: memoryview, ids: list[int], first: int) -> None:
+    def _read_into(self, buffer: memoryview, runs: np.ndarray) -> None:
         size = self._row_bytes
-        for j, i in enumerate(ids, start=first):
-            os.preadv(self._fd, [buffer[j * size : (j + 1) * size]], self._offset + i * size)
+        for row, first, count in runs.tolist():
+            os.preadv(self._fd, [buffer[row * size : (row + count) * size]], self._offset + first * size)
 
     def _block(self, start: int, count: int) -> np.ndarray:
         data = os.pread(self._fd, count * self._row_bytes, self._offset + start * self._row_bytes)

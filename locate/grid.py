@@ -64,35 +64,41 @@ def point_evidence(positions: np.ndarray, point: np.ndarray, sigma_m: float, out
 
 class NeighbourGrid:
     """Pairs of points within a radius, found through a hash of square cells (no N x N distances): the
-    positions sorted by cell, and each query's 3 x 3 cells looked up by binary search."""
+    positions sorted by cell, and each query's (2 SPAN + 1)^2 cells looked up by binary search, all queries
+    at once. Cells of a SPAN-th of the radius: the cells looked up cover 6.25 r^2 around a query at
+    SPAN 2, against 9 r^2 with cells of the radius, so fewer candidates are measured and dropped."""
 
-    def __init__(self, positions: np.ndarray, cell_m: float) -> None:
-        self.positions, self.cell = positions, cell_m
-        keys = self._keys(np.floor(positions / cell_m).astype(np.int64))
+    SPAN = 2
+
+    def __init__(self, positions: np.ndarray, radius_m: float) -> None:
+        if not radius_m > 0:
+            raise ValueError(f"the radius must be > 0, got {radius_m}")
+        self.positions, self.radius = positions, radius_m
+        self.cell = radius_m / self.SPAN
+        keys = self._keys(np.floor(positions / self.cell).astype(np.int64))
         self.order = np.argsort(keys, kind="stable")
         self.sorted_keys = keys[self.order]
 
     @staticmethod
     def _keys(cells: np.ndarray) -> np.ndarray:
-        return (cells[:, 0] + 2**30) * 2**31 + (cells[:, 1] + 2**30)
+        return (cells[..., 0] + 2**30) * 2**31 + (cells[..., 1] + 2**30)
 
-    def pairs(self, queries: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(query index, position index, distance) of every pair within `radius_m` (<= the cell side)."""
+    def pairs(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(query index, position index, distance) of every pair within the radius."""
+        span = np.arange(-self.SPAN, self.SPAN + 1)
+        offsets = np.stack(np.meshgrid(span, span, indexing="ij"), axis=-1).reshape(-1, 2)
         cells = np.floor(queries / self.cell).astype(np.int64)
-        rows, cols = [], []
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                keys = self._keys(cells + np.array([di, dj]))
-                lo = np.searchsorted(self.sorted_keys, keys, "left")
-                counts = np.searchsorted(self.sorted_keys, keys, "right") - lo
-                total = int(counts.sum())
-                first = np.repeat(np.cumsum(counts) - counts, counts)
-                rows.append(np.repeat(np.arange(len(queries)), counts))
-                cols.append(self.order[np.repeat(lo, counts) + np.arange(total) - first])
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        d = np.hypot(*(queries[rows] - self.positions[cols]).T)
-        keep = d <= radius_m
-        return rows[keep], cols[keep], d[keep]
+        keys = self._keys(cells[:, None, :] + offsets[None]).reshape(-1)  # [queries x cells], query-major
+        lo = np.searchsorted(self.sorted_keys, keys, "left")
+        counts = np.searchsorted(self.sorted_keys, keys, "right") - lo
+        total = int(counts.sum())
+        rows = np.repeat(np.arange(len(queries)), counts.reshape(len(queries), -1).sum(axis=1))
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        cols = self.order[np.repeat(lo, counts) + np.arange(total) - first]
+        delta = queries[rows] - self.positions[cols]
+        d2 = np.einsum("ij,ij->i", delta, delta)
+        keep = d2 <= self.radius**2
+        return rows[keep], cols[keep], np.sqrt(d2[keep])
 
 
 class Transition:
@@ -121,7 +127,7 @@ class Transition:
         is_held = rows >= 0
         for radius, (old_rows, old_cols, old_d) in cached.items():
             keep = (renumber[old_rows] >= 0) & (renumber[old_cols] >= 0)
-            starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh], radius)
+            starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh])
             starts = fresh[starts]
             back = is_held[ends]  # distance is symmetric: a held state reaches a fresh one as it is reached
             out._cache[radius] = (
@@ -141,12 +147,12 @@ class Transition:
                 if radius not in self._cache:
                     if len(self._cache) >= MAX_CACHED:
                         self._cache.pop(next(iter(self._cache)))
-                    self._cache[radius] = NeighbourGrid(self.positions, radius).pairs(self.positions, radius)
+                    self._cache[radius] = NeighbourGrid(self.positions, radius).pairs(self.positions)
                 rows, cols, d = self._cache[radius]
         else:
             reach, radius = 0.0, CUTOFF_SIGMAS * sigma
             start = self.positions + np.asarray(displacement, dtype=np.float64)
-            rows, cols, d = NeighbourGrid(self.positions, radius).pairs(start, radius)
+            rows, cols, d = NeighbourGrid(self.positions, radius).pairs(start)
         weights = np.exp(-0.5 * (np.maximum(d - reach, 0.0) / sigma) ** 2)
         totals = np.bincount(rows, weights, minlength=len(self.positions))
         return rows, cols, weights, totals

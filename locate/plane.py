@@ -28,13 +28,16 @@ class Plane:
     """A local azimuthal-equidistant plane (metres) around a set of positions [N, 2] (lat, lon), and
     those positions in it (`states`, [N, 2] east, north)."""
 
-    def __init__(self, latlon: np.ndarray, centre: tuple[float, float] | None = None) -> None:
+    def __init__(
+        self, latlon: np.ndarray, centre: tuple[float, float] | None = None, states: np.ndarray | None = None
+    ) -> None:
         """Centred on `centre` (lat, lon), else on the positions' mean: the tracks of one large gallery
-        share its centre, so that their states' coordinates do not move when the states do."""
+        share its centre, so that their states' coordinates do not move when the states do. `states`: the
+        positions already in this plane, when known (a live track's held states, carried frame to frame)."""
         lat, lon = centre if centre is not None else (float(latlon[:, 0].mean()), float(latlon[:, 1].mean()))
         self.centre = (lat, lon)
         self._forward, self._inverse = local_plane(lat, lon)
-        self.states = self.from_latlon(latlon)
+        self.states = self.from_latlon(latlon) if states is None else states
 
     @property
     def spacing_m(self) -> float:

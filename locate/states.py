@@ -62,6 +62,7 @@ class GalleryStates:
     local_features: dict[str, LocalFeatureStore] = field(default_factory=dict)  # the index's, by matcher
     centre: tuple[float, float] | None = None  # of the metric plane (default: the states' mean)
     known_spacing_m: float | None = None  # the gallery's stride when known (else measured on the states)
+    known_plane: Plane | None = None  # the plane with the states in it, when carried from earlier states
 
     @classmethod
     def of(
@@ -93,7 +94,8 @@ class GalleryStates:
         spacing_m: float | None = None,
     ) -> GalleryStates:
         """The positioned items among `ids`, their positions and descriptors taken from `previous` where
-        it holds them and read for the others only (a live track's states move a little each frame)."""
+        it holds them and read for the others only (a live track's states move a little each frame); in
+        the same plane as `previous` (the same `centre`), so are their metres."""
         ids = np.unique(np.asarray(ids, dtype=np.int64))
         held = previous.rows_of(ids) if previous is not None else np.full(len(ids), -1)
         fresh_ids, fresh_latlon = index.table.positions(ids[held < 0])
@@ -102,17 +104,21 @@ class GalleryStates:
         if not len(all_ids):
             raise IndexConfigError("no gallery item has a position: nothing to track over")
         at_fresh = np.searchsorted(all_ids, fresh_ids)
+        source = np.zeros(len(all_ids), dtype=np.int64)  # the row in `previous` of each held state
+        source[np.searchsorted(all_ids, kept)] = held[held >= 0]
         if len(kept):  # one gather of the held rows (the fresh ones' places filled after): one pass
-            source = np.zeros(len(all_ids), dtype=np.int64)
-            source[np.searchsorted(all_ids, kept)] = held[held >= 0]
             latlon, vectors = previous.latlon[source], previous.vectors.take(source, axis=0)
         else:
             latlon = np.empty((len(all_ids), 2))
             vectors = np.empty((len(all_ids), index.dim), dtype=np.float32)
         latlon[at_fresh], vectors[at_fresh] = fresh_latlon, index.vectors(fresh_ids)
-        return cls(
-            all_ids, latlon, vectors, LazyRecords(index, all_ids), index.local_features, centre, spacing_m
-        )
+        plane = None
+        if len(kept) and centre is not None and previous.centre == centre:  # the held states' metres kept
+            metres = previous.plane.states[source]
+            plane = Plane(latlon, centre, metres)
+            metres[at_fresh] = plane.from_latlon(fresh_latlon)
+        records = LazyRecords(index, all_ids)
+        return cls(all_ids, latlon, vectors, records, index.local_features, centre, spacing_m, plane)
 
     @classmethod
     def for_frames(cls, index: GalleryIndex, descriptors: np.ndarray) -> GalleryStates:
@@ -128,7 +134,7 @@ class GalleryStates:
     @cached_property
     def plane(self) -> Plane:
         """The local metric plane of the states (`plane.states`: their east, north metres)."""
-        return Plane(self.latlon, self.centre)
+        return self.known_plane if self.known_plane is not None else Plane(self.latlon, self.centre)
 
     @cached_property
     def spacing_m(self) -> float:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from locate.grid import MotionModel, TrackFilter, Transition, point_evidence, smooth
+from locate.grid import MotionModel, NeighbourGrid, TrackFilter, Transition, point_evidence, smooth
 
 STRIDE, SPEED, DT = 35.0, 10.0, 3.0
 GRID = np.arange(-490, 491, STRIDE)
@@ -159,3 +159,17 @@ def test_a_carried_transition_has_the_pairs_of_one_computed_afresh():
             np.array(sorted(zip(*(a.tolist() for a in pairs), strict=True))) for pairs in (ours, theirs)
         ]
         np.testing.assert_allclose(triples[0], triples[1])  # the same (from, to, distance) pairs
+
+
+def test_neighbour_pairs_are_every_pair_within_the_radius_and_no_other():
+    rng = np.random.default_rng(3)
+    positions = rng.uniform(-800, 800, (600, 2))
+    queries = np.concatenate([rng.uniform(-900, 900, (150, 2)), positions[:5] + [[100.0, 0.0]]])
+    found = NeighbourGrid(positions, 100.0).pairs(queries)
+    d = np.linalg.norm(queries[:, None] - positions[None], axis=2)
+    rows, cols = np.nonzero(d <= 100.0)
+    assert sorted(zip(found[0].tolist(), found[1].tolist(), strict=True)) == sorted(
+        zip(rows.tolist(), cols.tolist(), strict=True)
+    )
+    assert len(rows) > 500  # many pairs, across cells of either sign
+    np.testing.assert_allclose(found[2], d[found[0], found[1]])

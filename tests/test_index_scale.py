@@ -44,6 +44,8 @@ def test_the_store_gives_back_float16_rows_and_reranks_exactly(tmp_path):
     np.testing.assert_array_equal(store.rows(ids), rows[ids].astype(np.float16).astype(np.float32))
     many = np.random.default_rng(1).integers(0, 300, 1000)  # read by the store's threads
     np.testing.assert_array_equal(store.rows(many), rows[many].astype(np.float16).astype(np.float32))
+    runs = np.concatenate([np.arange(10, 60), [5, 4], np.arange(200, 290), [0, 1, 299]])  # one read a run
+    np.testing.assert_array_equal(store.rows(runs), rows[runs].astype(np.float16).astype(np.float32))
     queries = rows[:5]
     candidates = np.tile(np.arange(-1, 299), (5, 1))  # every row, and a FAISS "none"
     distances, found = store.rerank(queries, candidates, 10)
