@@ -164,7 +164,8 @@ def test_a_carried_transition_has_the_pairs_of_one_computed_afresh():
 def test_neighbour_pairs_are_every_pair_within_the_radius_and_no_other():
     rng = np.random.default_rng(3)
     positions = rng.uniform(-800, 800, (600, 2))
-    queries = np.concatenate([rng.uniform(-900, 900, (150, 2)), positions[:5] + [[100.0, 0.0]]])
+    at_radius = positions[:5] + np.array([100.0, 0.0])  # exactly at the radius of a position
+    queries = np.concatenate([rng.uniform(-900, 900, (150, 2)), at_radius])
     found = NeighbourGrid(positions, 100.0).pairs(queries)
     d = np.linalg.norm(queries[:, None] - positions[None], axis=2)
     rows, cols = np.nonzero(d <= 100.0)
