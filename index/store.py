@@ -342,19 +342,25 @@ class GalleryTable:
         great-circle distance from the point to the nearest point of each box (vectorised).
         """
         rows = []
-        for min_lon, max_lon, min_lat, max_lat in circle_boxes(lat, lon, radius_m):
-            rows += self._query(
-                "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
-                "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?",
-                (min_lon, max_lon, min_lat, max_lat),
-            )
-        if not rows:
-            return []
-        box = np.asarray(rows, dtype=np.float64)
-        nearest_lon = _nearest_longitude(lon, box[:, 1], box[:, 2])
-        nearest_lat = np.clip(lat, box[:, 3], box[:, 4])
-        inside = haversine_m(lat, lon, nearest_lat, nearest_lon) <= radius_m
-        return sorted({int(i) for i in box[inside, 0]})
+        for box in circle_boxes(lat, lon, radius_m):
+            rows += self._query(_RTREE_SELECT, box)
+        return _within(lat, lon, radius_m, np.asarray(rows, dtype=np.float64).reshape(-1, 5)).tolist()
+
+    def ids_near_each(self, points: np.ndarray, radius_m: float) -> list[np.ndarray]:
+        """`ids_near` of each of `points` ([n, 2] lat, lon; sorted int64 arrays) from one R*Tree read of
+        their boxes' union: for points close together, whose circles overlap (a track's belief cells), so
+        that an item is read once and not once per circle."""
+        boxes = [circle_boxes(float(lat), float(lon), radius_m) for lat, lon in points]
+        if any(len(b) > 1 for b in boxes):  # across the antimeridian or around a pole: one by one
+            return [np.array(self.ids_near(lat, lon, radius_m), np.int64) for lat, lon in points]
+        edges = np.array([b[0] for b in boxes])  # min_lon, max_lon, min_lat, max_lat of each circle
+        union = (edges[:, 0].min(), edges[:, 1].max(), edges[:, 2].min(), edges[:, 3].max())
+        rows = np.asarray(self._query(_RTREE_SELECT, union), dtype=np.float64).reshape(-1, 5)
+        found = []
+        for (lat, lon), (west, east, south, north) in zip(points, edges, strict=True):
+            meets = (rows[:, 2] >= west) & (rows[:, 1] <= east) & (rows[:, 4] >= south) & (rows[:, 3] <= north)
+            found.append(_within(float(lat), float(lon), radius_m, rows[meets]))
+        return found
 
     def close(self) -> None:
         with self._lock:  # after a query another thread is running (a reload closes a replaced index)
@@ -377,6 +383,21 @@ def circle_boxes(lat: float, lon: float, radius_m: float) -> list[tuple[float, f
     if east > 180:
         return [(west, 180.0, south, north), (-180.0, east - 360, south, north)]
     return [(west, east, south, north)]
+
+
+_RTREE_SELECT = (
+    "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
+    "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?"
+)
+
+
+def _within(lat: float, lon: float, radius_m: float, boxes: np.ndarray) -> np.ndarray:
+    """Sorted unique ids of the R*Tree rows [n, 5] (id, min_lon, max_lon, min_lat, max_lat) whose box
+    comes within radius_m of (lat, lon)."""
+    nearest_lon = _nearest_longitude(lon, boxes[:, 1], boxes[:, 2])
+    nearest_lat = np.clip(lat, boxes[:, 3], boxes[:, 4])
+    inside = haversine_m(lat, lon, nearest_lat, nearest_lon) <= radius_m
+    return np.unique(boxes[inside, 0].astype(np.int64))
 
 
 def _nearest_longitude(lon: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -101,23 +101,37 @@ class NeighbourGrid:
         return rows[keep], cols[keep], np.sqrt(d2[keep])
 
 
+@dataclass(frozen=True)
+class _Pairs:
+    """The pairs of one step length (from, to, distance), and their weights and each state's total
+    outgoing weight at the last reach they were weighed for (a flight's frames mostly come at one rate,
+    so its steps share them: the Gaussian of every pair is not evaluated again at each step)."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    d: np.ndarray
+    reach: float | None = None
+    weights: np.ndarray | None = None
+    totals: np.ndarray | None = None
+
+
 class Transition:
     """The motion model over fixed positions [N, 2] (metres in a local plane), as sparse pairs: a state
     reaches those within the step's reach plus `CUTOFF_SIGMAS` of the position noise (the Gaussian tail
-    beyond weighs < 2e-8 of a reachable state). Pairs of a step length are cached (shared by every track
-    over the same gallery); a known displacement's are computed per step."""
+    beyond weighs < 2e-8 of a reachable state). Pairs of a step length and their weights are cached
+    (shared by every track over the same gallery); a known displacement's are computed per step."""
 
     def __init__(self, positions: np.ndarray, motion: MotionModel) -> None:
         self.positions = np.asarray(positions, dtype=np.float64)
         self.motion = motion
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[float, _Pairs] = {}  # by radius; replaced whole, never changed in place
         self._lock = threading.Lock()  # live tracks share a transition across threads
 
     def carried(self, positions: np.ndarray, rows: np.ndarray) -> Transition:
         """The transition over new `positions` whose i-th is this one's `rows[i]` (-1: a new state), with
-        its cached pairs carried over: the pairs between states both held are kept (their distances do
-        not change), only those that touch a new state are looked up (a live track's states move a
-        little each frame over a large gallery)."""
+        its cached pairs carried over: the pairs between states both held are kept (their distances and
+        weights do not change), only those that touch a new state are looked up and weighed (a live
+        track's states move a little each frame over a large gallery)."""
         out = Transition(positions, self.motion)
         with self._lock:
             cached = dict(self._cache)
@@ -125,37 +139,51 @@ class Transition:
         renumber = np.full(len(self.positions), -1)
         renumber[rows[held]] = held
         is_held = rows >= 0
-        for radius, (old_rows, old_cols, old_d) in cached.items():
-            keep = (renumber[old_rows] >= 0) & (renumber[old_cols] >= 0)
+        for radius, old in cached.items():
+            keep = (renumber[old.rows] >= 0) & (renumber[old.cols] >= 0)
             starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh])
             starts = fresh[starts]
             back = is_held[ends]  # distance is symmetric: a held state reaches a fresh one as it is reached
-            out._cache[radius] = (
-                np.concatenate([renumber[old_rows[keep]], starts, ends[back]]),
-                np.concatenate([renumber[old_cols[keep]], ends, starts[back]]),
-                np.concatenate([old_d[keep], d, d[back]]),
+            pairs = _Pairs(
+                np.concatenate([renumber[old.rows[keep]], starts, ends[back]]),
+                np.concatenate([renumber[old.cols[keep]], ends, starts[back]]),
+                np.concatenate([old.d[keep], d, d[back]]),
             )
+            if old.weights is not None:
+                new = self._gaussian(d, old.reach)
+                weights = np.concatenate([old.weights[keep], new, new[back]])
+                pairs = out._weighed(pairs, old.reach, weights)
+            out._cache[radius] = pairs
         return out
+
+    def _gaussian(self, d: np.ndarray, reach: float) -> np.ndarray:
+        return np.exp(-0.5 * (np.maximum(d - reach, 0.0) / self.motion.sigma_m) ** 2)
+
+    def _weighed(self, pairs: _Pairs, reach: float, weights: np.ndarray | None = None) -> _Pairs:
+        weights = self._gaussian(pairs.d, reach) if weights is None else weights
+        totals = np.bincount(pairs.rows, weights, minlength=len(self.positions))
+        return _Pairs(pairs.rows, pairs.cols, pairs.d, reach, weights, totals)
 
     def _weights(self, dt_s: float, displacement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(from, to, weight) of the step's pairs and each state's total outgoing weight."""
-        sigma = self.motion.sigma_m
-        if displacement is None:
-            reach = self.motion.max_speed_m_s * max(dt_s, 0.0)
-            radius = math.ceil((reach + CUTOFF_SIGMAS * sigma) / RADIUS_STEP_M) * RADIUS_STEP_M
-            with self._lock:
-                if radius not in self._cache:
-                    if len(self._cache) >= MAX_CACHED:
-                        self._cache.pop(next(iter(self._cache)))
-                    self._cache[radius] = NeighbourGrid(self.positions, radius).pairs(self.positions)
-                rows, cols, d = self._cache[radius]
-        else:
-            reach, radius = 0.0, CUTOFF_SIGMAS * sigma
+        if displacement is not None:
+            radius = CUTOFF_SIGMAS * self.motion.sigma_m
             start = self.positions + np.asarray(displacement, dtype=np.float64)
-            rows, cols, d = NeighbourGrid(self.positions, radius).pairs(start)
-        weights = np.exp(-0.5 * (np.maximum(d - reach, 0.0) / sigma) ** 2)
-        totals = np.bincount(rows, weights, minlength=len(self.positions))
-        return rows, cols, weights, totals
+            pairs = self._weighed(_Pairs(*NeighbourGrid(self.positions, radius).pairs(start)), 0.0)
+            return pairs.rows, pairs.cols, pairs.weights, pairs.totals
+        reach = self.motion.max_speed_m_s * max(dt_s, 0.0)
+        radius = math.ceil((reach + CUTOFF_SIGMAS * self.motion.sigma_m) / RADIUS_STEP_M) * RADIUS_STEP_M
+        with self._lock:
+            pairs = self._cache.get(radius)
+        if pairs is None:
+            pairs = _Pairs(*NeighbourGrid(self.positions, radius).pairs(self.positions))
+        if pairs.reach != reach:
+            pairs = self._weighed(pairs, reach)
+            with self._lock:  # a race only weighs the same pairs twice
+                if radius not in self._cache and len(self._cache) >= MAX_CACHED:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[radius] = pairs
+        return pairs.rows, pairs.cols, pairs.weights, pairs.totals
 
     def predict(self, belief: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
         """Sum_i belief_i T_ij: where the belief moves in one step."""

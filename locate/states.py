@@ -26,6 +26,7 @@ MAX_STATES = 50_000  # tracked over all its items up to this (50k x 1536-d: 300 
 FRAME_CANDIDATES = 10  # a large gallery's states: each frame's best hits ...
 WINDOW_M = 150.0  # ... and every item within this distance of each
 WINDOW_CACHE = 4096  # windows a large gallery keeps (a few hundred ids each)
+CELL_BLOCK = 4  # a belief's new cell windows are read a block of 4 x 4 cells at a time
 METRES_PER_DEGREE = 111_320.0
 STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
@@ -187,27 +188,40 @@ class LargeGallery:
         """Sorted ids of the items within WINDOW_M of the frame's candidates and within 1.5 WINDOW_M of
         the centres of the WINDOW_M cells that `support` ([n, 2] lat, lon: where the belief holds its
         mass) occupies. Each window is looked up once and kept (the same hits and cells come back frame
-        after frame)."""
+        after frame); the new windows of cells in one block of CELL_BLOCK x CELL_BLOCK cells are read
+        together (they overlap: each item once, not once per window)."""
         hits = self.index.search(np.atleast_2d(descriptor), FRAME_CANDIDATES)[0]
         windows = [
             self._window(("hit", h.id), h.record.lat, h.record.lon, WINDOW_M)
             for h in hits
             if h.record.has_position
         ]
-        for cell, (lat, lon) in zip(*_cells(support, WINDOW_M), strict=True):
-            windows.append(self._window(("cell", *cell), lat, lon, 1.5 * WINDOW_M))
-        return np.unique(np.concatenate([np.zeros(0, np.int64), *windows]))
+        cells, centres = _cells(support, WINDOW_M)
+        with self._lock:
+            known = [self._windows.get(("cell", *cell)) for cell in cells]
+        missing = [i for i, found in enumerate(known) if found is None]
+        blocks: dict[tuple[int, int], list[int]] = {}
+        for i in missing:
+            blocks.setdefault((cells[i][0] // CELL_BLOCK, cells[i][1] // CELL_BLOCK), []).append(i)
+        for members in blocks.values():
+            found = self.index.table.ids_near_each(centres[members], 1.5 * WINDOW_M)
+            for i, ids in zip(members, found, strict=True):
+                known[i] = self._keep(("cell", *cells[i]), ids)
+        return np.unique(np.concatenate([np.zeros(0, np.int64), *windows, *known]))
 
     def _window(self, key: tuple, lat: float, lon: float, radius_m: float) -> np.ndarray:
         with self._lock:
             found = self._windows.get(key)
         if found is None:
-            found = np.array(self.index.table.ids_near(lat, lon, radius_m), dtype=np.int64)
-            with self._lock:
-                if len(self._windows) >= WINDOW_CACHE:
-                    self._windows.pop(next(iter(self._windows)))
-                self._windows[key] = found
+            found = self._keep(key, np.array(self.index.table.ids_near(lat, lon, radius_m), dtype=np.int64))
         return found
+
+    def _keep(self, key: tuple, ids: np.ndarray) -> np.ndarray:
+        with self._lock:
+            if len(self._windows) >= WINDOW_CACHE:
+                self._windows.pop(next(iter(self._windows)))
+            self._windows[key] = ids
+        return ids
 
     def states(self, ids: np.ndarray, previous: GalleryStates | None = None) -> GalleryStates:
         """The states `ids` in the gallery's plane, reusing what `previous` holds of them; the gallery's

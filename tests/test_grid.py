@@ -124,7 +124,8 @@ def test_the_sparse_transition_equals_the_dense_kernel_it_truncates():
     belief = rng.random(300)
     belief /= belief.sum()
     transition = Transition(positions, motion)
-    for dt, move in ((3.0, None), (0.0, None), (5.0, (60.0, -30.0))):
+    # 3.5 s: the pairs of 3 s (the same radius) weighed again for its reach; 3 s again: weighed back
+    for dt, move in ((3.0, None), (0.0, None), (3.5, None), (3.0, None), (5.0, (60.0, -30.0))):
         start = positions + (move if move is not None else 0.0)
         reach = 0.0 if move is not None else 12.0 * dt
         d = np.linalg.norm(start[:, None] - positions[None], axis=2)
@@ -155,10 +156,12 @@ def test_a_carried_transition_has_the_pairs_of_one_computed_afresh():
     assert carried.predict(probe, 6.0) == pytest.approx(afresh.predict(probe, 6.0), rel=1e-9)
     assert carried._cache.keys() == afresh._cache.keys() and len(afresh._cache) == 2
     for ours, theirs in zip(carried._cache.values(), afresh._cache.values(), strict=True):
-        triples = [
-            np.array(sorted(zip(*(a.tolist() for a in pairs), strict=True))) for pairs in (ours, theirs)
+        pairs = [
+            np.array(sorted(zip(*(a.tolist() for a in (p.rows, p.cols, p.d, p.weights)), strict=True)))
+            for p in (ours, theirs)
         ]
-        np.testing.assert_allclose(triples[0], triples[1])  # the same (from, to, distance) pairs
+        np.testing.assert_allclose(pairs[0], pairs[1])  # the same (from, to, distance, weight) pairs
+        np.testing.assert_allclose(ours.totals, theirs.totals)
 
 
 def test_neighbour_pairs_are_every_pair_within_the_radius_and_no_other():

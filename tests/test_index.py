@@ -244,6 +244,34 @@ def test_near_crosses_the_antimeridian_and_covers_the_poles(tmp_path):
         assert table.ids_near(q_lat, q_lon, radius) == expected, (q_lat, q_lon, radius)
 
 
+def test_near_each_point_is_near_one_by_one_from_one_read(tmp_path):
+    """Footprints (squares of ~140 m) on a 35 m grid, some unplaced; circles close together (a track's
+    cells), across the antimeridian (read one by one), and with none inside."""
+    rng = np.random.default_rng(8)
+    lat, lon = np.meshgrid(45.0 + np.arange(40) * 3.15e-4, 179.99 + np.arange(40) * 4.45e-4, indexing="ij")
+    lon = np.where(lon > 180, lon - 360, lon)
+    half = 6.3e-4, 8.9e-4  # degrees of lat, lon: 70 m
+    records = []
+    for i, (a, b) in enumerate(zip(lat.ravel(), lon.ravel(), strict=True)):
+        ring = [[b - half[1], a - half[0]], [b + half[1], a - half[0]], [b + half[1], a + half[0]]]
+        footprint = {"type": "Polygon", "coordinates": [[*ring, [b - half[1], a + half[0]], ring[0]]]}
+        placed = i % 7 != 3
+        records.append(
+            GalleryRecord(f"t{i}", "images", f"/{i}.jpg", lat=a, lon=b, footprint=footprint)
+            if placed
+            else GalleryRecord(f"t{i}", "images", f"/{i}.jpg")
+        )
+    write_gallery(tmp_path / "g.sqlite", records)
+    table = GalleryTable(tmp_path / "g.sqlite")
+    close = np.stack([45.004 + rng.uniform(0, 2e-3, 12), 179.9975 + rng.uniform(0, 2e-3, 12)], axis=1)
+    across = np.array([[45.003, 179.9999], [45.003, -179.9995]])
+    for points in (close, across, np.array([[45.1, 179.0]])):
+        found = table.ids_near_each(points, 225.0)
+        expected = [table.ids_near(float(a), float(b), 225.0) for a, b in points]
+        assert [f.tolist() for f in found] == expected
+    assert min(len(f) for f in table.ids_near_each(close, 225.0)) > 50  # windows of many footprints
+
+
 def test_a_build_over_unplaced_flight_photos_warns_in_one_line(tmp_path):
     folder = tmp_path / "flight"
     folder.mkdir()
