@@ -358,7 +358,8 @@ class GalleryTable:
         rows = np.asarray(self._query(_RTREE_SELECT, union), dtype=np.float64).reshape(-1, 5)
         found = []
         for (lat, lon), (west, east, south, north) in zip(points, edges, strict=True):
-            meets = (rows[:, 2] >= west) & (rows[:, 1] <= east) & (rows[:, 4] >= south) & (rows[:, 3] <= north)
+            meets = (rows[:, 2] >= west) & (rows[:, 1] <= east)
+            meets &= (rows[:, 4] >= south) & (rows[:, 3] <= north)
             found.append(_within(float(lat), float(lon), radius_m, rows[meets]))
         return found
 
