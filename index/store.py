@@ -346,22 +346,17 @@ class GalleryTable:
             rows += self._query(_RTREE_SELECT, box)
         return _within(lat, lon, radius_m, np.asarray(rows, dtype=np.float64).reshape(-1, 5)).tolist()
 
-    def ids_near_each(self, points: np.ndarray, radius_m: float) -> list[np.ndarray]:
-        """`ids_near` of each of `points` ([n, 2] lat, lon; sorted int64 arrays) from one R*Tree read of
-        their boxes' union: for points close together, whose circles overlap (a track's belief cells), so
-        that an item is read once and not once per circle."""
+    def rows_around(self, points: np.ndarray, radius_m: float) -> np.ndarray | None:
+        """The R*Tree rows [n, 5] (id, min_lon, max_lon, min_lat, max_lat) whose box meets the union of
+        the boxes of the circles of radius_m around `points` ([n, 2] lat, lon): what `near_in_rows` needs
+        to answer `ids_near` for any of those circles. None when a circle crosses the antimeridian or
+        holds a pole (its box is split)."""
         boxes = [circle_boxes(float(lat), float(lon), radius_m) for lat, lon in points]
-        if any(len(b) > 1 for b in boxes):  # across the antimeridian or around a pole: one by one
-            return [np.array(self.ids_near(lat, lon, radius_m), np.int64) for lat, lon in points]
-        edges = np.array([b[0] for b in boxes])  # min_lon, max_lon, min_lat, max_lat of each circle
+        if any(len(b) > 1 for b in boxes):
+            return None
+        edges = np.array([b[0] for b in boxes]).reshape(-1, 4)
         union = (edges[:, 0].min(), edges[:, 1].max(), edges[:, 2].min(), edges[:, 3].max())
-        rows = np.asarray(self._query(_RTREE_SELECT, union), dtype=np.float64).reshape(-1, 5)
-        found = []
-        for (lat, lon), (west, east, south, north) in zip(points, edges, strict=True):
-            meets = (rows[:, 2] >= west) & (rows[:, 1] <= east)
-            meets &= (rows[:, 4] >= south) & (rows[:, 3] <= north)
-            found.append(_within(float(lat), float(lon), radius_m, rows[meets]))
-        return found
+        return np.asarray(self._query(_RTREE_SELECT, union), dtype=np.float64).reshape(-1, 5)
 
     def close(self) -> None:
         with self._lock:  # after a query another thread is running (a reload closes a replaced index)
@@ -390,6 +385,18 @@ _RTREE_SELECT = (
     "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
     "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?"
 )
+
+
+def near_in_rows(rows: np.ndarray, lat: float, lon: float, radius_m: float) -> np.ndarray:
+    """`GalleryTable.ids_near(lat, lon, radius_m)` (as a sorted int64 array) from R*Tree rows that hold
+    every row meeting the circle's box (`GalleryTable.rows_around` of points that include this one), with
+    the R*Tree's box test and the same exact test; a circle whose box is split is `ids_near`'s only."""
+    (west, east, south, north), *split = circle_boxes(lat, lon, radius_m)
+    if split:
+        raise ValueError("the circle crosses the antimeridian or holds a pole: use ids_near")
+    meets = (rows[:, 2] >= west) & (rows[:, 1] <= east)
+    meets &= (rows[:, 4] >= south) & (rows[:, 3] <= north)
+    return _within(lat, lon, radius_m, rows[meets])
 
 
 def _within(lat: float, lon: float, radius_m: float, boxes: np.ndarray) -> np.ndarray:

@@ -20,13 +20,15 @@ from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.local_features import LocalFeatureStore
 from index.records import GalleryRecord
+from index.store import near_in_rows
 from locate.plane import Plane
 
 MAX_STATES = 50_000  # tracked over all its items up to this (50k x 1536-d: 300 MB); beyond: sparse
 FRAME_CANDIDATES = 10  # a large gallery's states: each frame's best hits ...
 WINDOW_M = 150.0  # ... and every item within this distance of each
 WINDOW_CACHE = 4096  # windows a large gallery keeps (a few hundred ids each)
-CELL_BLOCK = 4  # a belief's new cell windows are read a block of 4 x 4 cells at a time
+CELL_BLOCK = 4  # a belief's cell windows are answered from R*Tree rows read a block of 4 x 4 cells at a time
+BLOCK_CACHE = 512  # blocks a large gallery keeps (the rows of a 600 m square and its margin: ~1,000 each)
 METRES_PER_DEGREE = 111_320.0
 STATE_SIGMA_M = 20.0  # a verified fix's spread over the grid filter's states (about half the tile stride)
 
@@ -179,6 +181,7 @@ class LargeGallery:
         self.index, self.centre = index, ((south + north) / 2, (west + east) / 2)
         self._spacing_m: float | None = None
         self._windows: dict[tuple, np.ndarray] = {}  # ids near a hit or a belief cell, by key
+        self._blocks: dict[tuple[int, int], np.ndarray | None] = {}  # R*Tree rows of a block of cells
         self._lock = threading.Lock()  # the tracks of a server share the windows
 
     def __len__(self) -> int:
@@ -188,8 +191,9 @@ class LargeGallery:
         """Sorted ids of the items within WINDOW_M of the frame's candidates and within 1.5 WINDOW_M of
         the centres of the WINDOW_M cells that `support` ([n, 2] lat, lon: where the belief holds its
         mass) occupies. Each window is looked up once and kept (the same hits and cells come back frame
-        after frame); the new windows of cells in one block of CELL_BLOCK x CELL_BLOCK cells are read
-        together (they overlap: each item once, not once per window)."""
+        after frame); the windows of cells are answered from the R*Tree rows of their block of
+        CELL_BLOCK x CELL_BLOCK cells, read once (the windows overlap: each item is read once, not once
+        per window, and the support's next cells mostly fall in blocks already read)."""
         hits = self.index.search(np.atleast_2d(descriptor), FRAME_CANDIDATES)[0]
         windows = [
             self._window(("hit", h.id), h.record.lat, h.record.lon, WINDOW_M)
@@ -199,15 +203,31 @@ class LargeGallery:
         cells, centres = _cells(support, WINDOW_M)
         with self._lock:
             known = [self._windows.get(("cell", *cell)) for cell in cells]
-        missing = [i for i, found in enumerate(known) if found is None]
-        blocks: dict[tuple[int, int], list[int]] = {}
-        for i in missing:
-            blocks.setdefault((cells[i][0] // CELL_BLOCK, cells[i][1] // CELL_BLOCK), []).append(i)
-        for members in blocks.values():
-            found = self.index.table.ids_near_each(centres[members], 1.5 * WINDOW_M)
-            for i, ids in zip(members, found, strict=True):
-                known[i] = self._keep(("cell", *cells[i]), ids)
+        for i in (i for i, found in enumerate(known) if found is None):
+            rows = self._block_rows((cells[i][0] // CELL_BLOCK, cells[i][1] // CELL_BLOCK))
+            lat, lon = centres[i]
+            if rows is None:  # across the antimeridian or around a pole
+                ids = np.array(self.index.table.ids_near(lat, lon, 1.5 * WINDOW_M), np.int64)
+            else:
+                ids = near_in_rows(rows, float(lat), float(lon), 1.5 * WINDOW_M)
+            known[i] = self._keep(("cell", *cells[i]), ids)
         return np.unique(np.concatenate([np.zeros(0, np.int64), *windows, *known]))
+
+    def _block_rows(self, block: tuple[int, int]) -> np.ndarray | None:
+        """The R*Tree rows that answer the window of any cell of a block of CELL_BLOCK x CELL_BLOCK cells,
+        read once and kept (a belief's support moves a few cells a frame: its new cells fall in the blocks
+        it was in); None where a window's box is split (`GalleryTable.rows_around`)."""
+        with self._lock:
+            if block in self._blocks:
+                return self._blocks[block]
+        span = np.arange(CELL_BLOCK)
+        cells = np.stack(np.meshgrid(block[0] * CELL_BLOCK + span, block[1] * CELL_BLOCK + span), -1)
+        rows = self.index.table.rows_around(_cell_centres(cells.reshape(-1, 2), WINDOW_M), 1.5 * WINDOW_M)
+        with self._lock:
+            if len(self._blocks) >= BLOCK_CACHE:
+                self._blocks.pop(next(iter(self._blocks)))
+            self._blocks[block] = rows
+        return rows
 
     def _window(self, key: tuple, lat: float, lon: float, radius_m: float) -> np.ndarray:
         with self._lock:
@@ -241,6 +261,12 @@ def _cells(latlon: np.ndarray, cell_m: float) -> tuple[list[tuple[int, int]], np
     rows = np.floor(latlon[:, 0] * per_degree)
     cols = np.floor(latlon[:, 1] * per_degree * np.cos(np.radians(latlon[:, 0])))
     cells = np.unique(np.stack([rows, cols], axis=1), axis=0)
+    return [(int(r), int(c)) for r, c in cells], _cell_centres(cells, cell_m)
+
+
+def _cell_centres(cells: np.ndarray, cell_m: float) -> np.ndarray:
+    """[n, 2] (lat, lon) of the centres of `_cells`' cells [n, 2] (row, column)."""
+    per_degree = METRES_PER_DEGREE / cell_m
     lat = (cells[:, 0] + 0.5) / per_degree
     lon = (cells[:, 1] + 0.5) / (per_degree * np.cos(np.radians(lat)))
-    return [(int(r), int(c)) for r, c in cells], np.stack([lat, lon], axis=1)
+    return np.stack([lat, lon], axis=1)

@@ -16,7 +16,14 @@ from index.cli.index import main as index_main
 from index.gallery import GalleryIndex, Near
 from index.records import GalleryRecord
 from index.sources import load_item_image
-from index.store import MANIFEST_FILE, GalleryTable, IndexFormatError, haversine_m, write_gallery
+from index.store import (
+    MANIFEST_FILE,
+    GalleryTable,
+    IndexFormatError,
+    haversine_m,
+    near_in_rows,
+    write_gallery,
+)
 from tests.support import REPO
 from tests.support.index import build, gallery_sources
 
@@ -244,7 +251,7 @@ def test_near_crosses_the_antimeridian_and_covers_the_poles(tmp_path):
         assert table.ids_near(q_lat, q_lon, radius) == expected, (q_lat, q_lon, radius)
 
 
-def test_near_each_point_is_near_one_by_one_from_one_read(tmp_path):
+def test_near_from_the_rows_around_points_is_near_one_by_one(tmp_path):
     """Footprints (squares of ~140 m) on a 35 m grid, some unplaced; circles close together (a track's
     cells), across the antimeridian (read one by one), and with none inside."""
     rng = np.random.default_rng(8)
@@ -263,13 +270,18 @@ def test_near_each_point_is_near_one_by_one_from_one_read(tmp_path):
         )
     write_gallery(tmp_path / "g.sqlite", records)
     table = GalleryTable(tmp_path / "g.sqlite")
-    close = np.stack([45.004 + rng.uniform(0, 2e-3, 12), 179.9975 + rng.uniform(0, 2e-3, 12)], axis=1)
+    close = np.stack([45.004 + rng.uniform(0, 2e-3, 12), 179.993 + rng.uniform(0, 2e-3, 12)], axis=1)
     across = np.array([[45.003, 179.9999], [45.003, -179.9995]])
-    for points in (close, across, np.array([[45.1, 179.0]])):
-        found = table.ids_near_each(points, 225.0)
-        expected = [table.ids_near(float(a), float(b), 225.0) for a, b in points]
-        assert [f.tolist() for f in found] == expected
-    assert min(len(f) for f in table.ids_near_each(close, 225.0)) > 50  # windows of many footprints
+    sizes = []
+    for points in (close, np.array([[45.1, 179.0]])):  # circles close together; one with nothing inside
+        rows = table.rows_around(points, 225.0)
+        found = [near_in_rows(rows, float(a), float(b), 225.0).tolist() for a, b in points]
+        assert found == [table.ids_near(float(a), float(b), 225.0) for a, b in points]
+        sizes += [len(f) for f in found]
+    assert min(sizes[:-1]) > 50 and sizes[-1] == 0  # windows of many footprints, and an empty one
+    assert table.rows_around(across, 225.0) is None  # a split box: ids_near's alone
+    with pytest.raises(ValueError):
+        near_in_rows(table.rows_around(close, 225.0), *across[0], 225.0)
 
 
 def test_a_build_over_unplaced_flight_photos_warns_in_one_line(tmp_path):

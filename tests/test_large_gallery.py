@@ -111,6 +111,10 @@ def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeyp
     assert moved.records[some] == large.table.records([some])[some] and len(moved.records) == len(after)
     with pytest.raises(KeyError):
         moved.records[1]  # not one of the states
+    centre = (float(first.latlon[:, 0].mean()), float(first.latlon[:, 1].mean()))  # one plane for both
+    placed = GalleryStates.following(GalleryStates.of(large, before, centre), large, after, centre)
+    assert placed.known_plane is not None  # the held states' metres carried, the fresh ones projected
+    np.testing.assert_allclose(placed.plane.states, GalleryStates.of(large, after, centre).plane.states)
 
 
 def test_states_that_enter_a_track_start_from_how_well_the_recent_frames_fit_them():
