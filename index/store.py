@@ -309,6 +309,23 @@ class GalleryTable:
         table = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
         return table[:, 0].astype(np.int64), table[:, 1:]
 
+    def all_positions(self, chunk: int = 250_000) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, [n, 2] lat, lon) of every item with a position, in id order, read in chunks (what a large
+        gallery's live tracks hold in memory: `locate.places`)."""
+        ids, latlon, next_id = [], [], 0
+        while rows := self._query(
+            "SELECT id, lat, lon FROM items WHERE id >= ? AND lat IS NOT NULL AND lon IS NOT NULL "
+            "ORDER BY id LIMIT ?",
+            (next_id, chunk),
+        ):
+            table = np.asarray(rows, dtype=np.float64)
+            ids.append(table[:, 0].astype(np.int64))
+            latlon.append(table[:, 1:])
+            next_id = rows[-1][0] + 1
+        if not ids:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        return np.concatenate(ids), np.concatenate(latlon)
+
     def all_records(self, chunk: int = 10_000) -> Iterator[GalleryRecord]:
         """Every record in id order, read in chunks (the lock is never held between them)."""
         next_id = 0
@@ -346,18 +363,6 @@ class GalleryTable:
             rows += self._query(_RTREE_SELECT, box)
         return _within(lat, lon, radius_m, np.asarray(rows, dtype=np.float64).reshape(-1, 5)).tolist()
 
-    def rows_around(self, points: np.ndarray, radius_m: float) -> np.ndarray | None:
-        """The R*Tree rows [n, 5] (id, min_lon, max_lon, min_lat, max_lat) whose box meets the union of
-        the boxes of the circles of radius_m around `points` ([n, 2] lat, lon): what `near_in_rows` needs
-        to answer `ids_near` for any of those circles. None when a circle crosses the antimeridian or
-        holds a pole (its box is split)."""
-        boxes = [circle_boxes(float(lat), float(lon), radius_m) for lat, lon in points]
-        if any(len(b) > 1 for b in boxes):
-            return None
-        edges = np.array([b[0] for b in boxes]).reshape(-1, 4)
-        union = (edges[:, 0].min(), edges[:, 1].max(), edges[:, 2].min(), edges[:, 3].max())
-        return np.asarray(self._query(_RTREE_SELECT, union), dtype=np.float64).reshape(-1, 5)
-
     def close(self) -> None:
         with self._lock:  # after a query another thread is running (a reload closes a replaced index)
             self._db.close()
@@ -385,18 +390,6 @@ _RTREE_SELECT = (
     "SELECT id, min_lon, max_lon, min_lat, max_lat FROM items_rtree "
     "WHERE max_lon >= ? AND min_lon <= ? AND max_lat >= ? AND min_lat <= ?"
 )
-
-
-def near_in_rows(rows: np.ndarray, lat: float, lon: float, radius_m: float) -> np.ndarray:
-    """`GalleryTable.ids_near(lat, lon, radius_m)` (as a sorted int64 array) from R*Tree rows that hold
-    every row meeting the circle's box (`GalleryTable.rows_around` of points that include this one), with
-    the R*Tree's box test and the same exact test; a circle whose box is split is `ids_near`'s only."""
-    (west, east, south, north), *split = circle_boxes(lat, lon, radius_m)
-    if split:
-        raise ValueError("the circle crosses the antimeridian or holds a pole: use ids_near")
-    meets = (rows[:, 2] >= west) & (rows[:, 1] <= east)
-    meets &= (rows[:, 4] >= south) & (rows[:, 3] <= north)
-    return _within(lat, lon, radius_m, rows[meets])
 
 
 def _within(lat: float, lon: float, radius_m: float, boxes: np.ndarray) -> np.ndarray:

@@ -62,6 +62,11 @@ def point_evidence(positions: np.ndarray, point: np.ndarray, sigma_m: float, out
     return (1 - outlier_p) * gauss / gauss.sum() + outlier_p / len(positions)
 
 
+def cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 key per integer cell [..., 2] (x, y), for cells within 2^30 of the origin."""
+    return (cells[..., 0] + 2**30) * 2**31 + (cells[..., 1] + 2**30)
+
+
 class NeighbourGrid:
     """Pairs of points within a radius, found through a hash of square cells (no N x N distances): the
     positions sorted by cell, and each query's (2 SPAN + 1)^2 cells looked up by binary search, all queries
@@ -75,20 +80,16 @@ class NeighbourGrid:
             raise ValueError(f"the radius must be > 0, got {radius_m}")
         self.positions, self.radius = positions, radius_m
         self.cell = radius_m / self.SPAN
-        keys = self._keys(np.floor(positions / self.cell).astype(np.int64))
+        keys = cell_keys(np.floor(positions / self.cell).astype(np.int64))
         self.order = np.argsort(keys, kind="stable")
         self.sorted_keys = keys[self.order]
-
-    @staticmethod
-    def _keys(cells: np.ndarray) -> np.ndarray:
-        return (cells[..., 0] + 2**30) * 2**31 + (cells[..., 1] + 2**30)
 
     def pairs(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(query index, position index, distance) of every pair within the radius."""
         span = np.arange(-self.SPAN, self.SPAN + 1)
         offsets = np.stack(np.meshgrid(span, span, indexing="ij"), axis=-1).reshape(-1, 2)
         cells = np.floor(queries / self.cell).astype(np.int64)
-        keys = self._keys(cells[:, None, :] + offsets[None]).reshape(-1)  # [queries x cells], query-major
+        keys = cell_keys(cells[:, None, :] + offsets[None]).reshape(-1)  # [queries x cells], query-major
         lo = np.searchsorted(self.sorted_keys, keys, "left")
         counts = np.searchsorted(self.sorted_keys, keys, "right") - lo
         total = int(counts.sum())

@@ -33,6 +33,8 @@ from locate.verify import Matcher
 CANDIDATES = 3  # top candidates verified when the prediction is not sure enough
 ENTRY_FRAMES = 8  # over a large gallery, the recent frames whose evidence states that enter start from
 SUPPORT_SHARE = 1e-3  # over a large gallery, states kept around those with this share of the top belief
+SUPPORT_SIGMAS = 3.0  # ... as far as a step moves and this many sigma_m beyond
+MAX_SUPPORT_M = 1000.0  # ... and never farther
 
 
 @dataclass(frozen=True)
@@ -94,7 +96,7 @@ class LiveTrack:
         if last is not None and time_s < last:
             raise FlightRecordError(f"frame time {time_s:g} s is before the previous frame's ({last:g} s)")
         dt = None if last is None else time_s - last
-        scores = self._follow(descriptor) if self.large is not None else None
+        scores = self._follow(descriptor, dt, displacement) if self.large is not None else None
         if scores is None:
             scores = self.gallery.scores(descriptor)
         order = np.argsort(-scores, kind="stable")[: self.top_k]
@@ -159,16 +161,16 @@ class LiveTrack:
         self.gallery, self.filter = states, track_filter
         self.verifier.use(states)
 
-    def _follow(self, descriptor: np.ndarray) -> np.ndarray | None:
-        """Over a large gallery: the states around this frame's candidates and the belief's support, the
-        belief carried over to them by gallery id (uniform when nothing carries). Returns the frame's
-        scores against the new states when they were computed with the recent frames' (one pass over the
-        states' descriptors), else None."""
+    def _follow(self, descriptor: np.ndarray, dt: float | None, displacement) -> np.ndarray | None:
+        """Over a large gallery: the states around this frame's candidates and the belief's support (as far
+        as the step can move it: `support_margin_m`), the belief carried over to them by gallery id
+        (uniform when nothing carries). Returns the frame's scores against the new states when they were
+        computed with the recent frames' (one pass over the states' descriptors), else None."""
         support = np.zeros((0, 2))
         if self.gallery is not None:
             held = self.filter.belief >= SUPPORT_SHARE * self.filter.belief.max()
-            support = self.gallery.latlon[held]
-        ids = self.large.ids_around(descriptor, support)
+            support = self.gallery.plane.states[held]
+        ids = self.large.ids_around(descriptor, support, self.support_margin_m(dt, displacement))
         if self.gallery is not None and np.array_equal(ids, self.gallery.ids):
             return None  # the same states: nothing read again
         states = self.large.states(ids, self.gallery)
@@ -190,6 +192,15 @@ class LiveTrack:
             track_filter.frames = self.filter.frames
         self._use(states, track_filter)
         return scores
+
+    def support_margin_m(self, dt: float | None, displacement) -> float:
+        """How far around the belief's support a step's states reach: its move (the autopilot's, else the
+        maximum speed's over dt) and SUPPORT_SIGMAS of the position noise (the transition's weight beyond is
+        < 1%), at most MAX_SUPPORT_M (after a long gap the restart share and the hits find the track)."""
+        move = self.motion.max_speed_m_s * (dt or 0.0)
+        if displacement is not None:
+            move = float(np.hypot(*displacement))
+        return min(move + SUPPORT_SIGMAS * self.motion.sigma_m, MAX_SUPPORT_M)
 
     def _entering(
         self, states: GalleryStates, new: np.ndarray, carried: np.ndarray, recent: np.ndarray | None = None

@@ -21,7 +21,6 @@ from index.store import (
     GalleryTable,
     IndexFormatError,
     haversine_m,
-    near_in_rows,
     write_gallery,
 )
 from tests.support import REPO
@@ -251,37 +250,22 @@ def test_near_crosses_the_antimeridian_and_covers_the_poles(tmp_path):
         assert table.ids_near(q_lat, q_lon, radius) == expected, (q_lat, q_lon, radius)
 
 
-def test_near_from_the_rows_around_points_is_near_one_by_one(tmp_path):
-    """Footprints (squares of ~140 m) on a 35 m grid, some unplaced; circles close together (a track's
-    cells), across the antimeridian (read one by one), and with none inside."""
+def test_all_positions_are_read_in_chunks_in_id_order_without_the_unplaced(tmp_path):
     rng = np.random.default_rng(8)
-    lat, lon = np.meshgrid(45.0 + np.arange(40) * 3.15e-4, 179.99 + np.arange(40) * 4.45e-4, indexing="ij")
-    lon = np.where(lon > 180, lon - 360, lon)
-    half = 6.3e-4, 8.9e-4  # degrees of lat, lon: 70 m
-    records = []
-    for i, (a, b) in enumerate(zip(lat.ravel(), lon.ravel(), strict=True)):
-        ring = [[b - half[1], a - half[0]], [b + half[1], a - half[0]], [b + half[1], a + half[0]]]
-        footprint = {"type": "Polygon", "coordinates": [[*ring, [b - half[1], a + half[0]], ring[0]]]}
-        placed = i % 7 != 3
-        records.append(
-            GalleryRecord(f"t{i}", "images", f"/{i}.jpg", lat=a, lon=b, footprint=footprint)
-            if placed
-            else GalleryRecord(f"t{i}", "images", f"/{i}.jpg")
-        )
+    points = random_points(rng, 50)
+    records = [
+        GalleryRecord(f"p{i}", "images", f"/{i}.jpg", lat=a, lon=b)
+        if i % 7 != 3
+        else GalleryRecord(f"p{i}", "images", f"/{i}.jpg")  # no position
+        for i, (a, b) in enumerate(points)
+    ]
     write_gallery(tmp_path / "g.sqlite", records)
     table = GalleryTable(tmp_path / "g.sqlite")
-    close = np.stack([45.004 + rng.uniform(0, 2e-3, 12), 179.993 + rng.uniform(0, 2e-3, 12)], axis=1)
-    across = np.array([[45.003, 179.9999], [45.003, -179.9995]])
-    sizes = []
-    for points in (close, np.array([[45.1, 179.0]])):  # circles close together; one with nothing inside
-        rows = table.rows_around(points, 225.0)
-        found = [near_in_rows(rows, float(a), float(b), 225.0).tolist() for a, b in points]
-        assert found == [table.ids_near(float(a), float(b), 225.0) for a, b in points]
-        sizes += [len(f) for f in found]
-    assert min(sizes[:-1]) > 50 and sizes[-1] == 0  # windows of many footprints, and an empty one
-    assert table.rows_around(across, 225.0) is None  # a split box: ids_near's alone
-    with pytest.raises(ValueError):
-        near_in_rows(table.rows_around(close, 225.0), *across[0], 225.0)
+    ids, latlon = table.all_positions(chunk=6)  # several chunks, one part-filled
+    placed = [i for i in range(50) if i % 7 != 3]
+    assert ids.tolist() == placed
+    np.testing.assert_array_equal(latlon, np.array(points)[placed])
+    np.testing.assert_array_equal(table.positions(range(50))[1], latlon)
 
 
 def test_a_build_over_unplaced_flight_photos_warns_in_one_line(tmp_path):

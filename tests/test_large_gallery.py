@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import locate.live as live_module
 import locate.states as states_module
 from index.build.options import BuildOptions
 from index.describer import describe_files
@@ -70,7 +71,7 @@ def test_a_recorded_flight_over_a_large_gallery_uses_the_states_around_its_candi
 
 
 def test_a_live_track_over_a_large_gallery_follows_its_states(world, small_limit):
-    alone, large, flight = world
+    _, large, flight = world
     describer = TorchDescriber.from_checkpoint(DEMO_CHECKPOINT, "cpu")
     descriptors = describe_files(describer, [str(p) for p in flight.paths])
 
@@ -83,7 +84,9 @@ def test_a_live_track_over_a_large_gallery_follows_its_states(world, small_limit
             sizes.append(len(track.gallery))
         return np.array(fixes), sizes
 
-    dense, _ = run(GalleryStates.of(alone))
+    # The sparse states against the filter over every item of the same gallery (the look-alikes cost both
+    # the same: over the world alone the median is ~7 m lower)
+    dense, _ = run(GalleryStates.of(large, np.arange(len(large))))
     sparse, sizes = run(LargeGallery(large))
     assert max(sizes) < len(large) / 2
     a, b = metre_errors(dense, flight.truth), metre_errors(sparse, flight.truth)
@@ -93,7 +96,8 @@ def test_a_live_track_over_a_large_gallery_follows_its_states(world, small_limit
 def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeypatch):
     _, large, _ = world
     before, after = np.arange(0, 3000, 2), np.arange(1000, 4000, 3)
-    first = GalleryStates.of(large, before)
+    gallery = LargeGallery(large)
+    first = gallery.states(before)
     read: list[int] = []
     stored = large.vectors
 
@@ -102,19 +106,37 @@ def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeyp
         return stored(ids)
 
     monkeypatch.setattr(large, "vectors", spy)
-    moved = GalleryStates.following(first, large, after)
-    fresh = GalleryStates.of(large, after)
+    moved = gallery.states(after, first)
+    assert sorted(read) == sorted(set(after.tolist()) - set(before.tolist()))
+    fresh = GalleryStates.of(large, after, gallery.centre)
     assert np.array_equal(moved.ids, after) and np.array_equal(moved.latlon, fresh.latlon)
     assert np.array_equal(moved.vectors, fresh.vectors)
-    assert sorted(read[: len(read) - len(after)]) == sorted(set(after.tolist()) - set(before.tolist()))
+    np.testing.assert_allclose(moved.plane.states, fresh.plane.states, atol=1e-6)  # one plane for both
     some = int(after[7])
     assert moved.records[some] == large.table.records([some])[some] and len(moved.records) == len(after)
     with pytest.raises(KeyError):
         moved.records[1]  # not one of the states
-    centre = (float(first.latlon[:, 0].mean()), float(first.latlon[:, 1].mean()))  # one plane for both
-    placed = GalleryStates.following(GalleryStates.of(large, before, centre), large, after, centre)
-    assert placed.known_plane is not None  # the held states' metres carried, the fresh ones projected
-    np.testing.assert_allclose(placed.plane.states, GalleryStates.of(large, after, centre).plane.states)
+    assert moved.spacing_m == pytest.approx(70.0, abs=0.5)  # the gallery's stride, not the states'
+
+
+def test_a_steps_states_reach_as_far_as_it_can_move_the_belief(world, small_limit):
+    _, large, _ = world
+    track = LiveTrack(LargeGallery(large), MOTION, DEFAULT_TEMPERATURE, max_frames=10)
+    sigmas = live_module.SUPPORT_SIGMAS * MOTION.sigma_m
+    assert track.support_margin_m(4.0, None) == 80.0 + sigmas  # 20 m/s over 4 s
+    assert track.support_margin_m(4.0, (30.0, 40.0)) == 50.0 + sigmas  # the autopilot's move
+    assert track.support_margin_m(None, None) == sigmas
+    assert track.support_margin_m(3600.0, None) == live_module.MAX_SUPPORT_M
+    gallery = track.large
+    support = gallery.places.metres[[100, 2000]]
+    ids = gallery.ids_around(large.vectors([5])[0], support, 160.0)
+    placed = gallery.places.metres[: len(large)]
+    d = np.linalg.norm(placed[:, None, :] - support[None], axis=2).min(axis=1)
+    assert set(np.flatnonzero(d <= 160.0)) <= set(ids.tolist())  # around the support
+    hits = [h.id for h in large.search(large.vectors([5]), states_module.FRAME_CANDIDATES)[0]]
+    near_hit = np.linalg.norm(placed - placed[hits[0]], axis=1) <= gallery.window_m
+    assert set(np.flatnonzero(near_hit)) <= set(ids.tolist())  # and around the frame's hits
+    assert gallery.window_m == pytest.approx(3 * 70.0, abs=2)  # three strides of this gallery (> 150 m)
 
 
 def test_states_that_enter_a_track_start_from_how_well_the_recent_frames_fit_them():
