@@ -81,24 +81,28 @@ class NeighbourGrid:
         self.positions, self.radius = positions, radius_m
         self.cell = radius_m / self.SPAN
         keys = cell_keys(np.floor(positions / self.cell).astype(np.int64))
-        self.order = np.argsort(keys, kind="stable")
+        self.order = np.argsort(keys, kind="stable").astype(np.int32)  # 32-bit indices: half the traffic
         self.sorted_keys = keys[self.order]
+        self.east, self.north = np.ascontiguousarray(positions[:, 0]), np.ascontiguousarray(positions[:, 1])
 
     def pairs(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(query index, position index, distance) of every pair within the radius."""
+        """(query index, position index, distance) of every pair within the radius (int32 indices)."""
         span = np.arange(-self.SPAN, self.SPAN + 1)
         offsets = np.stack(np.meshgrid(span, span, indexing="ij"), axis=-1).reshape(-1, 2)
         cells = np.floor(queries / self.cell).astype(np.int64)
         keys = cell_keys(cells[:, None, :] + offsets[None]).reshape(-1)  # [queries x cells], query-major
-        lo = np.searchsorted(self.sorted_keys, keys, "left")
-        counts = np.searchsorted(self.sorted_keys, keys, "right") - lo
-        total = int(counts.sum())
-        rows = np.repeat(np.arange(len(queries)), counts.reshape(len(queries), -1).sum(axis=1))
-        first = np.repeat(np.cumsum(counts) - counts, counts)
-        cols = self.order[np.repeat(lo, counts) + np.arange(total) - first]
-        delta = queries[rows] - self.positions[cols]
-        d2 = np.einsum("ij,ij->i", delta, delta)
-        keep = d2 <= self.radius**2
+        lo = np.searchsorted(self.sorted_keys, keys, "left").astype(np.int32)
+        counts = np.searchsorted(self.sorted_keys, keys, "right").astype(np.int32) - lo
+        per_query = counts.reshape(len(queries), -1).sum(axis=1)
+        rows = np.repeat(np.arange(len(queries), dtype=np.int32), per_query)
+        start = np.repeat(
+            lo - (np.cumsum(counts, dtype=np.int32) - counts), counts
+        )  # of each run, less its offset
+        cols = self.order[start + np.arange(len(rows), dtype=np.int32)]
+        east = np.ascontiguousarray(queries[:, 0])[rows] - self.east[cols]
+        north = np.ascontiguousarray(queries[:, 1])[rows] - self.north[cols]
+        d2 = east * east + north * north
+        keep = np.flatnonzero(d2 <= self.radius**2)
         return rows[keep], cols[keep], np.sqrt(d2[keep])
 
 
@@ -137,17 +141,20 @@ class Transition:
         with self._lock:
             cached = dict(self._cache)
         held, fresh = np.flatnonzero(rows >= 0), np.flatnonzero(rows < 0)
-        renumber = np.full(len(self.positions), -1)
+        renumber = np.full(len(self.positions), -1, dtype=np.int32)
         renumber[rows[held]] = held
         is_held = rows >= 0
         for radius, old in cached.items():
-            keep = (renumber[old.rows] >= 0) & (renumber[old.cols] >= 0)
+            old_rows, old_cols = renumber[old.rows], renumber[old.cols]
+            keep = np.flatnonzero((old_rows >= 0) & (old_cols >= 0))
             starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh])
-            starts = fresh[starts]
-            back = is_held[ends]  # distance is symmetric: a held state reaches a fresh one as it is reached
+            starts = fresh[starts].astype(np.int32)
+            back = np.flatnonzero(
+                is_held[ends]
+            )  # symmetric: a held state reaches a fresh one as it is reached
             pairs = _Pairs(
-                np.concatenate([renumber[old.rows[keep]], starts, ends[back]]),
-                np.concatenate([renumber[old.cols[keep]], ends, starts[back]]),
+                np.concatenate([old_rows[keep], starts, ends[back]]),
+                np.concatenate([old_cols[keep], ends, starts[back]]),
                 np.concatenate([old.d[keep], d, d[back]]),
             )
             if old.weights is not None:
