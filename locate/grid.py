@@ -86,7 +86,7 @@ class NeighbourGrid:
         self.east, self.north = np.ascontiguousarray(positions[:, 0]), np.ascontiguousarray(positions[:, 1])
 
     def pairs(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(query index, position index, distance) of every pair within the radius (int32 indices)."""
+        """(query index, position index, distance) of every pair within the radius."""
         span = np.arange(-self.SPAN, self.SPAN + 1)
         offsets = np.stack(np.meshgrid(span, span, indexing="ij"), axis=-1).reshape(-1, 2)
         cells = np.floor(queries / self.cell).astype(np.int64)
@@ -102,8 +102,8 @@ class NeighbourGrid:
         east = np.ascontiguousarray(queries[:, 0])[rows] - self.east[cols]
         north = np.ascontiguousarray(queries[:, 1])[rows] - self.north[cols]
         d2 = east * east + north * north
-        keep = np.flatnonzero(d2 <= self.radius**2)
-        return rows[keep], cols[keep], np.sqrt(d2[keep])
+        keep = np.flatnonzero(d2 <= self.radius**2)  # 64-bit out: numpy gathers and bincounts cast to them
+        return rows[keep].astype(np.int64), cols[keep].astype(np.int64), np.sqrt(d2[keep])
 
 
 @dataclass(frozen=True)
@@ -141,14 +141,14 @@ class Transition:
         with self._lock:
             cached = dict(self._cache)
         held, fresh = np.flatnonzero(rows >= 0), np.flatnonzero(rows < 0)
-        renumber = np.full(len(self.positions), -1, dtype=np.int32)
+        renumber = np.full(len(self.positions), -1)
         renumber[rows[held]] = held
         is_held = rows >= 0
         for radius, old in cached.items():
             old_rows, old_cols = renumber[old.rows], renumber[old.cols]
             keep = np.flatnonzero((old_rows >= 0) & (old_cols >= 0))
             starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh])
-            starts = fresh[starts].astype(np.int32)
+            starts = fresh[starts]
             back = np.flatnonzero(
                 is_held[ends]
             )  # symmetric: a held state reaches a fresh one as it is reached
@@ -198,7 +198,7 @@ class Transition:
         rows, cols, weights, totals = self._weights(dt_s, displacement)
         reaching = totals > 0  # with a displacement, a state may move off the map: its mass restarts
         share = np.divide(belief, totals, out=np.zeros_like(belief), where=reaching)
-        out = np.bincount(cols, share[rows] * weights, minlength=len(belief))
+        out = np.bincount(cols, share.take(rows) * weights, minlength=len(belief))
         restart = self.motion.restart_p
         lost = belief[~reaching].sum()
         return (1 - restart) * out + (restart * belief.sum() + (1 - restart) * lost) / len(out)
@@ -206,7 +206,7 @@ class Transition:
     def pull(self, message: np.ndarray, dt_s: float, displacement=None) -> np.ndarray:
         """Sum_j T_ij message_j: the backward message through one step."""
         rows, cols, weights, totals = self._weights(dt_s, displacement)
-        sums = np.bincount(rows, weights * message[cols], minlength=len(message))
+        sums = np.bincount(rows, weights * message.take(cols), minlength=len(message))
         out = np.divide(sums, totals, out=np.full_like(message, message.mean()), where=totals > 0)
         restart = self.motion.restart_p
         return (1 - restart) * out + restart * message.mean()
