@@ -3,8 +3,9 @@ states of a live track over it (`locate.states.LargeGallery`) are the items of t
 candidates and the belief's support, found without a query to the gallery's table or a projection per
 frame.
 
-Memory: 36 bytes an item (lat, lon and plane metres as float64, the cell order as int32, the cell table):
-36 MB at 1M items, 360 MB at 10M, read once when the gallery is loaded (about 2 s per million items).
+Memory: 44 bytes an item (lat, lon and plane metres as float64, the cell order as int32, about one
+occupied cell for two items at a 35 m stride): 44 MB at 1M items, 440 MB at 10M; read and projected once
+when the gallery is loaded (about 4 s per million items on a 2-core machine).
 """
 
 from __future__ import annotations
