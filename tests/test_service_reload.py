@@ -375,7 +375,9 @@ def test_one_reload_swaps_every_worker(served, smaller):
         env={"ASA_TORCH_THREADS": "1"},
     )  # fmt: skip
     try:
-        before = readiness_by_worker(url)
+        deadline = time.monotonic() + 60  # start_serve waits for one worker; the other may load later
+        while len(before := readiness_by_worker(url)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)
         assert len(before) == 2 and len(set(before.values())) == 1  # two workers, one build
         republish(served / "satellite", smaller)
         answer = httpx.post(url + "/admin/reload", timeout=60).json()  # reaches one of them
