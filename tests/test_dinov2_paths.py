@@ -1,5 +1,6 @@
 """Every path works on the DINOv2 presets (issue 17): training from a local DINOv2 file with each fine-tuning
-option, the checkpoint round trip, evaluation, an index build, the service and the ONNX export. Tiny inputs
+option, the checkpoint round trip, evaluation, an index build, the service and the ONNX export (S and B;
+ViT-L all but the export, which is the same code and a minute of CI). Tiny inputs
 (28 px: 2 x 2 patches) keep the compute small; the weights are the presets' full size."""
 
 from __future__ import annotations
@@ -73,8 +74,8 @@ def test_training_from_a_local_dinov2_file_runs_and_logs(trained):
     assert model.backbone.blocks[0].attn.qkv.lora_B.abs().sum() > 0  # the adapters trained
 
 
-def downstream(checkpoint, synth, tmp_path) -> None:
-    """Evaluation, an index build, the service and the ONNX export of one checkpoint."""
+def downstream(checkpoint, synth, tmp_path, export: bool = True) -> None:
+    """Evaluation, an index build, the service and (with `export`) the ONNX export of one checkpoint."""
     model = load_checkpoint(checkpoint).eval()
     metrics = evaluate_model(model, synth, batch_size=8, workers=0)
     assert 0 <= metrics["drone->satellite"]["R@1"] <= 100 and metrics["drone->satellite"]["queries"] > 0
@@ -90,9 +91,11 @@ def downstream(checkpoint, synth, tmp_path) -> None:
         answer = client.post("/localize?top_k=3", files={"image": tile.open("rb")})
     assert answer.status_code == 200 and len(answer.json()["features"]) == 3
     assert answer.json()["features"][0]["properties"]["name"] == tile.parent.name  # a tile finds itself
-    exported = export_onnx(checkpoint, tmp_path / "model.onnx", dynamic_batch=True)
-    assert exported.max_abs_diff <= 1e-4 and exported.info.model_config["backbone"] == model.config.backbone
-    (tmp_path / "model.onnx").unlink()  # up to 1.2 GB (ViT-L)
+    if export:
+        exported = export_onnx(checkpoint, tmp_path / "model.onnx", dynamic_batch=True)
+        assert exported.max_abs_diff <= 1e-4
+        assert exported.info.model_config["backbone"] == model.config.backbone
+        (tmp_path / "model.onnx").unlink()  # 350 MB (ViT-B)
 
 
 def test_a_trained_checkpoint_goes_through_evaluation_index_service_and_export(trained, synth, tmp_path):
@@ -111,7 +114,10 @@ def test_every_preset_goes_through_evaluation_index_service_and_export(preset, l
     with torch.no_grad():
         for block in model.backbone.blocks if lora else []:
             block.attn.qkv.lora_B.normal_(0, 0.01, generator=generator)  # an adapter that changes something
-    downstream(save_checkpoint(tmp_path / "m.safetensors", model.eval(), heads=False), synth, tmp_path)
+    # ViT-L/14's export (a 1.2 GB graph) took 60 of this test's 105 s on a CI machine; it is the exporter's
+    # code for S and B with wider and more blocks, so L goes through everything else.
+    checkpoint = save_checkpoint(tmp_path / "m.safetensors", model.eval(), heads=False)
+    downstream(checkpoint, synth, tmp_path, export=preset != "dinov2_vitl14")
 
 
 # ViT-L/14 in full would hold ~5 GB of AdamW state on a CI machine; its LoRA and last-block paths run, and
