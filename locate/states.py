@@ -4,7 +4,9 @@
 Up to `MAX_STATES` positioned items, the states are all of them. A larger gallery (a province of 10M tiles)
 is tracked over a sparse set that does not grow with it: the items within `WINDOW_M` of each frame's
 `FRAME_CANDIDATES` best retrieval hits (an ANN search and R*Tree lookups), so that the flight's corridor
-and its look-alikes are states and the rest of the gallery is not.
+and its look-alikes are states and the rest of the gallery is not. A live track's states over such a
+gallery (`LargeGallery`) follow it frame by frame: the items around the frame's hits and the belief's
+support, found in memory (`locate.places`).
 """
 
 from __future__ import annotations
