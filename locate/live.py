@@ -171,8 +171,8 @@ class LiveTrack:
             held = self.filter.belief >= SUPPORT_SHARE * self.filter.belief.max()
             support = self.gallery.plane.states[held]
         ids = self.large.ids_around(descriptor, support, self.support_margin_m(dt, displacement))
-        if self.gallery is not None and np.array_equal(ids, self.gallery.ids):
-            return None  # the same states: nothing read again
+        if self.gallery is not None and (np.array_equal(ids, self.gallery.ids) or not len(ids)):
+            return None  # the same states (or none found: those held): nothing read again
         states = self.large.states(ids, self.gallery)
         scores = None
         if self.gallery is None:

@@ -160,7 +160,9 @@ class LargeGallery:
     def states(self, ids: np.ndarray, previous: GalleryStates | None = None) -> GalleryStates:
         """The states `ids` (sorted, positioned: `ids_around`'s), their descriptors taken from `previous`
         where it holds them and read for the others only (a live track's states move a little each
-        frame), their positions from memory."""
+        frame), their positions from memory. IndexConfigError for no ids (no hit has a position)."""
+        if not len(ids):
+            raise IndexConfigError("no gallery item near the frame's candidates has a position")
         held = previous.rows_of(ids) if previous is not None else np.full(len(ids), -1)
         fresh = held < 0
         if fresh.all():

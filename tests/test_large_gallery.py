@@ -12,6 +12,7 @@ import locate.live as live_module
 import locate.states as states_module
 from index.build.options import BuildOptions
 from index.describer import describe_files
+from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
 from index.torch_describer import TorchDescriber
 from locate.flight import frame_scores, read_frames, track_flight
@@ -117,6 +118,8 @@ def test_states_that_follow_read_only_the_items_they_did_not_hold(world, monkeyp
     with pytest.raises(KeyError):
         moved.records[1]  # not one of the states
     assert moved.spacing_m == pytest.approx(70.0, abs=0.5)  # the gallery's stride, not the states'
+    with pytest.raises(IndexConfigError, match="has a position"):
+        gallery.states(np.zeros(0, np.int64))  # nothing placed near a frame's candidates
 
 
 def test_a_steps_states_reach_as_far_as_it_can_move_the_belief(world, small_limit):

@@ -17,7 +17,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 from fastapi import Path as PathParam
 
-from index.errors import FlightRecordError
+from index.errors import FlightRecordError, IndexConfigError
 from locate.live import LiveFix, LiveTrack
 from service.auth import API_KEY_REQUIRED, CallerDep
 from service.contract import problems
@@ -157,6 +157,8 @@ async def _step(loaded: Loaded, track: LiveTrack, descriptor, pixels, at: float,
         return await loop.run_in_executor(loaded.decoder, track.step, descriptor, pixels, at, move, heading)
     except FlightRecordError as exc:  # a frame time before the previous one's
         raise Problem(422, "Invalid request", str(exc)) from None
+    except IndexConfigError as exc:  # over a large gallery: none of the first frame's candidates is placed
+        raise Problem(422, "Frame not placeable", str(exc)) from None
 
 
 def frame_feature(track: LiveTrack, fix: LiveFix, pose: CameraPose, candidates: bool = True) -> dict:
