@@ -1,7 +1,8 @@
 """Tracks over a gallery too large to hold as states (`locate.states`: more than MAX_STATES items): the
 recorded pass over the states around the frames' candidates, and live tracks whose states follow them, on
-a gallery of the flight's world among look-alikes, against the same flight tracked over the world alone.
-MAX_STATES is lowered so that a gallery of a few thousand counts as large."""
+a gallery of the flight's world among look-alikes, against the same flight tracked over the world alone
+(recorded) or over every item of the same gallery (live). MAX_STATES is lowered so that a gallery of a few
+thousand counts as large."""
 
 from __future__ import annotations
 
