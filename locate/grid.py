@@ -67,6 +67,14 @@ def cell_keys(cells: np.ndarray) -> np.ndarray:
     return (cells[..., 0] + 2**30) * 2**31 + (cells[..., 1] + 2**30)
 
 
+def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """The indices start, start + 1, ... of each run (`counts[i]` from `starts[i]`), run after run, in the
+    runs' integer type (the cells of a sorted hash, gathered without a Python loop)."""
+    offsets = np.cumsum(counts, dtype=counts.dtype) - counts  # where each run begins in the output
+    total = int(counts.sum())
+    return np.repeat(starts - offsets, counts) + np.arange(total, dtype=counts.dtype)
+
+
 class NeighbourGrid:
     """Pairs of points within a radius, found through a hash of square cells (no N x N distances): the
     positions sorted by cell, and each query's (2 SPAN + 1)^2 cells looked up by binary search, all queries
@@ -95,10 +103,7 @@ class NeighbourGrid:
         counts = np.searchsorted(self.sorted_keys, keys, "right").astype(np.int32) - lo
         per_query = counts.reshape(len(queries), -1).sum(axis=1)
         rows = np.repeat(np.arange(len(queries), dtype=np.int32), per_query)
-        start = np.repeat(
-            lo - (np.cumsum(counts, dtype=np.int32) - counts), counts
-        )  # of each run, less its offset
-        cols = self.order[start + np.arange(len(rows), dtype=np.int32)]
+        cols = self.order[concatenated_ranges(lo, counts)]
         east = np.ascontiguousarray(queries[:, 0])[rows] - self.east[cols]
         north = np.ascontiguousarray(queries[:, 1])[rows] - self.north[cols]
         d2 = east * east + north * north
@@ -149,9 +154,8 @@ class Transition:
             keep = np.flatnonzero((old_rows >= 0) & (old_cols >= 0))
             starts, ends, d = NeighbourGrid(out.positions, radius).pairs(out.positions[fresh])
             starts = fresh[starts]
-            back = np.flatnonzero(
-                is_held[ends]
-            )  # symmetric: a held state reaches a fresh one as it is reached
+            # distance is symmetric: a held state reaches a fresh one as it is reached
+            back = np.flatnonzero(is_held[ends])
             pairs = _Pairs(
                 np.concatenate([old_rows[keep], starts, ends[back]]),
                 np.concatenate([old_cols[keep], ends, starts[back]]),

@@ -16,7 +16,7 @@ import numpy as np
 
 from index.errors import IndexConfigError
 from index.gallery import GalleryIndex
-from locate.grid import NeighbourGrid, cell_keys
+from locate.grid import NeighbourGrid, cell_keys, concatenated_ranges
 from locate.plane import Plane
 
 SPACING_SAMPLE = 500  # items whose nearest neighbour measures the gallery's stride
@@ -75,8 +75,7 @@ class GalleryPlaces:
         at = np.searchsorted(self.keys, wanted)
         at = at[(at < len(self.keys)) & (self.keys[np.minimum(at, len(self.keys) - 1)] == wanted)]
         starts, counts = self.starts[at], self.starts[at + 1] - self.starts[at]
-        gather = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
-        return np.sort(self.order[gather]).astype(np.int64)
+        return np.sort(self.order[concatenated_ranges(starts, counts)]).astype(np.int64)
 
     def spacing_m(self) -> float:
         """The gallery's stride: the median distance from SPACING_SAMPLE items spread over the ids to their
